@@ -1,0 +1,17 @@
+//! Per-leaf, per-scale language feature queues in a contiguous arena. (Being written.)
+
+use crate::config::MapConfig;
+
+/// Feature queues of all (node, scale) pairs.
+#[derive(Clone, Debug)]
+pub struct FeatureQueues {
+    /// Feature dimension D.
+    pub dim: usize,
+}
+
+impl FeatureQueues {
+    /// Empty queues for the given map settings.
+    pub fn new(config: &MapConfig) -> Self {
+        FeatureQueues { dim: config.feature_dim }
+    }
+}

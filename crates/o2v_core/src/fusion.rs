@@ -1,0 +1,1 @@
+//! Frame integration: back-projection, allocation, adaptive splitting and multi-view voting. (Being written.)

@@ -1,0 +1,39 @@
+//! The whole open-vocabulary voxel map: octree, feature queues and retrieval map under one config.
+
+use crate::config::MapConfig;
+use crate::error::Result;
+use crate::features::FeatureQueues;
+use crate::octree::Octree;
+use crate::retrieval::RetrievalMap;
+
+/// The open-vocabulary voxel map. Operations are implemented next to their concept (`fusion.rs`, `raycast.rs`, ...)
+/// as `impl VoxelMap` blocks.
+///
+/// ```
+/// let map = o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).unwrap();
+/// assert_eq!(map.octree.num_base_voxels(), 0);
+/// ```
+#[derive(Clone, Debug)]
+pub struct VoxelMap {
+    /// The settings the map was created with.
+    pub config: MapConfig,
+    /// Base voxels, corners and semantic nodes.
+    pub octree: Octree,
+    /// Language feature queues of the leaf nodes.
+    pub queues: FeatureQueues,
+    /// Object instances.
+    pub instances: RetrievalMap,
+}
+
+impl VoxelMap {
+    /// An empty map; fails when `config` is out of range.
+    pub fn new(config: MapConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(VoxelMap {
+            octree: Octree::new(config.voxel_size, config.max_depth)?,
+            queues: FeatureQueues::new(&config),
+            instances: RetrievalMap::new(config.retrieval.clone(), config.feature_dim),
+            config,
+        })
+    }
+}

@@ -1,0 +1,1 @@
+//! Per-voxel text relevance: dot products and LERF relevancy against canonical negatives. (Being written.)

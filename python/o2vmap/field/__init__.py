@@ -1,0 +1,1 @@
+"""Neural implicit geometry and color field on the sparse voxel map (torch)."""

@@ -1,0 +1,1 @@
+"""Perception: segment-everything masks, language embedders and relevancy."""
