@@ -15,3 +15,8 @@ impl FeatureQueues {
         FeatureQueues { dim: config.feature_dim }
     }
 }
+
+impl FeatureQueues {
+    /// Copy the queues of `parent` into each of `children` (placeholder until the queues land).
+    pub fn inherit(&mut self, _parent: u32, _children: &[u32; 8]) {}
+}

@@ -37,3 +37,12 @@ impl VoxelMap {
         })
     }
 }
+
+impl VoxelMap {
+    /// Split leaf `node` into 8 children; the children inherit the parent's feature queues.
+    pub fn split_node(&mut self, node: u32) -> Result<[u32; 8]> {
+        let children = self.octree.split(node)?;
+        self.queues.inherit(node, &children);
+        Ok(children)
+    }
+}

@@ -276,11 +276,11 @@ impl Octree {
     /// Errors when the node is not a leaf or already at `max_depth`.
     pub fn split(&mut self, node: u32) -> Result<[u32; 8]> {
         let len = self.nodes.len();
-        let n = self
-            .nodes
-            .get(node as usize)
-            .cloned()
-            .ok_or(O2vError::NotFound { kind: "node", id: node as i64, len })?;
+        let n = self.nodes.get(node as usize).cloned().ok_or(O2vError::NotFound {
+            kind: "node",
+            id: node as i64,
+            len,
+        })?;
         if !n.is_leaf() {
             return Err(O2vError::invalid("node", format!("node {node} is already split")));
         }

@@ -1,0 +1,111 @@
+"""Type stubs of the Rust extension ``o2vmap._core`` (sparse open-vocabulary voxel map).
+
+Conventions: points and directions are ``(N, 3) float32`` C-contiguous arrays; ids are ``int64`` with ``-1`` for
+"none"; ragged results are CSR (``offsets`` of length ``R + 1`` into flat arrays). Wrong dtype -> ``TypeError``,
+wrong shape / layout / value -> ``ValueError``, unknown id -> ``KeyError``; every message names the argument.
+Heavy calls release the GIL and run on the core's thread pool (see :func:`set_num_threads`).
+"""
+
+from __future__ import annotations
+
+from os import PathLike
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class O2vFormatError(ValueError):
+    """A saved map that is truncated, corrupt, or of another format version."""
+
+def set_num_threads(n: int) -> None:
+    """Set the core's worker threads (0 = one per core, or ``$O2V_NUM_THREADS``)."""
+
+def num_threads() -> int:
+    """The number of worker threads the core uses."""
+
+class VoxelMap:
+    """Sparse voxel octree with shared corners, language feature queues and a retrieval map.
+
+    Ids: base voxel ids (geometry grid, ray traversal), corner ids (feature tables), node ids (semantic octree;
+    leaves hold the queues). All are stable and append-only.
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 0.16,
+        max_depth: int = 1,
+        feature_dim: int = 512,
+        num_scales: int = 3,
+        queue_capacity: int = 4,
+        merge_threshold: float = 0.85,
+        split_threshold: float = 0.75,
+        split_min_pixels: int = 4,
+        feature_precision: str = "f16",
+        depth_min: float = 0.05,
+        depth_max: float = 12.0,
+        instance_alpha: float = 3.0,
+        instance_distance_eps: float = 0.1,
+        instance_min_points: int = 20,
+    ) -> None: ...
+    @property
+    def config(self) -> dict[str, Any]:
+        """The settings, as constructor keyword arguments."""
+    @property
+    def voxel_size(self) -> float: ...
+    @property
+    def num_base_voxels(self) -> int: ...
+    @property
+    def num_corners(self) -> int: ...
+    @property
+    def num_nodes(self) -> int: ...
+    @property
+    def num_leaves(self) -> int: ...
+
+    # ---- octree and corners (map.rs) ----
+    def allocate_points(self, points: npt.NDArray[np.float32]) -> int:
+        """Allocate the base voxels holding ``points`` (N, 3); non-finite points are skipped. Returns how many new."""
+    def corner_lookup(
+        self, points: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """Trilinear lookup: corner ids (N, 8) (-1 if invalid), weights (N, 8) (sum 1; 0 if invalid), valid (N,).
+
+        Corner ``i`` of a row sits at offset ``(i & 1, (i >> 1) & 1, (i >> 2) & 1)`` of the voxel.
+        """
+    def leaf_of_points(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]:
+        """Leaf node id holding each point, -1 where no voxel is allocated."""
+    def base_of_points(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]:
+        """Base voxel id holding each point, -1 where none is allocated."""
+    def split(self, node: int) -> npt.NDArray[np.int64]:
+        """Split leaf ``node`` into 8 children (they inherit its queues); returns the children's ids."""
+    def leaf_ids(self) -> npt.NDArray[np.int64]:
+        """Ids of all current leaf nodes, ascending."""
+    def nodes(
+        self,
+    ) -> tuple[
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.uint8],
+        npt.NDArray[np.int64],
+        npt.NDArray[np.bool_],
+    ]:
+        """For every node id: centers (M, 3), sizes (M,), depths (M,), base voxel ids (M,), is_leaf (M,)."""
+    def base_voxels(
+        self,
+    ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        """For every base voxel id: integer keys (B, 3), centers (B, 3), corner ids (B, 8)."""
+    def corner_positions(self) -> npt.NDArray[np.float32]:
+        """World positions (C, 3) of all corners, indexed by corner id."""
+
+    # ---- ray traversal and sampling (raycast.rs) ----
+
+    # ---- feature queues, frame integration, splitting, voting (fusion.rs) ----
+
+    # ---- relevance (relevance.rs) ----
+
+    # ---- retrieval map of instances (instances.rs) ----
+
+    # ---- persistence (persist.rs) ----
+
+_ = PathLike
