@@ -99,6 +99,80 @@ class VoxelMap:
         """World positions (C, 3) of all corners, indexed by corner id."""
 
     # ---- ray traversal and sampling (raycast.rs) ----
+    def raycast(
+        self,
+        origins: npt.NDArray[np.float32],
+        directions: npt.NDArray[np.float32],
+        t_max: npt.NDArray[np.float32],
+    ) -> tuple[
+        npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]
+    ]:
+        """Allocated base voxels crossed by each ray ``o + t d``, ``t`` in ``[0, t_max]``, in order.
+
+        3D-DDA over the base grid, clipped to the bounding box of the allocated voxels; at most 65,536 grid
+        cells per ray (longer rays are cut). ``t`` is in units of ``|directions[r]|`` (pass unit directions
+        for meters). A voxel counts when the ray spends a positive length in it (edge/corner touches do not);
+        a zero direction component means the ray lies in cell ``k`` of that axis when
+        ``k * s <= o < (k + 1) * s``. Results equal a slab test of every allocated voxel bit for bit (see
+        ``o2vmap.reference.raycast``).
+
+        Args:
+            origins: (R, 3) float32, finite.
+            directions: (R, 3) float32, finite and non-zero; need not be unit length.
+            t_max: (R,) float32, finite and >= 0.
+
+        Returns:
+            ``(offsets (R+1,) int64, voxel_ids (V,) int64, t_near (V,) float32, t_far (V,) float32)``: ray
+            ``r`` crossed base voxels ``voxel_ids[offsets[r]:offsets[r+1]]`` in order of ``t``, entering at
+            ``t_near`` and leaving at ``t_far`` (clipped to ``[0, t_max]``, ``t_near < t_far``).
+
+        Raises:
+            TypeError: An argument is not a float32 numpy array.
+            ValueError: Wrong shape or layout, R differs between arguments, non-finite origins or t_max,
+                negative t_max, zero or non-finite directions.
+        """
+    def sample_rays(
+        self,
+        origins: npt.NDArray[np.float32],
+        directions: npt.NDArray[np.float32],
+        t_max: npt.NDArray[np.float32],
+        depth: npt.NDArray[np.float32],
+        n_stratified: int,
+        n_surface: int,
+        surface_band: float = 0.05,
+        seed: int = 0,
+        jitter: bool = True,
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """Render samples along each ray: ``k`` over the crossed voxels plus ``j`` around the measured depth.
+
+        Stratified: the crossed intervals of :meth:`raycast` are laid end to end (gaps skipped) and cut into
+        ``k = n_stratified`` bins of equal length, one sample per bin (uniform in the bin when ``jitter``,
+        else at its center); rays crossing no allocated voxel get ``k`` invalid samples. Surface: for
+        ``depth[r]`` finite and > 0, ``j = n_surface`` samples stratified in
+        ``[(1 - surface_band) d, (1 + surface_band) d]`` (not clipped to ``t_max``); otherwise ``j`` invalid
+        samples. Jitter of slot ``q`` on ray ``r`` is a counter-based hash of ``(seed, r, q)``: identical
+        across calls, threads and batch layouts with the same ray order.
+
+        Args:
+            origins: (R, 3) float32, finite.
+            directions: (R, 3) float32, finite and non-zero.
+            t_max: (R,) float32, finite and >= 0.
+            depth: (R,) float32 in ray-parameter units; 0, negative or NaN means no depth for that ray.
+            n_stratified: k >= 0.
+            n_surface: j >= 0 (k + j <= 65536).
+            surface_band: Relative half-width of the surface band, in [0, 1).
+            seed: Seed of the jitter (0 <= seed < 2**64).
+            jitter: Jitter within bins (training) or bin centers (deterministic rendering).
+
+        Returns:
+            ``(t (R, k+j) float32, valid (R, k+j) bool)``: per row the valid samples first, ascending in
+            ``t``, then the invalid ones with ``t = t_max[r]``.
+
+        Raises:
+            TypeError: An argument is not a float32 numpy array.
+            ValueError: As :meth:`raycast`, plus ``depth`` of another length, ``surface_band`` outside [0, 1),
+                more than 65536 samples per ray.
+        """
 
     # ---- feature queues, frame integration, splitting, voting (fusion.rs) ----
 

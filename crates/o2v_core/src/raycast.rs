@@ -323,13 +323,22 @@ impl Grid<'_> {
 fn validate_rays(origins: &[Vec3], directions: &[Vec3], t_max: &[f32]) -> Result<()> {
     let r = origins.len();
     if directions.len() != r {
-        return Err(O2vError::invalid("directions", format!("expected {r} rays (as origins), got {}", directions.len())));
+        return Err(O2vError::invalid(
+            "directions",
+            format!("expected {r} rays (as origins), got {}", directions.len()),
+        ));
     }
     if t_max.len() != r {
-        return Err(O2vError::invalid("t_max", format!("expected {r} values (one per ray), got {}", t_max.len())));
+        return Err(O2vError::invalid(
+            "t_max",
+            format!("expected {r} values (one per ray), got {}", t_max.len()),
+        ));
     }
     if let Some(i) = origins.iter().position(|o| !o.is_finite()) {
-        return Err(O2vError::invalid("origins", format!("expected finite values, ray {i} has {}", origins[i])));
+        return Err(O2vError::invalid(
+            "origins",
+            format!("expected finite values, ray {i} has {}", origins[i]),
+        ));
     }
     if let Some(i) = directions.iter().position(|d| !d.is_finite() || *d == Vec3::ZERO) {
         return Err(O2vError::invalid(
@@ -338,7 +347,10 @@ fn validate_rays(origins: &[Vec3], directions: &[Vec3], t_max: &[f32]) -> Result
         ));
     }
     if let Some(i) = t_max.iter().position(|t| !(t.is_finite() && *t >= 0.0)) {
-        return Err(O2vError::invalid("t_max", format!("expected finite values >= 0, ray {i} has {}", t_max[i])));
+        return Err(O2vError::invalid(
+            "t_max",
+            format!("expected finite values >= 0, ray {i} has {}", t_max[i]),
+        ));
     }
     Ok(())
 }
@@ -482,11 +494,17 @@ impl Octree {
         validate_rays(origins, directions, t_max)?;
         let r = origins.len();
         if depth.len() != r {
-            return Err(O2vError::invalid("depth", format!("expected {r} values (one per ray), got {}", depth.len())));
+            return Err(O2vError::invalid(
+                "depth",
+                format!("expected {r} values (one per ray), got {}", depth.len()),
+            ));
         }
         let band = sampling.surface_band;
         if !(band.is_finite() && (0.0..1.0).contains(&band)) {
-            return Err(O2vError::invalid("surface_band", format!("expected a value in [0, 1), got {band}")));
+            return Err(O2vError::invalid(
+                "surface_band",
+                format!("expected a value in [0, 1), got {band}"),
+            ));
         }
         let (k, j) = (sampling.n_stratified, sampling.n_surface);
         let n = k.saturating_add(j);

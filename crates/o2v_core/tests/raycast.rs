@@ -55,7 +55,15 @@ fn ray_strategy(s: f32) -> impl Strategy<Value = (Vec3, Vec3, f32)> {
         1 => (-7i32..7).prop_map(move |k| k as f32 * s),
     ];
     let comp = prop_oneof![3 => -2.0f32..2.0, 1 => Just(0.0f32)];
-    (coord.clone(), coord.clone(), coord, comp.clone(), comp.clone(), comp, 0.0f32..30.0)
+    (
+        coord.clone(),
+        coord.clone(),
+        coord,
+        comp.clone(),
+        comp.clone(),
+        comp,
+        0.0f32..30.0,
+    )
         .prop_filter("non-zero direction", |r| r.3 != 0.0 || r.4 != 0.0 || r.5 != 0.0)
         .prop_map(|(x, y, z, a, b, c, t)| (Vec3::new(x, y, z), Vec3::new(a, b, c), t))
 }
@@ -211,12 +219,16 @@ fn axis_parallel_ray_on_a_grid_plane_takes_the_upper_cell() {
 #[test]
 fn ray_starting_inside_a_voxel_and_ending_inside_another() {
     let t = octree(1.0, &[(0, 0, 0), (1, 0, 0), (2, 0, 0)]);
-    let h = t.raycast(&[Vec3::new(0.25, 0.5, 0.5)], &[Vec3::new(1.0, 0.0, 0.0)], &[1.5]).unwrap();
+    let h = t
+        .raycast(&[Vec3::new(0.25, 0.5, 0.5)], &[Vec3::new(1.0, 0.0, 0.0)], &[1.5])
+        .unwrap();
     assert_eq!(h.voxel_ids, vec![0, 1]);
     assert_eq!(h.t_near, vec![0.0, 0.75]);
     assert_eq!(h.t_far, vec![0.75, 1.5]);
     // backwards along -x from inside voxel 2
-    let h = t.raycast(&[Vec3::new(2.5, 0.5, 0.5)], &[Vec3::new(-2.0, 0.0, 0.0)], &[10.0]).unwrap();
+    let h = t
+        .raycast(&[Vec3::new(2.5, 0.5, 0.5)], &[Vec3::new(-2.0, 0.0, 0.0)], &[10.0])
+        .unwrap();
     assert_eq!(h.voxel_ids, vec![2, 1, 0]);
     assert_eq!(h.t_near, vec![0.0, 0.25, 0.75]);
     assert_eq!(h.t_far, vec![0.25, 0.75, 1.25]);
@@ -226,7 +238,9 @@ fn ray_starting_inside_a_voxel_and_ending_inside_another() {
 fn diagonal_through_an_edge_skips_the_zero_length_cells() {
     // all four cells around the edge x = y = 1 are allocated; the diagonal crosses only (0,0) and (1,1)
     let t = octree(1.0, &[(0, 0, 0), (1, 0, 0), (0, 1, 0), (1, 1, 0)]);
-    let h = t.raycast(&[Vec3::new(0.5, 0.5, 0.5)], &[Vec3::new(1.0, 1.0, 0.0)], &[1.0]).unwrap();
+    let h = t
+        .raycast(&[Vec3::new(0.5, 0.5, 0.5)], &[Vec3::new(1.0, 1.0, 0.0)], &[1.0])
+        .unwrap();
     assert_eq!(h.voxel_ids, vec![0, 3]);
     assert_eq!(h.t_near, vec![0.0, 0.5]);
     assert_eq!(h.t_far, vec![0.5, 1.0]);
@@ -239,9 +253,13 @@ fn rays_missing_the_map_and_empty_maps_cost_no_steps() {
     let h = t.raycast(&[Vec3::new(10.0, 10.0, 10.0)], &[Vec3::X], &[100.0]).unwrap();
     assert_eq!((h.offsets.clone(), h.steps), (vec![0, 0], 0));
     let empty = Octree::new(0.16, 1).unwrap();
-    let h = empty.raycast(&[Vec3::ZERO, Vec3::ONE], &[Vec3::X, Vec3::Y], &[1.0, 1.0]).unwrap();
+    let h = empty
+        .raycast(&[Vec3::ZERO, Vec3::ONE], &[Vec3::X, Vec3::Y], &[1.0, 1.0])
+        .unwrap();
     assert_eq!(h.offsets, vec![0, 0, 0]);
-    let s = empty.sample_rays(&[Vec3::ZERO], &[Vec3::X], &[3.0], &[1.0], &RaySampling::default()).unwrap();
+    let s = empty
+        .sample_rays(&[Vec3::ZERO], &[Vec3::X], &[3.0], &[1.0], &RaySampling::default())
+        .unwrap();
     assert_eq!(s.valid.iter().filter(|&&v| v).count(), 8); // only the surface samples
     assert!(s.t[8..].iter().all(|&x| x == 3.0));
 }
@@ -249,7 +267,9 @@ fn rays_missing_the_map_and_empty_maps_cost_no_steps() {
 #[test]
 fn long_rays_through_a_far_spread_map_stop_at_the_step_limit() {
     let t = octree(0.01, &[(0, 0, 0), (100_000, 0, 0)]);
-    let h = t.raycast(&[Vec3::new(-1.0, 0.005, 0.005)], &[Vec3::X], &[2000.0]).unwrap();
+    let h = t
+        .raycast(&[Vec3::new(-1.0, 0.005, 0.005)], &[Vec3::X], &[2000.0])
+        .unwrap();
     assert_eq!(h.truncated_rays, 1);
     assert_eq!(h.steps, o2v_core::raycast::MAX_STEPS_PER_RAY as u64);
     assert_eq!(h.voxel_ids, vec![0]);
@@ -267,9 +287,18 @@ fn bad_inputs_name_the_argument() {
     assert!(err(t.raycast(&[Vec3::ZERO], &[Vec3::X, Vec3::Y], &[1.0])).contains("`directions`"));
     assert!(err(t.raycast(&[Vec3::ZERO], &[Vec3::X], &[1.0, 2.0])).contains("`t_max`"));
     let cfg = RaySampling::default();
-    let e = t.sample_rays(&[Vec3::ZERO], &[Vec3::X], &[1.0], &[], &cfg).unwrap_err().to_string();
+    let e = t
+        .sample_rays(&[Vec3::ZERO], &[Vec3::X], &[1.0], &[], &cfg)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("`depth`"));
-    let bad = RaySampling { surface_band: 1.5, ..cfg };
-    let e = t.sample_rays(&[Vec3::ZERO], &[Vec3::X], &[1.0], &[1.0], &bad).unwrap_err().to_string();
+    let bad = RaySampling {
+        surface_band: 1.5,
+        ..cfg
+    };
+    let e = t
+        .sample_rays(&[Vec3::ZERO], &[Vec3::X], &[1.0], &[1.0], &bad)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("`surface_band`"));
 }
