@@ -125,6 +125,20 @@ def test_sample_rays_defaults_and_zero_samples() -> None:
     assert t.shape == valid.shape == (1, 0)
 
 
+def test_rays_missing_the_map() -> None:
+    m = VoxelMap(voxel_size=0.5)
+    m.allocate_points(np.array([[0.1, 0.1, 0.1]], F32))
+    keys = m.base_voxels()[0]
+    o = np.array([[5.0, 5.0, 5.0], [0.25, 0.25, -3.0]], F32)
+    d = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], F32)  # away from the voxel
+    t_max = np.full(2, 10.0, F32)
+    offsets, ids, _, _ = m.raycast(o, d, t_max)
+    assert offsets.tolist() == [0, 0, 0] and ids.size == 0
+    want = ref.raycast_dda(keys, 0.5, o, d, t_max)
+    assert want[0].tolist() == [0, 0, 0] and want[1].size == 0 and want[4] == 0
+    assert ref.raycast_bruteforce(keys, 0.5, o, d, t_max)[0].tolist() == [0, 0, 0]
+
+
 def test_raycast_empty_map_and_no_rays() -> None:
     m = VoxelMap()
     o = np.zeros((3, 3), F32)

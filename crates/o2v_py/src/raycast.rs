@@ -78,7 +78,7 @@ impl PyVoxelMap {
     /// Render samples per ray: `(t (R, k+j) float32, valid (R, k+j) bool)` with `k = n_stratified` samples over the
     /// crossed voxels and `j = n_surface` around `depth` (see `_core.pyi`).
     #[pyo3(signature = (origins, directions, t_max, depth, n_stratified, n_surface, surface_band = 0.05, seed = 0, jitter = true))]
-    #[allow(clippy::too_many_arguments)]
+    #[allow(clippy::too_many_arguments, clippy::type_complexity)]
     fn sample_rays<'py>(
         &self,
         py: Python<'py>,

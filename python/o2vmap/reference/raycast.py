@@ -236,6 +236,8 @@ def raycast_dda(
         oa, ia, pa = o[active, a], inv[active, a], pos[active, a]
         en_a, ex_a = cell(nk, oa, ia, pa, np.zeros(len(active), bool))
         entry[active, a], exit_[active, a] = en_a, ex_a
+    if not out:
+        return empty[:4] + (steps,)
     ray, order, vid, tn, tf = (np.concatenate(x) for x in zip(*out, strict=True))
     offsets, vid, tn, tf = _csr(
         ray.astype(np.int64), order, r, vid.astype(np.int64), tn.astype(F32), tf.astype(F32)
