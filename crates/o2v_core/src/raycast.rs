@@ -15,7 +15,9 @@
 //! then z) first; the zero-length cells in between are not reported.
 //!
 //! **Cost.** Each ray is first clipped to the bounding box of the allocated voxels (computed per call, `O(voxels)`), so
-//! empty space outside the map costs nothing; inside it, every grid cell on the ray is one hash lookup (a *step*).
+//! empty space outside the map costs nothing; inside it, every grid cell on the ray is one *step*: a bit test in a
+//! per-call occupancy bitmap of the box (when the box has at most 2^27 cells; a hash lookup otherwise), plus a hash
+//! lookup for allocated cells.
 //! At most [`MAX_STEPS_PER_RAY`] steps are taken per ray (65,536 cells: about 10 km at 16 cm along one axis); a longer
 //! ray is cut there and counted in [`RayHits::truncated_rays`].
 
@@ -30,6 +32,10 @@ pub const MAX_STEPS_PER_RAY: usize = 1 << 16;
 
 /// Rays per parallel work item.
 const CHUNK: usize = 1024;
+
+/// Largest bounding box (in grid cells) for which a call builds a dense occupancy bitmap (16 MiB); larger maps
+/// look every step up in the hash map.
+const MAX_BITMAP_CELLS: u64 = 1 << 27;
 
 /// The allocated base voxels crossed by each ray, as CSR.
 ///
@@ -255,9 +261,49 @@ struct Grid<'a> {
     s: f32,
     lo: IVec3,
     hi: IVec3,
+    /// Cell index strides of the bounding box (x slowest), for the bitmap.
+    stride: [i64; 3],
+    /// One bit per bounding-box cell, set where a voxel is allocated (empty cells then skip the hash lookup).
+    occupied: Option<Vec<u64>>,
 }
 
-impl Grid<'_> {
+impl<'a> Grid<'a> {
+    fn new(octree: &'a Octree) -> Option<Self> {
+        let (lo, hi) = key_bounds(octree)?;
+        let ext = (hi - lo).as_i64vec3() + glam::I64Vec3::ONE;
+        let stride = [ext.y * ext.z, ext.z, 1];
+        let cells = (ext.x as u64).saturating_mul(ext.y as u64).saturating_mul(ext.z as u64);
+        let occupied = (cells <= MAX_BITMAP_CELLS).then(|| {
+            let mut bits = vec![0u64; cells.div_ceil(64) as usize];
+            for b in octree.bases() {
+                let r = (b.key - lo).as_i64vec3();
+                let i = (r.x * stride[0] + r.y * stride[1] + r.z) as usize;
+                bits[i >> 6] |= 1 << (i & 63);
+            }
+            bits
+        });
+        Some(Grid {
+            octree,
+            s: octree.voxel_size(),
+            lo,
+            hi,
+            stride,
+            occupied,
+        })
+    }
+
+    /// The base voxel id at `key` (inside the bounding box), whose bounding-box cell index is `cell`.
+    #[inline(always)]
+    fn lookup(&self, key: [i32; 3], cell: i64) -> Option<u32> {
+        if let Some(bits) = &self.occupied {
+            let i = cell as usize;
+            if bits[i >> 6] & (1 << (i & 63)) == 0 {
+                return None;
+            }
+        }
+        self.octree.base_id(IVec3::from_array(key))
+    }
+
     /// Walk ray `(o, d)` over `[0, t_max]`, calling `emit(base_id, t_near, t_far)` for each crossed allocated voxel in
     /// order. Returns `(steps, truncated)`.
     #[inline]
@@ -286,16 +332,21 @@ impl Grid<'_> {
             key[i] = ax[i].start_cell(t0, dd[i], lo[i], hi[i], s);
             (entry[i], exit[i]) = ax[i].cell(key[i], s);
         }
+        let mut cell: i64 = (0..3).map(|i| (key[i] - lo[i]) as i64 * self.stride[i]).sum();
+        // per-axis step constants: key step, cell-index step, and which plane of the next cell is its exit
+        let dir = ax.map(|x| x.dir);
+        let cell_step = [0, 1, 2].map(|i| dir[i] as i64 * self.stride[i]);
+        let exit_plane = dir.map(|d| (d > 0) as i32);
         let mut steps = 0u64;
         loop {
             if steps as usize >= MAX_STEPS_PER_RAY {
                 return (steps, true);
             }
             steps += 1;
-            let t_near = entry[0].max(entry[1]).max(entry[2]).max(0.0);
-            let t_far = exit[0].min(exit[1]).min(exit[2]).min(t_max);
-            if t_near < t_far {
-                if let Some(id) = self.octree.base_id(IVec3::from_array(key)) {
+            if let Some(id) = self.lookup(key, cell) {
+                let t_near = entry[0].max(entry[1]).max(entry[2]).max(0.0);
+                let t_far = exit[0].min(exit[1]).min(exit[2]).min(t_max);
+                if t_near < t_far {
                     emit(id, t_near, t_far);
                 }
             }
@@ -310,11 +361,14 @@ impl Grid<'_> {
             if exit[a] >= t1 {
                 return (steps, false);
             }
-            key[a] += ax[a].dir;
+            key[a] += dir[a];
             if key[a] < lo[a] || key[a] > hi[a] {
                 return (steps, false);
             }
-            (entry[a], exit[a]) = ax[a].cell(key[a], s);
+            cell += cell_step[a];
+            // the new cell is entered through the plane the old one was left by (same value, bit for bit)
+            entry[a] = exit[a];
+            exit[a] = ax[a].t_at(key[a] + exit_plane[a], s);
         }
     }
 }
@@ -357,12 +411,7 @@ fn validate_rays(origins: &[Vec3], directions: &[Vec3], t_max: &[f32]) -> Result
 
 impl Octree {
     fn grid(&self) -> Option<Grid<'_>> {
-        key_bounds(self).map(|(lo, hi)| Grid {
-            octree: self,
-            s: self.voxel_size(),
-            lo,
-            hi,
-        })
+        Grid::new(self)
     }
 
     /// The allocated base voxels each ray `origins[r] + t * directions[r]`, `t` in `[0, t_max[r]]`, crosses, in order,

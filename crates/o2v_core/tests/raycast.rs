@@ -82,7 +82,13 @@ proptest! {
     fn traversal_equals_brute_force(
         (s, keys) in map_strategy(),
         rays in prop::collection::vec(ray_strategy(0.16), 1..40),
+        far in any::<bool>(),
     ) {
+        // a far voxel makes the bounding box too large for the occupancy bitmap: the hash-only path
+        let mut keys = keys;
+        if far {
+            keys.push((700, -700, 700));
+        }
         let t = octree(s, &keys);
         // scale the rays to this voxel size
         let k = s / 0.16;
