@@ -25,6 +25,5 @@ pub use config::{FeaturePrecision, MapConfig, RetrievalConfig};
 pub use corners::TrilinearLookup;
 pub use error::{O2vError, Result};
 pub use map::VoxelMap;
-pub use octree::{BaseVoxel, Node, Octree, NO_NODE};
+pub use octree::{BaseVoxel, NO_NODE, Node, Octree};
 pub use retrieval::RetrievalMap;
-

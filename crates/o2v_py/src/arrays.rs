@@ -7,8 +7,8 @@
 use glam::Vec3;
 use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::{
-    dtype, Element, IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDescrMethods, PyArrayMethods, PyArrayDyn, PyReadonlyArrayDyn,
-    PyUntypedArray, PyUntypedArrayMethods,
+    Element, IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods,
+    PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods, dtype,
 };
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -38,7 +38,11 @@ fn describe(shape: &[Dim]) -> String {
 }
 
 /// Borrow `obj` as a C-contiguous numpy array of element `T` with the given shape, without copying.
-pub fn array<'py, T: Element>(obj: &Bound<'py, PyAny>, name: &str, shape: &[Dim]) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+pub fn array<'py, T: Element>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+    shape: &[Dim],
+) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
     let py = obj.py();
     let want = dtype::<T>(py);
     let Ok(untyped) = obj.cast::<PyUntypedArray>() else {
@@ -109,7 +113,7 @@ pub fn to_1d<T: Element>(py: Python<'_>, v: Vec<T>) -> Bound<'_, PyArray1<T>> {
 
 /// A `(len / cols, cols)` numpy array that takes ownership of `v` (no copy).
 pub fn to_2d<T: Element>(py: Python<'_>, v: Vec<T>, cols: usize) -> Bound<'_, PyArray2<T>> {
-    let rows = if cols == 0 { 0 } else { v.len() / cols };
+    let rows = v.len().checked_div(cols).unwrap_or(0);
     Array2::from_shape_vec((rows, cols), v)
         .expect("row-major buffer matches its shape")
         .into_pyarray(py)

@@ -2,8 +2,8 @@
 //! Other methods of the class live in their concept's file (`raycast.rs`, `fusion.rs`, ...), each a `#[pymethods]`
 //! block; this binding holds no algorithms.
 
-use crate::arrays::{array, as_points, slice, to_1d, to_2d, Dim};
-use crate::errors::{poisoned, IntoPyResult};
+use crate::arrays::{Dim, array, as_points, slice, to_1d, to_2d};
+use crate::errors::{IntoPyResult, poisoned};
 use crate::threads::run;
 use numpy::{PyArray1, PyArray2};
 use o2v_core::{FeaturePrecision, MapConfig, RetrievalConfig, VoxelMap};
@@ -189,11 +189,16 @@ impl PyVoxelMap {
     }
 
     /// Trilinear corner lookup: `(corner_ids (N,8) int64, weights (N,8) float32, valid (N,) bool)`.
+    #[allow(clippy::type_complexity)]
     fn corner_lookup<'py>(
         &self,
         py: Python<'py>,
         points: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray2<i64>>, Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<bool>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray2<i64>>,
+        Bound<'py, PyArray2<f32>>,
+        Bound<'py, PyArray1<bool>>,
+    )> {
         let arr = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
         let pts = as_points(slice(&arr, "points")?);
         let r = self.with_read(py, |map| map.octree.trilinear(pts))?;
@@ -253,7 +258,13 @@ impl PyVoxelMap {
         let depths = t.nodes().iter().map(|x| x.depth).collect();
         let bases = t.nodes().iter().map(|x| x.base as i64).collect();
         let leaf = t.nodes().iter().map(|x| x.is_leaf()).collect();
-        Ok((to_2d(py, centers, 3), to_1d(py, sizes), to_1d(py, depths), to_1d(py, bases), to_1d(py, leaf)))
+        Ok((
+            to_2d(py, centers, 3),
+            to_1d(py, sizes),
+            to_1d(py, depths),
+            to_1d(py, bases),
+            to_1d(py, leaf),
+        ))
     }
 
     /// Per base voxel: `(keys (B,3) int32, centers (B,3) float32, corner ids (B,8) int64)`.
@@ -261,11 +272,17 @@ impl PyVoxelMap {
     fn base_voxels<'py>(
         &self,
         py: Python<'py>,
-    ) -> PyResult<(Bound<'py, PyArray2<i32>>, Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<i64>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray2<i32>>,
+        Bound<'py, PyArray2<f32>>,
+        Bound<'py, PyArray2<i64>>,
+    )> {
         let map = self.read()?;
         let t = &map.octree;
         let keys: Vec<i32> = t.bases().iter().flat_map(|b| b.key.to_array()).collect();
-        let centers: Vec<f32> = (0..t.num_base_voxels() as u32).flat_map(|i| t.base_center(i).to_array()).collect();
+        let centers: Vec<f32> = (0..t.num_base_voxels() as u32)
+            .flat_map(|i| t.base_center(i).to_array())
+            .collect();
         let corners: Vec<i64> = t.bases().iter().flat_map(|b| b.corners.map(|c| c as i64)).collect();
         Ok((to_2d(py, keys, 3), to_2d(py, centers, 3), to_2d(py, corners, 8)))
     }
@@ -274,7 +291,9 @@ impl PyVoxelMap {
     fn corner_positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let map = self.read()?;
         let t = &map.octree;
-        let pos: Vec<f32> = (0..t.num_corners() as u32).flat_map(|i| t.corner_position(i).to_array()).collect();
+        let pos: Vec<f32> = (0..t.num_corners() as u32)
+            .flat_map(|i| t.corner_position(i).to_array())
+            .collect();
         Ok(to_2d(py, pos, 3))
     }
 }

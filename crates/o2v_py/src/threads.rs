@@ -3,7 +3,7 @@
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use rayon::{ThreadPool, ThreadPoolBuilder};
-use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::{Arc, Mutex};
 
 struct PoolState {
@@ -24,7 +24,10 @@ fn pool() -> PyResult<Arc<ThreadPool>> {
     // a pool inherited through fork has no live threads in the child: build a fresh one
     if st.pool.is_none() || st.pid != pid {
         let threads = if st.threads == 0 {
-            std::env::var("O2V_NUM_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(0)
+            std::env::var("O2V_NUM_THREADS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
         } else {
             st.threads
         };
