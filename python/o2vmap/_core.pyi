@@ -107,5 +107,14 @@ class VoxelMap:
     # ---- retrieval map of instances (instances.rs) ----
 
     # ---- persistence (persist.rs) ----
+    def save(self, path: str | PathLike[str]) -> None:
+        """Save the whole map atomically (temporary file + rename); the previous file survives any failure."""
+    @staticmethod
+    def load(path: str | PathLike[str]) -> VoxelMap:
+        """Load a saved map; raises :class:`O2vFormatError` for truncated, corrupt or other-version files."""
+    def to_bytes(self) -> bytes:
+        """The map in the saved-file format."""
+    @staticmethod
+    def from_bytes(data: bytes) -> VoxelMap:
+        """Decode :meth:`to_bytes` output; raises :class:`O2vFormatError` when it is not a valid map."""
 
-_ = PathLike

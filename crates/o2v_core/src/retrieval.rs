@@ -15,3 +15,15 @@ impl RetrievalMap {
         RetrievalMap { config }
     }
 }
+
+impl RetrievalMap {
+    /// Write the instances section (placeholder until the retrieval map lands).
+    pub fn encode(&self, e: &mut crate::persist::Encoder) {
+        e.tag(b"INST");
+    }
+    /// Read the instances section (placeholder until the retrieval map lands).
+    pub fn decode(d: &mut crate::persist::Decoder, config: &crate::MapConfig) -> crate::Result<Self> {
+        d.tag(b"INST")?;
+        Ok(RetrievalMap::new(config.retrieval.clone(), config.feature_dim))
+    }
+}

@@ -1,7 +1,7 @@
 //! Mapping of core errors to Python exceptions.
 
 use o2v_core::O2vError;
-use pyo3::exceptions::{PyKeyError, PyOSError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyFileNotFoundError, PyKeyError, PyOSError, PyPermissionError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 pyo3::create_exception!(
@@ -17,7 +17,11 @@ pub fn to_py(err: O2vError) -> PyErr {
         O2vError::InvalidArgument { .. } => PyValueError::new_err(err.to_string()),
         O2vError::NotFound { .. } => PyKeyError::new_err(err.to_string()),
         O2vError::Format(_) => O2vFormatError::new_err(err.to_string()),
-        O2vError::Io(e) => PyOSError::new_err(e.to_string()),
+        O2vError::Io(e) => match e.kind() {
+            std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(e.to_string()),
+            std::io::ErrorKind::PermissionDenied => PyPermissionError::new_err(e.to_string()),
+            _ => PyOSError::new_err(e.to_string()),
+        },
     }
 }
 

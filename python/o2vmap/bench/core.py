@@ -107,7 +107,11 @@ def run(args: argparse.Namespace) -> int:
         case.check(case.rust(), case.reference())  # equality before any timing (also warms up)
         rust_ms, out = _median_ms(case.rust, args.repeats)
         ref_ms, _ = _median_ms(case.reference, args.repeats)
-        results[name] = {"rust_ms": round(rust_ms, 3), "reference_ms": round(ref_ms, 3), "ratio": round(ref_ms / rust_ms, 2)}
+        results[name] = {
+            "rust_ms": round(rust_ms, 3),
+            "reference_ms": round(ref_ms, 3),
+            "ratio": round(ref_ms / rust_ms, 2),
+        }
         results[name].update(case.extra(rust_ms, out))
         if not args.json:
             print(f"{name}: rust {rust_ms:.1f} ms, reference {ref_ms:.1f} ms, ratio {ref_ms / rust_ms:.1f}x")
