@@ -1,0 +1,175 @@
+"""Reading and validating camera-to-world poses from text files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from o2vmap.datasets.base import Skipped
+from o2vmap.datasets.errors import DatasetError
+
+InvalidPoses = Literal["raise", "skip"]
+"""Policy for poses that are finite but not rigid."""
+
+ROTATION_TOLERANCE = 2e-3
+"""Largest accepted ``|R R^T - I|`` entry and ``|det R - 1|``; real trajectories (7-Scenes) reach about
+4e-4."""
+
+
+def pose_problem(matrix: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> str | None:
+    """Why ``matrix`` is not a valid rigid camera-to-world transform, or None when it is.
+
+    Args:
+        matrix: A (4, 4) array.
+        tolerance: Accepted deviation of the rotation block from orthonormality and of its determinant from
+            +1.
+
+    Returns:
+        None for a valid pose; otherwise a short reason (``"non-finite values"`` first, so callers can tell a
+        lost-tracking marker such as ScanNet's ``-inf`` from a broken matrix).
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4):
+        return f"expected a 4x4 matrix, got shape {m.shape}"
+    if not np.all(np.isfinite(m)):
+        return "non-finite values"
+    if np.abs(m[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-6:
+        return f"last row is {m[3].tolist()}, expected [0, 0, 0, 1]"
+    r = m[:3, :3]
+    orth = float(np.abs(r @ r.T - np.eye(3)).max())
+    if orth > tolerance:
+        return f"rotation is not orthonormal (max |R R^T - I| = {orth:.3g} > {tolerance:g})"
+    det = float(np.linalg.det(r))
+    if abs(det - 1.0) > tolerance:
+        return f"rotation determinant is {det:.6g}, expected +1"
+    return None
+
+
+def is_lost(reason: str | None) -> bool:
+    """Whether a :func:`pose_problem` reason marks lost tracking (non-finite): skipped, not rejected."""
+    return reason == "non-finite values"
+
+
+def _parse_floats(text: str, where: str) -> np.ndarray:
+    try:
+        return np.array([float(t) for t in text.replace(",", " ").split()], dtype=np.float64)
+    except ValueError as exc:
+        raise DatasetError(f"{where}: cannot parse numbers ({exc}): {text.strip()[:80]!r}") from None
+
+
+def read_matrix_file(path: Path) -> np.ndarray:
+    """Read a 4x4 pose stored as 4 text lines of 4 numbers (7-Scenes, ScanNet, tsdf-fusion).
+
+    Args:
+        path: The text file.
+
+    Returns:
+        The (4, 4) float64 matrix, not yet validated (see :func:`pose_problem`).
+
+    Raises:
+        FileNotFoundError: The file is missing.
+        DatasetError: A line does not hold 4 numbers, or there are not 4 such lines (names the file and line).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pose file not found: {path}")
+    rows: list[np.ndarray] = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        values = _parse_floats(line, f"{path}:{number}")
+        if values.size != 4:
+            raise DatasetError(f"{path}:{number}: expected 4 numbers per line, got {values.size}")
+        rows.append(values)
+    if len(rows) != 4:
+        raise DatasetError(f"{path}: expected 4 lines of 4 numbers, got {len(rows)} lines")
+    return np.stack(rows)
+
+
+def read_pose_lines(path: Path) -> list[tuple[int, np.ndarray]]:
+    """Read a trajectory of one row-major 4x4 pose (16 numbers) per line.
+
+    Used for o2v ``poses.txt`` and Replica ``traj.txt``. Blank and ``#`` lines are ignored.
+
+    Args:
+        path: The text file.
+
+    Returns:
+        ``(line number, (4, 4) matrix)`` per pose line, not yet validated.
+
+    Raises:
+        FileNotFoundError: The file is missing.
+        DatasetError: A line does not hold 16 numbers (names the file and line).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"trajectory file not found: {path}")
+    out: list[tuple[int, np.ndarray]] = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        values = _parse_floats(line, f"{path}:{number}")
+        if values.size != 16:
+            raise DatasetError(f"{path}:{number}: expected 16 numbers (row-major 4x4), got {values.size}")
+        out.append((number, values.reshape(4, 4)))
+    return out
+
+
+def quaternion_pose(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """A 4x4 transform from a translation and a unit quaternion ``(qx, qy, qz, qw)`` (TUM order).
+
+    Args:
+        translation: (3,) translation.
+        quaternion_xyzw: (4,) quaternion; normalised here.
+
+    Returns:
+        The (4, 4) float64 transform; all NaN when the quaternion has zero norm.
+    """
+    q = np.asarray(quaternion_xyzw, dtype=np.float64)
+    norm = float(np.linalg.norm(q))
+    m = np.eye(4)
+    if not np.isfinite(norm) or norm < 1e-12:
+        m[:3, :] = np.nan
+        return m
+    x, y, z, w = q / norm
+    m[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    m[:3, 3] = translation
+    return m
+
+
+def accept_pose(
+    matrix: np.ndarray, source: str, skipped: list[Skipped], invalid_poses: InvalidPoses = "raise"
+) -> bool:
+    """Validate one pose read from ``source``; record or raise when it is invalid.
+
+    Non-finite poses (lost tracking, e.g. ScanNet's ``-inf``) are always skipped and recorded in
+    ``skipped``. Other
+    invalid poses (not rigid, bad last row) raise unless ``invalid_poses == "skip"``.
+
+    Args:
+        matrix: The (4, 4) pose.
+        source: ``"file:line"`` or the file, used in the message.
+        skipped: Where skipped poses are recorded.
+        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses.
+
+    Returns:
+        True when the pose is valid and the frame should be kept.
+
+    Raises:
+        DatasetError: The pose is not rigid and ``invalid_poses == "raise"``.
+    """
+    reason = pose_problem(matrix)
+    if reason is None:
+        return True
+    if is_lost(reason) or invalid_poses == "skip":
+        skipped.append(Skipped(source, f"invalid pose: {reason}"))
+        return False
+    raise DatasetError(
+        f"{source}: invalid camera-to-world pose: {reason} (pass invalid_poses='skip' to skip it)"
+    )

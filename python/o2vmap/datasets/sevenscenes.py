@@ -1,0 +1,135 @@
+"""The 7-Scenes / 3DMatch / tsdf-fusion layout: ``frame-XXXXXX.{color.jpg,depth.png,pose.txt}``.
+
+Depth is 16-bit millimetres; 0 and 65535 mean no measurement. ``camera-intrinsics.txt`` holds the 3x3 camera
+matrix (7-Scenes itself ships none: its published values fx = fy = 585, cx = 320, cy = 240 are used then,
+and noted).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from o2vmap.datasets.base import Dataset, FrameRecord, Skipped
+from o2vmap.datasets.errors import DatasetError
+from o2vmap.datasets.images import SizeMismatch, image_size
+from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.datasets.poses import InvalidPoses, accept_pose, read_matrix_file
+
+FORMAT = "sevenscenes"
+DEPTH_SCALE = 1000.0
+INVALID_DEPTH = (65535,)
+_POSE = re.compile(r"^frame-(\d+)\.pose\.txt$")
+
+
+def is_sevenscenes(root: Path) -> bool:
+    """Whether ``root`` holds ``frame-*.pose.txt`` files."""
+    return Path(root).is_dir() and any(Path(root).glob("frame-*.pose.txt"))
+
+
+def read_camera_intrinsics(path: Path, width: int, height: int) -> Intrinsics:
+    """Read a 3x3 camera matrix text file (``camera-intrinsics.txt``).
+
+    Args:
+        path: The file.
+        width: Image width the matrix applies to.
+        height: Image height.
+
+    Returns:
+        The intrinsics.
+
+    Raises:
+        DatasetError: Not 3 lines of 3 numbers (names the file and line).
+    """
+    rows = []
+    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(t) for t in line.split()]
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: cannot parse numbers: {line.strip()[:80]!r}") from None
+        if len(values) != 3:
+            raise DatasetError(f"{path}:{number}: expected 3 numbers per line, got {len(values)}")
+        rows.append(values)
+    if len(rows) != 3:
+        raise DatasetError(f"{path}: expected a 3x3 matrix (3 lines), got {len(rows)} lines")
+    return Intrinsics.from_matrix(np.array(rows), width, height)
+
+
+def read_sevenscenes(
+    root: Path | str,
+    *,
+    intrinsics: Intrinsics | None = None,
+    size_mismatch: SizeMismatch = "reject",
+    invalid_poses: InvalidPoses = "raise",
+    fps: float = 30.0,
+) -> Dataset:
+    """Open a 7-Scenes style folder (one sequence, frames side by side).
+
+    Args:
+        root: The folder with ``frame-XXXXXX.*`` files.
+        intrinsics: Override ``camera-intrinsics.txt``.
+        size_mismatch: Policy when color and depth differ in size (intrinsics then apply to the result size).
+        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite ones are always skipped.
+        fps: Frame rate for timestamps (``index / fps``).
+
+    Returns:
+        The dataset. Frames with a pose but a missing color or depth image are skipped and reported.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"7-Scenes folder not found: {root}")
+    numbered = sorted((int(m.group(1)), p) for p in root.iterdir() if (m := _POSE.match(p.name)) is not None)
+    if not numbered:
+        raise DatasetError(f"{root}: no frame-XXXXXX.pose.txt files")
+    skipped: list[Skipped] = []
+    located: list[tuple[int, Path, Path, Path]] = []
+    for index, pose_path in numbered:
+        stem = pose_path.name[: -len(".pose.txt")]
+        color = next(
+            (root / f"{stem}.color{e}" for e in (".jpg", ".png") if (root / f"{stem}.color{e}").is_file()),
+            None,
+        )
+        depth = root / f"{stem}.depth.png"
+        if color is None or not depth.is_file():
+            missing = [f"{stem}.color.jpg/.png"] if color is None else []
+            missing += [] if depth.is_file() else [depth.name]
+            skipped.append(Skipped(str(pose_path), f"missing {', '.join(missing)}"))
+            continue
+        located.append((index, color, depth, pose_path))
+    if not located:
+        raise DatasetError(f"{root}: no frame has color, depth and pose files")
+    notes: list[str] = []
+    if intrinsics is None:
+        color_w, color_h = image_size(located[0][1])
+        depth_w, depth_h = image_size(located[0][2])
+        w, h = (depth_w, depth_h) if size_mismatch == "resize_color" else (color_w, color_h)
+        k_path = root / "camera-intrinsics.txt"
+        if k_path.is_file():
+            intrinsics = read_camera_intrinsics(k_path, w, h)
+        else:
+            intrinsics = Intrinsics(w, h, 585.0, 585.0, 320.0, 240.0)
+            notes.append(
+                "no camera-intrinsics.txt: using the 7-Scenes values fx = fy = 585, cx = 320, cy = 240"
+            )
+    records = []
+    for index, color, depth, pose_path in located:
+        pose = read_matrix_file(pose_path)
+        if accept_pose(pose, str(pose_path), skipped, invalid_poses):
+            records.append(FrameRecord(index, index / fps, color, depth, pose))
+    if not records:
+        raise DatasetError(f"{root}: no frame with a valid pose ({len(skipped)} skipped)")
+    return Dataset(
+        root,
+        FORMAT,
+        intrinsics,
+        records,
+        depth_scale=DEPTH_SCALE,
+        invalid_depth=INVALID_DEPTH,
+        size_mismatch=size_mismatch,
+        skipped=skipped,
+        notes=notes,
+    )
