@@ -1,0 +1,87 @@
+"""``o2vmap sim make OUT_DIR --scene NAME --frames N --seed S --size WxH``: render a simulated scene."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from o2vmap.datasets.sim_scenes import SCENES
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """Parse ``"WxH"`` (e.g. ``"320x240"``) into ``(width, height)``.
+
+    Args:
+        text: The argument.
+
+    Returns:
+        ``(width, height)``.
+
+    Raises:
+        argparse.ArgumentTypeError: Not two positive integers joined by ``x``.
+    """
+    parts = text.lower().split("x")
+    try:
+        width, height = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH such as 320x240, got {text!r}") from None
+    if width < 8 or height < 8:
+        raise argparse.ArgumentTypeError(f"width and height must be at least 8, got {text!r}")
+    return width, height
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``sim make`` arguments.
+
+    Args:
+        parser: The subcommand's parser.
+    """
+    scenes = "; ".join(f"{name}: {spec.description}" for name, spec in SCENES.items())
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to create (o2v format with gt/)")
+    parser.add_argument(
+        "--scene", default="tabletop", choices=sorted(SCENES), help=f"scene to render ({scenes})"
+    )
+    parser.add_argument("--frames", type=int, default=60, help="number of frames along the camera path")
+    parser.add_argument("--seed", type=int, default=0, help="seed for object placement and the path's phase")
+    parser.add_argument(
+        "--size", type=parse_size, default=(320, 240), help="image size WxH (default 320x240)"
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace OUT_DIR if it exists and is not empty"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render the scene and print where it went.
+
+    Args:
+        args: Parsed arguments.
+
+    Returns:
+        0 on success.
+    """
+    from o2vmap.datasets.sim import make_scene
+
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    out = Path(args.out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
+        raise ValueError(f"OUT_DIR {out} exists and is not empty (pass --overwrite to replace it)")
+    width, height = args.size
+    start = time.perf_counter()
+    root = make_scene(
+        args.out_dir,
+        args.scene,
+        frames=args.frames,
+        seed=args.seed,
+        width=width,
+        height=height,
+        overwrite=args.overwrite,
+    )
+    elapsed = time.perf_counter() - start
+    print(
+        f"wrote {args.frames} frames of scene {args.scene!r} (seed {args.seed}, {width}x{height}) to {root}"
+        f" in {elapsed:.1f} s ({elapsed / args.frames:.3f} s/frame)"
+    )
+    return 0
