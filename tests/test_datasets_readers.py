@@ -38,7 +38,7 @@ def _pose_text(m: np.ndarray) -> str:
 
 
 def _sevenscenes(root: Path, n: int = 4) -> Path:
-    root.mkdir()
+    root.mkdir(parents=True)
     (root / "camera-intrinsics.txt").write_text("30 0 16\n0 30 12\n0 0 1\n")
     for i in range(n):
         raw = np.full((H, W), 1500, np.uint16)
@@ -59,6 +59,13 @@ def test_sevenscenes_synthetic(tmp_path: Path) -> None:
     np.testing.assert_allclose(f.depth[5, 5], 1.5)
     assert f.rgb[5, 5, 0] > 150 and f.rgb[5, 5, 2] < 50  # RGB order
     np.testing.assert_allclose(f.pose, _pose(2), atol=1e-9)
+
+
+def test_sevenscenes_depth_scale_and_sequences(tmp_path: Path) -> None:
+    root = _sevenscenes(tmp_path / "chess" / "seq-01")
+    np.testing.assert_allclose(load(root, depth_scale=5000.0)[0].depth[5, 5], 0.3)
+    with pytest.raises(DatasetError, match=r"holds sequences \['seq-01'\]: open one sequence folder"):
+        load(tmp_path / "chess")
 
 
 def test_sevenscenes_missing_and_malformed(tmp_path: Path) -> None:

@@ -11,9 +11,8 @@ import numpy as np
 class Intrinsics:
     """Pinhole intrinsics of an image of ``width`` x ``height`` pixels (OpenCV convention).
 
-    Pixel centres sit at integer coordinates plus 0.5 in the continuous image plane.
-
-    A pixel ``(u, v)`` (column, row) sees the camera-frame direction ``((u - cx) / fx, (v - cy) / fy, 1)``.
+    The pixel with integer indices ``(u, v)`` (column, row) is centred on the camera-frame direction
+    ``((u - cx) / fx, (v - cy) / fy, 1)``; a centred principal point is ``cx = (width - 1) / 2``.
     """
 
     width: int

@@ -42,6 +42,7 @@ def read_scannet(
     root: Path | str,
     *,
     intrinsics: Intrinsics | None = None,
+    depth_scale: float | None = None,
     size_mismatch: SizeMismatch = "reject",
     invalid_poses: InvalidPoses = "raise",
     fps: float = 30.0,
@@ -51,6 +52,7 @@ def read_scannet(
     Args:
         root: The scene folder (``scene0000_00/``).
         intrinsics: Override the ``intrinsic/`` files.
+        depth_scale: Stored depth units per meter, overriding the format's usual value.
         size_mismatch: Policy when color and depth differ in size (raw exports need one of the resize modes).
         invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite (``-inf``) ones are always
             skipped.
@@ -109,7 +111,7 @@ def read_scannet(
         FORMAT,
         intrinsics,
         records,
-        depth_scale=DEPTH_SCALE,
+        depth_scale=DEPTH_SCALE if depth_scale is None else float(depth_scale),
         size_mismatch=size_mismatch,
         skipped=skipped,
     )

@@ -25,8 +25,9 @@ _POSE = re.compile(r"^frame-(\d+)\.pose\.txt$")
 
 
 def is_sevenscenes(root: Path) -> bool:
-    """Whether ``root`` holds ``frame-*.pose.txt`` files."""
-    return Path(root).is_dir() and any(Path(root).glob("frame-*.pose.txt"))
+    """Whether ``root`` holds ``frame-*.pose.txt`` files (or ``seq-*`` folders of them, to explain those)."""
+    root = Path(root)
+    return root.is_dir() and (any(root.glob("frame-*.pose.txt")) or any(root.glob("seq-*/frame-*.pose.txt")))
 
 
 def read_camera_intrinsics(path: Path, width: int, height: int) -> Intrinsics:
@@ -63,6 +64,7 @@ def read_sevenscenes(
     root: Path | str,
     *,
     intrinsics: Intrinsics | None = None,
+    depth_scale: float | None = None,
     size_mismatch: SizeMismatch = "reject",
     invalid_poses: InvalidPoses = "raise",
     fps: float = 30.0,
@@ -72,6 +74,7 @@ def read_sevenscenes(
     Args:
         root: The folder with ``frame-XXXXXX.*`` files.
         intrinsics: Override ``camera-intrinsics.txt``.
+        depth_scale: Stored depth units per meter, overriding the format's usual value.
         size_mismatch: Policy when color and depth differ in size (intrinsics then apply to the result size).
         invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite ones are always skipped.
         fps: Frame rate for timestamps (``index / fps``).
@@ -84,6 +87,11 @@ def read_sevenscenes(
         raise FileNotFoundError(f"7-Scenes folder not found: {root}")
     numbered = sorted((int(m.group(1)), p) for p in root.iterdir() if (m := _POSE.match(p.name)) is not None)
     if not numbered:
+        sequences = sorted(p.name for p in root.glob("seq-*") if p.is_dir())
+        if sequences:
+            raise DatasetError(
+                f"{root} holds sequences {sequences}: open one sequence folder, e.g. {sequences[0]}"
+            )
         raise DatasetError(f"{root}: no frame-XXXXXX.pose.txt files")
     skipped: list[Skipped] = []
     located: list[tuple[int, Path, Path, Path]] = []
@@ -127,7 +135,7 @@ def read_sevenscenes(
         FORMAT,
         intrinsics,
         records,
-        depth_scale=DEPTH_SCALE,
+        depth_scale=DEPTH_SCALE if depth_scale is None else float(depth_scale),
         invalid_depth=INVALID_DEPTH,
         size_mismatch=size_mismatch,
         skipped=skipped,

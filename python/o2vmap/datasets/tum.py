@@ -94,6 +94,7 @@ def read_tum(
     *,
     intrinsics: Intrinsics | None = None,
     max_difference: float = 0.02,
+    depth_scale: float | None = None,
     size_mismatch: SizeMismatch = "reject",
     invalid_poses: InvalidPoses = "raise",
 ) -> Dataset:
@@ -103,6 +104,7 @@ def read_tum(
         root: The sequence folder (``rgbd_dataset_freiburg1_xyz/``).
         intrinsics: Camera; by default chosen from ``freiburgN`` in the folder name.
         max_difference: Largest time difference (seconds) for pairing color with depth and with a pose.
+        depth_scale: Stored depth units per meter, overriding the format's usual value.
         size_mismatch: Policy when color and depth differ in size.
         invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite ones are always skipped.
 
@@ -168,7 +170,7 @@ def read_tum(
         FORMAT,
         intrinsics,
         records,
-        depth_scale=DEPTH_SCALE,
+        depth_scale=DEPTH_SCALE if depth_scale is None else float(depth_scale),
         size_mismatch=size_mismatch,
         skipped=skipped,
         notes=notes,
