@@ -10,7 +10,8 @@ import pytest
 
 pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip install 'o2vmap[sim]')")
 
-from o2vmap.datasets import Frame, load  # noqa: E402
+import o2vmap.datasets.sim as sim_module  # noqa: E402
+from o2vmap.datasets import Dataset, Frame, Intrinsics, load  # noqa: E402
 from o2vmap.datasets.sim import Simulator, linearize_depth, look_at, make_scene  # noqa: E402
 from o2vmap.datasets.sim_scenes import SCENES  # noqa: E402
 
@@ -49,6 +50,11 @@ def reprojection_errors(a: Frame, b: Frame) -> np.ndarray:
     return np.abs(looked - z)[valid]
 
 
+OCCLUSION_GATE = 0.05
+"""A point of frame a whose depth in b is off b's depth by more than this (m) is hidden in b (a surface in
+front) or lies across a depth edge: not "seen in both". Half a pixel of camera error shows up far below it."""
+
+
 @pytest.fixture(scope="module")
 def tabletop(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_scene(tmp_path_factory.mktemp("sim") / "tabletop", "tabletop", frames=10, seed=3)
@@ -82,23 +88,23 @@ def test_linearize_depth_endpoints() -> None:
     np.testing.assert_allclose(linearize_depth(np.array([0.0, 1.0]), 0.1, 10.0), [0.1, 10.0])
 
 
-def test_reprojection_between_nearby_frames(tabletop: Path) -> None:
-    ds = load(tabletop)
+def reprojection_medians(ds: Dataset) -> list[float]:
+    """Median reprojection error (m) over pixels seen in both, per consecutive pair; asserts they overlap."""
     medians = []
     for i in range(len(ds) - 1):
         a, b = ds[i], ds[i + 1]
         err = reprojection_errors(a, b)
-        assert err.size > 0.2 * a.depth.size, f"frames {i}, {i + 1} barely overlap"
-        medians.append(float(np.median(err)))
-    print(f"reprojection median errors (m): {np.round(medians, 5).tolist()}")
-    assert max(medians) < 0.002
+        seen = err[err < OCCLUSION_GATE]
+        assert seen.size > 0.2 * a.depth.size, f"frames {i}, {i + 1} barely overlap"
+        medians.append(float(np.median(seen)))
+    return medians
 
 
-def test_gt_instances_lie_inside_pybullet_aabbs(tabletop: Path) -> None:
-    ds = load(tabletop)
+def aabb_excess(ds: Dataset) -> dict[int, float]:
+    """Per instance: how far (m) its farthest GT point lies outside its AABB, beyond its visual margin."""
     gt = ds.ground_truth
     assert gt is not None
-    seen = set()
+    worst: dict[int, float] = {}
     for frame in ds:
         points, v, u = backproject(frame)
         ids = frame.instances[v, u]
@@ -107,28 +113,59 @@ def test_gt_instances_lie_inside_pybullet_aabbs(tabletop: Path) -> None:
             mine = points[ids == instance_id]
             if len(mine) == 0:
                 continue
-            seen.add(instance_id)
             lo, hi = np.asarray(obj["aabb_min"]), np.asarray(obj["aabb_max"])
-            tolerance = 0.01 + float(obj["visual_margin"])
             outside = np.linalg.norm(np.maximum(lo - mine, 0) + np.maximum(mine - hi, 0), axis=1)
-            assert outside.max() < tolerance, f"{obj['class']}: {outside.max():.4f} m outside its AABB"
-    assert seen == set(gt.objects), "every object is seen at least once"
+            excess = float(outside.max()) - float(obj["visual_margin"])
+            worst[instance_id] = max(worst.get(instance_id, -1.0), excess)
+    return worst
+
+
+def test_reprojection_between_nearby_frames(tabletop: Path) -> None:
+    medians = reprojection_medians(load(tabletop))
+    print(f"tabletop 160x120 reprojection median errors (m): {np.round(medians, 5).tolist()}")
+    assert max(medians) < 0.002
+
+
+def test_reprojection_check_catches_half_a_pixel(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the textbook OpenGL pixel centres (half a pixel off for TinyRenderer) the check above fails."""
+    right = sim_module.projection_matrix
+
+    def textbook(k: Intrinsics, near: float = sim_module.NEAR, far: float = sim_module.FAR) -> np.ndarray:
+        proj = right(k, near, far).copy()
+        proj[0, 2] = 1.0 - 2.0 * (k.cx + 0.5) / k.width
+        proj[1, 2] = 2.0 * (k.cy + 0.5) / k.height - 1.0
+        return proj
+
+    monkeypatch.setattr(sim_module, "projection_matrix", textbook)
+    root = make_scene(tmp_path / "off", "tabletop", frames=8, seed=3, width=96, height=72)
+    assert max(reprojection_medians(load(root))) > 0.002
+
+
+def test_gt_instances_lie_inside_pybullet_aabbs(tabletop: Path) -> None:
+    ds = load(tabletop)
+    worst = aabb_excess(ds)
+    assert set(worst) == set(ds.ground_truth.objects), "every object is seen at least once"
+    for instance_id, excess in worst.items():
+        assert excess < 0.01, f"{ds.ground_truth.class_of(instance_id)}: {excess:.4f} m outside its AABB"
 
 
 @pytest.mark.parametrize("name", sorted(SCENES))
 def test_every_scene_builds_with_gt(name: str, tmp_path: Path) -> None:
-    root = make_scene(tmp_path / name, name, frames=6, seed=1, width=64, height=48)
+    root = make_scene(tmp_path / name, name, frames=8, seed=1, width=96, height=72)
     ds = load(root)
-    assert ds.format == "o2v" and len(ds) == 6
+    assert ds.format == "o2v" and len(ds) == 8
     objects = json.loads((root / "gt" / "objects.json").read_text())
     queries = json.loads((root / "gt" / "queries.json").read_text())
     assert len(queries) >= 3
     classes = {o["class"] for o in objects.values()}
     assert all(set(q["classes"]) <= classes and q["classes"] for q in queries)
     visible = set().union(*(np.unique(f.instances).tolist() for f in ds)) - {0}
-    assert len(visible) >= len(objects) - 1  # at 6 frames one small object may hide
+    assert len(visible) >= len(objects) - 1  # at 8 frames one small object may hide
     for frame in ds:
         assert frame.depth.dtype == np.float32 and (frame.depth > 0).mean() > 0.99  # a closed room
+    assert max(reprojection_medians(ds)) < 0.002
+    for instance_id, excess in aabb_excess(ds).items():
+        assert excess < 0.01, f"{ds.ground_truth.class_of(instance_id)}: {excess:.4f} m outside its AABB"
     # objects stand apart: footprints on one level do not overlap
     boxes = [(np.array(o["aabb_min"]), np.array(o["aabb_max"])) for o in objects.values()]
     for i, (lo1, hi1) in enumerate(boxes):

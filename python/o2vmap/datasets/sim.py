@@ -379,7 +379,13 @@ class Simulator:
         lo, hi = self._aabb(bodies)
         self.objects.append(
             SimObject(
-                len(self.objects) + 1, spec.cls, spec.asset, bodies, tuple(lo.tolist()), tuple(hi.tolist())
+                len(self.objects) + 1,
+                spec.cls,
+                spec.asset,
+                bodies,
+                tuple(lo.tolist()),
+                tuple(hi.tolist()),
+                spec.visual_margin,
             )
         )
 
