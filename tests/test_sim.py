@@ -204,6 +204,13 @@ def test_poses_are_opencv_and_rigid() -> None:
     assert steps.max() < 1.5 * steps.min() + 0.05  # smooth: no jumps
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_camera_path_keeps_clear_of_objects(name: str, seed: int) -> None:
+    with Simulator(name, seed=seed, width=16, height=12) as sim:
+        sim.poses(360)  # raises when the camera passes through an object or a wall
+
+
 def test_unknown_scene() -> None:
     with pytest.raises(KeyError, match="known scenes: tabletop"):
         Simulator("kitchen")

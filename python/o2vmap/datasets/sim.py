@@ -36,6 +36,8 @@ FAR = 30.0
 """Far clipping plane, meters (rooms are closed, so nothing is farther)."""
 DEPTH_SCALE = 5000.0
 """Depth PNG units per meter in the written scene folder (0.2 mm steps, 13.1 m range)."""
+CLEARANCE = 0.25
+"""Smallest distance (m) the camera path keeps from every object's AABB and from the walls."""
 HORIZONTAL_FOV_DEG = 70.0
 """Horizontal field of view of the simulated camera."""
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -392,8 +394,26 @@ class Simulator:
     # ------------------------------------------------------------------ rendering
 
     def poses(self, frames: int) -> np.ndarray:
-        """The camera-to-world poses of a sequence of ``frames`` frames (OpenCV convention)."""
-        return trajectory(self.spec.trajectory, frames, self.phase)
+        """The camera-to-world poses of a sequence of ``frames`` frames (OpenCV convention).
+
+        Raises:
+            RuntimeError: The path comes within :data:`CLEARANCE` of an object or a wall (a layout bug).
+        """
+        poses = trajectory(self.spec.trajectory, frames, self.phase)
+        eyes = poses[:, :3, 3]
+        for o in self.objects:
+            lo, hi = np.asarray(o.aabb_min), np.asarray(o.aabb_max)
+            gap = np.linalg.norm(np.maximum(lo - eyes, 0.0) + np.maximum(eyes - hi, 0.0), axis=1)
+            if gap.min() < CLEARANCE:
+                raise RuntimeError(
+                    f"scene {self.spec.name!r}, seed {self.seed}: the camera passes {gap.min():.2f} m from"
+                    f" the {o.cls!r} (instance {o.instance_id}); at least {CLEARANCE} m is required"
+                )
+        room = np.asarray(self.spec.room)
+        inside = room[None, :] / 2.0 - np.abs(eyes - [0.0, 0.0, room[2] / 2.0])
+        if inside.min() < CLEARANCE:
+            raise RuntimeError(f"scene {self.spec.name!r}, seed {self.seed}: the camera path leaves the room")
+        return poses
 
     def render(self, pose: np.ndarray, index: int = 0, timestamp: float = 0.0) -> Frame:
         """Render one frame from a camera-to-world pose.

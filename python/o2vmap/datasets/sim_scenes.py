@@ -181,7 +181,7 @@ SCENES: dict[str, SceneSpec] = {
             description="A workshop: a bicycle, a storage shelf, a robot, a table with a tray and boxes.",
             room=(7.0, 6.0, 3.0),
             objects=(
-                _at(SHELF, region=(-2.2, 1.6, -1.8, 1.9), yaw=(-0.1, 0.1)),
+                _at(SHELF, region=(-2.95, 2.4, -2.75, 2.5), yaw=(-0.1, 0.1)),
                 _at(BIKE, region=(0.6, 1.2, 1.2, 1.6), yaw=(-0.2, 0.2)),
                 _at(TABLE, region=(-0.3, -0.9, 0.1, -0.6), yaw=(-0.2, 0.2)),
                 _at(TRAY, on="table", region=(0.2, 0.3, 0.45, 0.7)),
