@@ -183,3 +183,16 @@ def test_load_detects_and_rejects(tmp_path: Path) -> None:
         load(tmp_path / "empty")
     with pytest.raises(ValueError, match="format must be one of"):
         load(tmp_path / "empty", format="kitti")
+
+
+def test_o2v_accepts_jpg_color(tmp_path: Path) -> None:
+    root = write_o2v(tmp_path / "s", make_frames(2))
+    for i in range(2):
+        png = root / "rgb" / f"{i:06d}.png"
+        assert cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)))
+        png.unlink()
+    ds = read_o2v(root)
+    assert len(ds) == 2 and ds.records[0].color.suffix == ".jpg"
+    assert ds[1].rgb.shape == (24, 32, 3)
+    assert [f.index for f in ds[::-1]] == [1, 0]
+    assert "frames=2" in repr(ds) and "o2v" in ds.report()
