@@ -70,10 +70,8 @@ class Dataset(Sequence[Frame]):
     """A sequence of RGB-D frames read lazily from disk.
 
     ``len(ds)``, ``ds[i]`` (a :class:`Frame`, negative indices allowed), ``ds[a:b:c]`` (a :class:`Dataset`
-    view
-    sharing nothing mutable) and iteration are supported. Poses are read and validated when the dataset is
-    built;
-    images when a frame is accessed.
+    view with its own frame list; the ground truth is shared) and iteration are supported. Poses are read and
+    validated when the dataset is built; images when a frame is accessed.
     """
 
     def __init__(
@@ -135,6 +133,8 @@ class Dataset(Sequence[Frame]):
             view = object.__new__(Dataset)
             view.__dict__.update(self.__dict__)
             view._records = self._records[item]
+            view.skipped = list(self.skipped)
+            view.notes = list(self.notes)
             return view
         if isinstance(item, (int, np.integer)):
             n = len(self._records)

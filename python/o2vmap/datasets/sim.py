@@ -506,6 +506,10 @@ def make_scene(
 ) -> Path:
     """Render a named scene into an o2v scene folder with ``gt/`` (instances, objects.json, queries.json).
 
+    ``gt/objects.json`` entries hold, besides ``class``: ``asset`` (the pybullet_data file), ``aabb_min`` and
+    ``aabb_max`` (pybullet's world AABB over all links, meters) and ``visual_margin`` (see
+    :class:`~o2vmap.datasets.sim_scenes.ObjectSpec`). Depth PNGs use ``depth_scale`` :data:`DEPTH_SCALE`.
+
     Args:
         out_dir: Folder to create.
         scene: Scene name.
