@@ -12,9 +12,9 @@ import numpy as np
 from o2vmap.datasets.errors import DatasetError
 
 SizeMismatch = Literal["reject", "resize_depth", "resize_color"]
-"""What to do when color and depth differ in size: raise, resize depth to the color size (nearest neighbour,
-so no
-depth is invented between surfaces), or resize color to the depth size (area interpolation)."""
+"""What to do when color and depth differ in size: raise, resize depth to the color size (nearest
+neighbour, so no depth is invented between surfaces), or resize color to the depth size (area
+interpolation)."""
 
 SIZE_MISMATCH_CHOICES: tuple[str, ...] = ("reject", "resize_depth", "resize_color")
 

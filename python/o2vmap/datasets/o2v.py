@@ -2,15 +2,15 @@
 
 ```
 scene/
-  intrinsics.json     {"width", "height", "fx", "fy", "cx", "cy", "depth_scale"}   meters = png value /
-  depth_scale
+  intrinsics.json     {"width", "height", "fx", "fy", "cx", "cy", "depth_scale"}
+                      meters = png value / depth_scale
   poses.txt           one line per frame: 16 floats, row-major 4x4 camera-to-world, OpenCV camera
   rgb/000000.png      8-bit RGB (jpg accepted)
   depth/000000.png    16-bit; 0 = no measurement
   gt/instances/000000.png   optional: 16-bit instance id per pixel, 0 = none
   gt/objects.json     optional: {"<instance id>": {"class": "teddy bear"}, ...}
-  gt/queries.json     optional: [{"text": "teddy bear", "classes": ["teddy bear"]}, ...]; default: one per
-  class
+  gt/queries.json     optional: [{"text": "teddy bear", "classes": ["teddy bear"]}, ...]
+                      default: one query per class
 ```
 Frame ``i`` is the ``i``-th pose line (blank lines ignored) and its images are named ``{i:06d}``.
 """
@@ -90,8 +90,8 @@ def read_o2v(
     Args:
         root: The scene folder.
         size_mismatch: Policy when a frame's color and depth differ in size.
-        invalid_poses: ``"raise"`` (default) or ``"skip"`` for non-rigid poses; non-finite ones are always
-            skipped.
+        invalid_poses: ``"raise"`` (default) or ``"skip"`` for non-rigid poses; non-finite ones are
+            always skipped.
         strict: Raise FileNotFoundError for a pose line without its images instead of skipping the frame.
         fps: Frame rate used for timestamps (``index / fps``); the format stores none.
 
@@ -242,8 +242,8 @@ class O2VWriter:
             frame: The frame; its intrinsics must equal the writer's.
 
         Raises:
-            ValueError: Different intrinsics, an invalid pose, or depth not representable in 16 bits at this
-                scale.
+            ValueError: Different intrinsics, an invalid pose, or depth not representable in 16 bits at
+                this scale.
         """
         if self._closed:
             raise RuntimeError(f"O2VWriter for {self.root} is closed")

@@ -14,8 +14,8 @@ InvalidPoses = Literal["raise", "skip"]
 """Policy for poses that are finite but not rigid."""
 
 ROTATION_TOLERANCE = 2e-3
-"""Largest accepted ``|R R^T - I|`` entry and ``|det R - 1|``; real trajectories (7-Scenes) reach about
-4e-4."""
+"""Largest accepted ``|R R^T - I|`` entry and ``|det R - 1|``; real trajectories (7-Scenes) reach
+about 4e-4."""
 
 
 def pose_problem(matrix: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> str | None:
@@ -23,8 +23,8 @@ def pose_problem(matrix: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> s
 
     Args:
         matrix: A (4, 4) array.
-        tolerance: Accepted deviation of the rotation block from orthonormality and of its determinant from
-            +1.
+        tolerance: Accepted deviation of the rotation block from orthonormality and of its determinant
+            from +1.
 
     Returns:
         None for a valid pose; otherwise a short reason (``"non-finite values"`` first, so callers can tell a

@@ -1,10 +1,9 @@
 """NICE-SLAM rendered Replica: ``results/frame%06d.jpg``, ``results/depth%06d.png``, ``traj.txt``.
 
 Line ``i`` of ``traj.txt`` (16 numbers, row-major camera-to-world) is the pose of frame ``i``. Depth is
-16-bit with
-meters = value / 6553.5. Intrinsics come from ``cam_params.json`` (in the scene folder or its parent, as
-NICE-SLAM
-keeps it), from the caller, or default to NICE-SLAM's Replica camera (1200x680, f = 600, c = (599.5, 339.5)).
+16-bit with meters = value / 6553.5. Intrinsics come from ``cam_params.json`` (in the scene folder or its
+parent, as NICE-SLAM keeps it), from the caller, or default to NICE-SLAM's Replica camera (1200x680,
+f = 600, c = (599.5, 339.5)).
 """
 
 from __future__ import annotations
@@ -64,9 +63,8 @@ def read_replica(
 ) -> Dataset:
     """Open a NICE-SLAM Replica scene.
 
-    Only poses with both images become frames; the rest are counted in ``notes`` (a trajectory may hold many
-    more
-    poses than the folder has images). Images with no pose line are skipped and reported.
+    Only poses with both images become frames; the rest are counted in ``notes`` (a trajectory may hold
+    many more poses than the folder has images). Images with no pose line are skipped and reported.
 
     Args:
         root: The scene folder (``office0/``).

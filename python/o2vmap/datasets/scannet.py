@@ -1,10 +1,9 @@
 """ScanNet exported frames: ``color/N.jpg``, ``depth/N.png`` (mm), ``pose/N.txt``, ``intrinsic/*.txt``.
 
 Poses of lost tracking are stored as ``-inf`` matrices; those frames are skipped and reported. Color
-(1296x968) and
-depth (640x480) differ in size in raw exports, so ``size_mismatch`` must say how to reconcile them: the
-intrinsics
-follow (``intrinsic_depth.txt`` for ``"resize_color"``, ``intrinsic_color.txt`` for ``"resize_depth"``).
+(1296x968) and depth (640x480) differ in size in raw exports, so ``size_mismatch`` must say how to
+reconcile them: the intrinsics follow (``intrinsic_depth.txt`` for ``"resize_color"``,
+``intrinsic_color.txt`` for ``"resize_depth"``).
 """
 
 from __future__ import annotations
@@ -54,8 +53,8 @@ def read_scannet(
         intrinsics: Override the ``intrinsic/`` files.
         depth_scale: Stored depth units per meter, overriding the format's usual value.
         size_mismatch: Policy when color and depth differ in size (raw exports need one of the resize modes).
-        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite (``-inf``) ones are always
-            skipped.
+        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite (``-inf``) ones are
+            always skipped.
         fps: Frame rate for timestamps (``index / fps``).
 
     Returns:

@@ -1,8 +1,8 @@
 """The 7-Scenes / 3DMatch / tsdf-fusion layout: ``frame-XXXXXX.{color.jpg,depth.png,pose.txt}``.
 
 Depth is 16-bit millimetres; 0 and 65535 mean no measurement. ``camera-intrinsics.txt`` holds the 3x3 camera
-matrix (7-Scenes itself ships none: its published values fx = fy = 585, cx = 320, cy = 240 are used then,
-and noted).
+matrix (7-Scenes itself ships none: its published values fx = fy = 585, cx = 320, cy = 240 are used
+then, and noted).
 """
 
 from __future__ import annotations

@@ -1,10 +1,9 @@
 """TUM RGB-D: ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` associated by timestamp.
 
 Depth is 16-bit with meters = value / 5000. Ground truth lines are ``timestamp tx ty tz qx qy qz qw`` (camera
-optical frame to world, which is the OpenCV convention). Each color image is paired with the nearest depth
-image and
-the nearest ground-truth pose, each within ``max_difference`` seconds; unpaired color images are skipped and
-reported.
+optical frame to world, which is the OpenCV convention). Each color image is paired with the nearest
+depth image and the nearest ground-truth pose, each within ``max_difference`` seconds; unpaired color
+images are skipped and reported.
 """
 
 from __future__ import annotations
