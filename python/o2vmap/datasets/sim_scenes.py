@@ -111,8 +111,8 @@ DUCK = ObjectSpec("rubber duck", "duck_vhacd.urdf", 2.0, roll=1.5708)  # 18 cm (
 TRAY = ObjectSpec("tray", "tray/traybox.urdf", 0.7)  # 42 cm
 R2D2 = ObjectSpec("robot", "r2d2.urdf", 1.0)  # 93 cm toy robot
 BIKE = ObjectSpec("bicycle", "bicycle/bike.urdf", 0.6)  # 1.74 m long, 1.07 m high
-# the kiva pod's top rim is 2.6 cm (at 0.8 scale) above its highest collision box
-SHELF = ObjectSpec("shelf", "kiva_shelf/model.sdf", 0.8, visual_margin=0.03)  # 0.73 x 0.70 x 1.84 m
+# the kiva pod's visual mesh reaches up to 3.5 cm (measured, at 0.8 scale) beyond its collision boxes
+SHELF = ObjectSpec("shelf", "kiva_shelf/model.sdf", 0.8, visual_margin=0.04)  # 0.73 x 0.70 x 1.84 m
 TABLE = ObjectSpec("table", "@table", 1.15)  # 1.73 x 1.15 m, 0.72 m high
 SIDE_TABLE = ObjectSpec("side table", "table_square/table_square.urdf", 1.1)  # 0.66 m square, 0.7 m high
 CUBE = ObjectSpec("box", "cube.urdf", 0.3, color=(0.72, 0.52, 0.3, 1.0))  # 30 cm cardboard box
