@@ -91,37 +91,67 @@ impl MapConfig {
     /// Check every field; the error names the field and the expected range.
     pub fn validate(&self) -> Result<()> {
         if !(self.voxel_size.is_finite() && self.voxel_size > 1e-3 && self.voxel_size <= 100.0) {
-            return Err(O2vError::invalid("voxel_size", format!("expected 0.001 < voxel_size <= 100 m, got {}", self.voxel_size)));
+            return Err(O2vError::invalid(
+                "voxel_size",
+                format!("expected 0.001 < voxel_size <= 100 m, got {}", self.voxel_size),
+            ));
         }
         if self.max_depth > 6 {
-            return Err(O2vError::invalid("max_depth", format!("expected 0..=6 split levels, got {}", self.max_depth)));
+            return Err(O2vError::invalid(
+                "max_depth",
+                format!("expected 0..=6 split levels, got {}", self.max_depth),
+            ));
         }
         if self.feature_dim == 0 || self.feature_dim > 65536 {
-            return Err(O2vError::invalid("feature_dim", format!("expected 1..=65536, got {}", self.feature_dim)));
+            return Err(O2vError::invalid(
+                "feature_dim",
+                format!("expected 1..=65536, got {}", self.feature_dim),
+            ));
         }
         if self.num_scales == 0 || self.num_scales > 16 {
-            return Err(O2vError::invalid("num_scales", format!("expected 1..=16, got {}", self.num_scales)));
+            return Err(O2vError::invalid(
+                "num_scales",
+                format!("expected 1..=16, got {}", self.num_scales),
+            ));
         }
         if self.queue_capacity == 0 || self.queue_capacity > 64 {
-            return Err(O2vError::invalid("queue_capacity", format!("expected 1..=64, got {}", self.queue_capacity)));
+            return Err(O2vError::invalid(
+                "queue_capacity",
+                format!("expected 1..=64, got {}", self.queue_capacity),
+            ));
         }
-        for (name, v) in [("merge_threshold", self.merge_threshold), ("split_threshold", self.split_threshold)] {
+        for (name, v) in [
+            ("merge_threshold", self.merge_threshold),
+            ("split_threshold", self.split_threshold),
+        ] {
             if !(v.is_finite() && (-1.0..=1.0).contains(&v)) {
-                return Err(O2vError::invalid(name, format!("expected a cosine in [-1, 1], got {v}")));
+                return Err(O2vError::invalid(
+                    name,
+                    format!("expected a cosine in [-1, 1], got {v}"),
+                ));
             }
         }
         if !(self.depth_min.is_finite() && self.depth_min >= 0.0 && self.depth_max > self.depth_min) {
             return Err(O2vError::invalid(
                 "depth_min/depth_max",
-                format!("expected 0 <= depth_min < depth_max, got {} and {}", self.depth_min, self.depth_max),
+                format!(
+                    "expected 0 <= depth_min < depth_max, got {} and {}",
+                    self.depth_min, self.depth_max
+                ),
             ));
         }
         let r = &self.retrieval;
         if !(r.alpha.is_finite() && r.alpha >= 0.0) {
-            return Err(O2vError::invalid("retrieval.alpha", format!("expected a finite value >= 0 (1/m), got {}", r.alpha)));
+            return Err(O2vError::invalid(
+                "retrieval.alpha",
+                format!("expected a finite value >= 0 (1/m), got {}", r.alpha),
+            ));
         }
         if !(r.distance_eps.is_finite() && r.distance_eps > 0.0) {
-            return Err(O2vError::invalid("retrieval.distance_eps", format!("expected > 0 m, got {}", r.distance_eps)));
+            return Err(O2vError::invalid(
+                "retrieval.distance_eps",
+                format!("expected > 0 m, got {}", r.distance_eps),
+            ));
         }
         Ok(())
     }

@@ -12,7 +12,9 @@ pub struct FeatureQueues {
 impl FeatureQueues {
     /// Empty queues for the given map settings.
     pub fn new(config: &MapConfig) -> Self {
-        FeatureQueues { dim: config.feature_dim }
+        FeatureQueues {
+            dim: config.feature_dim,
+        }
     }
 }
 

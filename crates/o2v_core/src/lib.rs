@@ -27,4 +27,3 @@ pub use error::{O2vError, Result};
 pub use map::VoxelMap;
 pub use octree::{BaseVoxel, Node, Octree, NO_NODE};
 pub use retrieval::RetrievalMap;
-

@@ -78,10 +78,16 @@ impl Octree {
     /// An empty octree with base voxels of side `voxel_size` (meters) that split at most `max_depth` times.
     pub fn new(voxel_size: f32, max_depth: u8) -> Result<Self> {
         if !(voxel_size.is_finite() && voxel_size > 1e-3) {
-            return Err(O2vError::invalid("voxel_size", format!("expected a finite size > 0.001 m, got {voxel_size}")));
+            return Err(O2vError::invalid(
+                "voxel_size",
+                format!("expected a finite size > 0.001 m, got {voxel_size}"),
+            ));
         }
         if max_depth > 6 {
-            return Err(O2vError::invalid("max_depth", format!("expected 0..=6, got {max_depth}")));
+            return Err(O2vError::invalid(
+                "max_depth",
+                format!("expected 0..=6, got {max_depth}"),
+            ));
         }
         Ok(Octree {
             voxel_size,
@@ -96,7 +102,13 @@ impl Octree {
     }
 
     /// Rebuild an octree from its parts (used by persistence); checks that the parts are consistent.
-    pub fn from_parts(voxel_size: f32, max_depth: u8, bases: Vec<BaseVoxel>, corner_keys: Vec<IVec3>, nodes: Vec<Node>) -> Result<Self> {
+    pub fn from_parts(
+        voxel_size: f32,
+        max_depth: u8,
+        bases: Vec<BaseVoxel>,
+        corner_keys: Vec<IVec3>,
+        nodes: Vec<Node>,
+    ) -> Result<Self> {
         let mut t = Octree::new(voxel_size, max_depth)?;
         let bad = |m: String| O2vError::Format(m);
         for (i, k) in corner_keys.iter().enumerate() {
@@ -285,7 +297,10 @@ impl Octree {
             return Err(O2vError::invalid("node", format!("node {node} is already split")));
         }
         if n.depth >= self.max_depth {
-            return Err(O2vError::invalid("node", format!("node {node} is at max_depth {}", self.max_depth)));
+            return Err(O2vError::invalid(
+                "node",
+                format!("node {node} is at max_depth {}", self.max_depth),
+            ));
         }
         let first = len as u32;
         let mut ids = [0u32; 8];
@@ -307,12 +322,16 @@ impl Octree {
     /// Whether `node` may still be split (is a leaf below `max_depth`).
     #[inline]
     pub fn can_split(&self, node: u32) -> bool {
-        self.nodes.get(node as usize).is_some_and(|n| n.is_leaf() && n.depth < self.max_depth)
+        self.nodes
+            .get(node as usize)
+            .is_some_and(|n| n.is_leaf() && n.depth < self.max_depth)
     }
 
     /// Ids of all current leaf nodes, ascending.
     pub fn leaf_ids(&self) -> Vec<u32> {
-        (0..self.nodes.len() as u32).filter(|&i| self.nodes[i as usize].is_leaf()).collect()
+        (0..self.nodes.len() as u32)
+            .filter(|&i| self.nodes[i as usize].is_leaf())
+            .collect()
     }
 
     /// Side length of `node` in meters.

@@ -1,17 +1,710 @@
-//! The retrieval map of object instances, merged by feature similarity over centroid distance. (Being written.)
+//! The retrieval map of object instances (O2V-Mapping, section 3.4): every observed mask is an instance candidate
+//! (feature, 3D centroid, axis-aligned extent, point count) that merges into the best existing instance when feature
+//! similarity over centroid distance is high enough, or opens a new instance.
+//!
+//! # Merge rule, units and order
+//!
+//! A candidate `j` (unit feature `f_j`, centroid `c_j` in meters) is scored against every instance `i`:
+//!
+//! ```text
+//! s_i = cos(f_i, f_j) / max(|c_i - c_j|, distance_eps)        [1/m]
+//! ```
+//!
+//! with `|.|` the Euclidean distance in meters and `distance_eps` in meters (default 0.1 m), so the score and `alpha`
+//! are in 1/m (default 3.0 / m: identical features merge up to 1/3 m apart; a cosine of 0.6 merges up to 0.2 m). The
+//! candidate merges into the instance of highest score (ties: the lowest id) when that score is `> alpha` (strict);
+//! otherwise it opens a new instance with the next id. Candidates with fewer than `max(min_points, 1)` points are
+//! skipped. Candidates of one call are processed **in the order given**, each seeing the instances created or updated
+//! by the ones before it, so two candidates of one frame may merge into the same instance.
+//!
+//! # Updates on merge
+//!
+//! With `W_i` the instance weight, `w_j = n_j * confidence_j` the candidate weight (`n_j` its point count), `N_i` the
+//! instance point count (all arithmetic in f64, stored as f32):
+//! - feature `f_i <- normalise(W_i f_i + w_j f_j)` (when `W_i + w_j == 0`, the unweighted `f_i + f_j`);
+//! - weight `W_i <- W_i + w_j`;
+//! - centroid `c_i <- (N_i c_i + n_j c_j) / (N_i + n_j)` (point-weighted mean);
+//! - extent `<- union` of the two axis-aligned boxes (component-wise min of minima, max of maxima);
+//! - point count `N_i <- N_i + n_j`, observations `+1`, first frame `<- min(first, frame_index)`, last frame
+//!   `<- max(last, frame_index)`.
+//!
+//! # Candidate geometry from points
+//!
+//! [`RetrievalMap::observe_instances`] computes a candidate's centroid as the mean of its points and its extent
+//! robustly, per axis, as the [`EXTENT_QUANTILE`] and `1 - EXTENT_QUANTILE` quantiles (2nd and 98th percentile) of
+//! its points, with linear interpolation between order statistics: for sorted values `x_0..x_{n-1}` and quantile `q`,
+//! `pos = q (n - 1)`, `x_floor(pos) + (x_floor(pos)+1 - x_floor(pos)) (pos - floor(pos))` (numpy's default
+//! `np.quantile`). This trims depth-edge outliers that would bloat a min/max box.
+//!
+//! Scoring costs O(I x D) per candidate (O(M x I x D) per call), run in parallel over instances with rayon when the
+//! map is large.
 
 use crate::config::RetrievalConfig;
+use crate::error::{O2vError, Result};
+use crate::map::VoxelMap;
+use glam::Vec3;
+use rayon::prelude::*;
 
-/// Object instances observed so far.
+/// Quantile used for the robust per-axis extent of a candidate's points (its `1 - q` counterpart is the upper corner).
+pub const EXTENT_QUANTILE: f64 = 0.02;
+
+/// Scoring runs in parallel over instances when `instances x dim` is at least this.
+const PARALLEL_WORK: usize = 1 << 15;
+
+/// The instances as struct-of-arrays; row `i` of every array is instance id `i` (ids are stable and append-only).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct InstanceTable {
+    /// Unit-norm features, `I x D` row-major.
+    pub features: Vec<f32>,
+    /// Accumulated weight: sum of point count x confidence over the merged candidates.
+    pub weights: Vec<f32>,
+    /// Point-weighted mean of the merged candidates' centroids, meters.
+    pub centroids: Vec<Vec3>,
+    /// Minimum corner of the axis-aligned extent, meters.
+    pub extent_min: Vec<Vec3>,
+    /// Maximum corner of the axis-aligned extent, meters.
+    pub extent_max: Vec<Vec3>,
+    /// Total point count of the merged candidates.
+    pub point_counts: Vec<u64>,
+    /// Frame index of the first observation.
+    pub first_frame: Vec<u32>,
+    /// Frame index of the latest observation.
+    pub last_frame: Vec<u32>,
+    /// Number of candidates merged into the instance (1 at creation).
+    pub observations: Vec<u32>,
+}
+
+impl InstanceTable {
+    /// Number of instances.
+    pub fn len(&self) -> usize {
+        self.weights.len()
+    }
+
+    /// Whether there are no instances.
+    pub fn is_empty(&self) -> bool {
+        self.weights.is_empty()
+    }
+}
+
+/// One instance, borrowed from a [`RetrievalMap`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Instance<'a> {
+    /// Instance id.
+    pub id: u32,
+    /// Unit-norm feature (D values).
+    pub feature: &'a [f32],
+    /// Accumulated weight (point count x confidence).
+    pub weight: f32,
+    /// Centroid, meters.
+    pub centroid: Vec3,
+    /// Minimum corner of the extent, meters.
+    pub extent_min: Vec3,
+    /// Maximum corner of the extent, meters.
+    pub extent_max: Vec3,
+    /// Total point count.
+    pub point_count: u64,
+    /// First frame observed.
+    pub first_frame: u32,
+    /// Last frame observed.
+    pub last_frame: u32,
+    /// Number of merged candidates.
+    pub observations: u32,
+}
+
+/// What happened to one candidate of [`RetrievalMap::observe_instance_boxes`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ObservationResult {
+    /// Fewer than `max(min_points, 1)` points: ignored.
+    Skipped,
+    /// Opened a new instance with this id.
+    Created(u32),
+    /// Merged into instance `id`, whose score (1/m) was above `alpha`.
+    Merged {
+        /// The instance merged into.
+        id: u32,
+        /// Its merge score `cos / max(dist, eps)` in 1/m.
+        score: f32,
+    },
+}
+
+impl ObservationResult {
+    /// The instance the candidate went to, `None` if skipped.
+    ///
+    /// ```
+    /// use o2v_core::retrieval::ObservationResult;
+    /// assert_eq!(ObservationResult::Created(3).id(), Some(3));
+    /// assert_eq!(ObservationResult::Skipped.id(), None);
+    /// ```
+    pub fn id(&self) -> Option<u32> {
+        match *self {
+            ObservationResult::Skipped => None,
+            ObservationResult::Created(id) | ObservationResult::Merged { id, .. } => Some(id),
+        }
+    }
+
+    /// Whether the candidate merged into an existing instance.
+    pub fn merged(&self) -> bool {
+        matches!(self, ObservationResult::Merged { .. })
+    }
+}
+
+/// The top-k instances of one text query, best first.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct QueryHits {
+    /// Instance ids (at most `top_k`, fewer when the map holds fewer instances).
+    pub ids: Vec<u32>,
+    /// Cosine of each instance feature with the normalised text feature, descending (ties: ascending id).
+    pub scores: Vec<f32>,
+    /// Centroids of the hits, meters.
+    pub centroids: Vec<Vec3>,
+    /// Minimum extent corners of the hits.
+    pub extent_min: Vec<Vec3>,
+    /// Maximum extent corners of the hits.
+    pub extent_max: Vec<Vec3>,
+}
+
+/// Geometry of one candidate (inputs of [`RetrievalMap::observe_instance_boxes`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CandidateBox {
+    /// Centroid, meters.
+    pub centroid: Vec3,
+    /// Minimum corner, meters.
+    pub extent_min: Vec3,
+    /// Maximum corner, meters.
+    pub extent_max: Vec3,
+    /// Number of 3D points behind the candidate.
+    pub point_count: u64,
+}
+
+/// Object instances observed so far, with their merge settings.
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::retrieval::{CandidateBox, RetrievalMap};
+/// use o2v_core::RetrievalConfig;
+/// let mut r = RetrievalMap::new(RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+/// let b = |x: f32| CandidateBox { centroid: Vec3::new(x, 0.0, 0.0), extent_min: Vec3::splat(-1.0),
+///                                 extent_max: Vec3::splat(1.0), point_count: 10 };
+/// // same feature 0.05 m apart: score 1 / max(0.05, 0.1) = 10 > alpha = 3 -> merge
+/// let out = r.observe_instance_boxes(&[1.0, 0.0, 1.0, 0.0], &[1.0, 1.0], &[b(0.0), b(0.05)], 0).unwrap();
+/// assert_eq!(out[0].id(), Some(0));
+/// assert!(out[1].merged() && out[1].id() == Some(0));
+/// // 1 m away: score 1 < 3 -> new instance
+/// let out = r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b(1.0)], 1).unwrap();
+/// assert_eq!(out[0].id(), Some(1));
+/// assert_eq!(r.len(), 2);
+/// ```
 #[derive(Clone, Debug)]
 pub struct RetrievalMap {
     /// Merge settings.
     pub config: RetrievalConfig,
+    dim: usize,
+    table: InstanceTable,
+}
+
+fn check_config(c: &RetrievalConfig) -> Result<()> {
+    if !(c.alpha.is_finite() && c.alpha >= 0.0) {
+        return Err(O2vError::invalid(
+            "retrieval.alpha",
+            format!("expected a finite value >= 0 (1/m), got {}", c.alpha),
+        ));
+    }
+    if !(c.distance_eps.is_finite() && c.distance_eps > 0.0) {
+        return Err(O2vError::invalid(
+            "retrieval.distance_eps",
+            format!("expected > 0 m, got {}", c.distance_eps),
+        ));
+    }
+    Ok(())
+}
+
+/// Normalise each `dim`-row of `rows` (f64 norm); error naming `name` for a non-finite or zero row.
+fn normalised_rows(name: &'static str, rows: &[f32], dim: usize) -> Result<Vec<f32>> {
+    let mut out = rows.to_vec();
+    for (r, row) in out.chunks_exact_mut(dim).enumerate() {
+        let n2: f64 = row.iter().map(|&v| (v as f64) * (v as f64)).sum();
+        if !n2.is_finite() {
+            return Err(O2vError::invalid(name, format!("row {r} has non-finite values")));
+        }
+        if n2 == 0.0 {
+            return Err(O2vError::invalid(
+                name,
+                format!("row {r} has zero norm (features must be non-zero)"),
+            ));
+        }
+        let inv = 1.0 / n2.sqrt();
+        row.iter_mut().for_each(|v| *v = (*v as f64 * inv) as f32);
+    }
+    Ok(out)
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn require_finite_points(name: &'static str, v: &[Vec3]) -> Result<()> {
+    match v.iter().position(|p| !p.is_finite()) {
+        Some(i) => Err(O2vError::invalid(
+            name,
+            format!("expected finite values, row {i} is {:?}", v[i]),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// Linear-interpolated quantile `q` of `values` (reorders them); `values` must be non-empty.
+fn quantile(values: &mut [f32], q: f64) -> f32 {
+    let n = values.len();
+    let pos = q * (n - 1) as f64;
+    let lo = pos.floor() as usize;
+    let frac = pos - lo as f64;
+    let (_, a, rest) = values.select_nth_unstable_by(lo, f32::total_cmp);
+    let a = *a as f64;
+    let b = if frac > 0.0 && !rest.is_empty() {
+        rest.iter().copied().fold(f32::INFINITY, f32::min) as f64
+    } else {
+        a
+    };
+    (a + (b - a) * frac) as f32
+}
+
+/// Centroid (mean, f64 accumulation) and robust extent of a non-empty point set.
+///
+/// ```
+/// use glam::Vec3;
+/// let pts: Vec<Vec3> = (0..=100).map(|i| Vec3::new(i as f32, 0.0, -(i as f32))).collect();
+/// let b = o2v_core::retrieval::candidate_box(&pts);
+/// assert_eq!(b.point_count, 101);
+/// assert!((b.centroid.x - 50.0).abs() < 1e-6);
+/// assert!((b.extent_min.x - 2.0).abs() < 1e-5 && (b.extent_max.x - 98.0).abs() < 1e-5);
+/// assert!((b.extent_min.z + 98.0).abs() < 1e-5);
+/// ```
+pub fn candidate_box(points: &[Vec3]) -> CandidateBox {
+    let n = points.len();
+    if n == 0 {
+        return CandidateBox {
+            centroid: Vec3::ZERO,
+            extent_min: Vec3::ZERO,
+            extent_max: Vec3::ZERO,
+            point_count: 0,
+        };
+    }
+    let mut sum = [0.0f64; 3];
+    for p in points {
+        sum[0] += p.x as f64;
+        sum[1] += p.y as f64;
+        sum[2] += p.z as f64;
+    }
+    let centroid = Vec3::new(
+        (sum[0] / n as f64) as f32,
+        (sum[1] / n as f64) as f32,
+        (sum[2] / n as f64) as f32,
+    );
+    let mut lo = [0.0f32; 3];
+    let mut hi = [0.0f32; 3];
+    let mut buf = vec![0.0f32; n];
+    for axis in 0..3 {
+        buf.iter_mut().zip(points).for_each(|(b, p)| *b = p[axis]);
+        lo[axis] = quantile(&mut buf, EXTENT_QUANTILE);
+        hi[axis] = quantile(&mut buf, 1.0 - EXTENT_QUANTILE);
+    }
+    CandidateBox {
+        centroid,
+        extent_min: Vec3::from_array(lo),
+        extent_max: Vec3::from_array(hi),
+        point_count: n as u64,
+    }
 }
 
 impl RetrievalMap {
     /// An empty retrieval map for features of dimension `dim`.
-    pub fn new(config: RetrievalConfig, _dim: usize) -> Self {
-        RetrievalMap { config }
+    ///
+    /// ```
+    /// let r = o2v_core::RetrievalMap::new(Default::default(), 512);
+    /// assert!(r.is_empty() && r.dim() == 512);
+    /// ```
+    pub fn new(config: RetrievalConfig, dim: usize) -> Self {
+        RetrievalMap {
+            config,
+            dim,
+            table: InstanceTable::default(),
+        }
+    }
+
+    /// Rebuild a map from a saved table (persistence); checks that every array has one row per instance.
+    ///
+    /// ```
+    /// let r = o2v_core::RetrievalMap::new(Default::default(), 4);
+    /// let copy = o2v_core::RetrievalMap::from_table(r.config.clone(), 4, r.table().clone()).unwrap();
+    /// assert_eq!(copy.len(), 0);
+    /// ```
+    pub fn from_table(config: RetrievalConfig, dim: usize, table: InstanceTable) -> Result<Self> {
+        let n = table.len();
+        let lens = [
+            table.centroids.len(),
+            table.extent_min.len(),
+            table.extent_max.len(),
+            table.point_counts.len(),
+            table.first_frame.len(),
+            table.last_frame.len(),
+            table.observations.len(),
+        ];
+        if table.features.len() != n * dim || lens.iter().any(|&l| l != n) {
+            return Err(O2vError::invalid(
+                "table",
+                format!("expected {n} rows in every array and {n} x {dim} feature values"),
+            ));
+        }
+        Ok(RetrievalMap { config, dim, table })
+    }
+
+    /// Feature dimension D.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Number of instances (ids are `0..len`).
+    pub fn len(&self) -> usize {
+        self.table.len()
+    }
+
+    /// Whether no instance exists yet.
+    pub fn is_empty(&self) -> bool {
+        self.table.is_empty()
+    }
+
+    /// All instances as struct-of-arrays.
+    pub fn table(&self) -> &InstanceTable {
+        &self.table
+    }
+
+    /// Instance `id`, or [`O2vError::NotFound`].
+    ///
+    /// ```
+    /// let r = o2v_core::RetrievalMap::new(Default::default(), 8);
+    /// assert!(r.instance(0).is_err());
+    /// ```
+    pub fn instance(&self, id: u32) -> Result<Instance<'_>> {
+        let i = id as usize;
+        if i >= self.len() {
+            return Err(O2vError::NotFound {
+                kind: "instance",
+                id: id as i64,
+                len: self.len(),
+            });
+        }
+        let t = &self.table;
+        Ok(Instance {
+            id,
+            feature: &t.features[i * self.dim..(i + 1) * self.dim],
+            weight: t.weights[i],
+            centroid: t.centroids[i],
+            extent_min: t.extent_min[i],
+            extent_max: t.extent_max[i],
+            point_count: t.point_counts[i],
+            first_frame: t.first_frame[i],
+            last_frame: t.last_frame[i],
+            observations: t.observations[i],
+        })
+    }
+
+    /// Merge score of every instance against a unit feature `f` at centroid `c`: `cos / max(dist, eps)` (1/m).
+    pub fn scores(&self, f: &[f32], c: Vec3) -> Vec<f32> {
+        let eps = self.config.distance_eps;
+        let score = |(row, ci): (&[f32], &Vec3)| dot(row, f) / ci.distance(c).max(eps);
+        let rows = self.table.features.chunks_exact(self.dim.max(1));
+        if self.table.features.len() >= PARALLEL_WORK {
+            self.table
+                .features
+                .par_chunks_exact(self.dim.max(1))
+                .zip(self.table.centroids.par_iter())
+                .map(score)
+                .collect()
+        } else {
+            rows.zip(self.table.centroids.iter()).map(score).collect()
+        }
+    }
+
+    /// Observe one frame's candidates given their geometry directly. `mask_features` is `M x D` (each row is
+    /// normalised here; a zero or non-finite row is an error), `mask_confidence` `M` values `>= 0`, `boxes` `M`
+    /// finite boxes with `extent_min <= extent_max`. Candidates are processed in order (see the module docs).
+    pub fn observe_instance_boxes(
+        &mut self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        boxes: &[CandidateBox],
+        frame_index: u32,
+    ) -> Result<Vec<ObservationResult>> {
+        check_config(&self.config)?;
+        let m = boxes.len();
+        let d = self.dim;
+        if d == 0 {
+            return Err(O2vError::invalid(
+                "feature_dim",
+                "expected a feature dimension >= 1, got 0",
+            ));
+        }
+        if mask_features.len() != m * d {
+            return Err(O2vError::invalid(
+                "mask_features",
+                format!(
+                    "expected {m} x {d} values ({m} candidates, feature_dim {d}), got {}",
+                    mask_features.len()
+                ),
+            ));
+        }
+        if mask_confidence.len() != m {
+            return Err(O2vError::invalid(
+                "mask_confidence",
+                format!("expected {m} values (one per candidate), got {}", mask_confidence.len()),
+            ));
+        }
+        if let Some(i) = mask_confidence.iter().position(|c| !(c.is_finite() && *c >= 0.0)) {
+            return Err(O2vError::invalid(
+                "mask_confidence",
+                format!("expected finite values >= 0, got {} at index {i}", mask_confidence[i]),
+            ));
+        }
+        for (i, b) in boxes.iter().enumerate() {
+            if !b.centroid.is_finite() {
+                return Err(O2vError::invalid(
+                    "centroids",
+                    format!("expected finite values, row {i} is {:?}", b.centroid),
+                ));
+            }
+            if !(b.extent_min.is_finite() && b.extent_max.is_finite()) {
+                return Err(O2vError::invalid(
+                    "extents",
+                    format!("expected finite values, row {i} is not"),
+                ));
+            }
+            if b.extent_min.cmpgt(b.extent_max).any() {
+                return Err(O2vError::invalid(
+                    "extents",
+                    format!(
+                        "expected extents_min <= extents_max, row {i} has {:?} > {:?}",
+                        b.extent_min, b.extent_max
+                    ),
+                ));
+            }
+        }
+        let features = normalised_rows("mask_features", mask_features, d)?;
+        let min_points = (self.config.min_points as u64).max(1);
+        let mut out = Vec::with_capacity(m);
+        for j in 0..m {
+            let b = &boxes[j];
+            if b.point_count < min_points {
+                out.push(ObservationResult::Skipped);
+                continue;
+            }
+            let f = &features[j * d..(j + 1) * d];
+            let w = b.point_count as f64 * mask_confidence[j] as f64;
+            let best =
+                self.scores(f, b.centroid)
+                    .into_iter()
+                    .enumerate()
+                    .fold(None, |acc: Option<(usize, f32)>, (i, s)| match acc {
+                        Some((_, bs)) if bs >= s => acc,
+                        _ => Some((i, s)),
+                    });
+            match best {
+                Some((i, s)) if s > self.config.alpha => {
+                    self.merge(i, f, w, b, frame_index);
+                    out.push(ObservationResult::Merged { id: i as u32, score: s });
+                }
+                _ => out.push(ObservationResult::Created(self.push(f, w, b, frame_index))),
+            }
+        }
+        Ok(out)
+    }
+
+    /// Observe one frame's candidates from their 3D points, as CSR: candidate `j` owns
+    /// `points[point_offsets[j]..point_offsets[j + 1]]` (`point_offsets` has `M + 1` non-decreasing entries from 0 to
+    /// `points.len()`). The centroid is the mean of the points and the extent their per-axis 2nd/98th percentile
+    /// box (see the module docs); then as [`RetrievalMap::observe_instance_boxes`].
+    pub fn observe_instances(
+        &mut self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        point_offsets: &[usize],
+        points: &[Vec3],
+        frame_index: u32,
+    ) -> Result<Vec<ObservationResult>> {
+        let m = mask_confidence.len();
+        if point_offsets.len() != m + 1 {
+            return Err(O2vError::invalid(
+                "point_offsets",
+                format!(
+                    "expected M + 1 = {} offsets for {m} candidates, got {}",
+                    m + 1,
+                    point_offsets.len()
+                ),
+            ));
+        }
+        if point_offsets[0] != 0 {
+            return Err(O2vError::invalid(
+                "point_offsets",
+                format!("expected to start at 0, got {}", point_offsets[0]),
+            ));
+        }
+        if let Some(j) = point_offsets.windows(2).position(|w| w[1] < w[0]) {
+            return Err(O2vError::invalid(
+                "point_offsets",
+                format!(
+                    "expected non-decreasing offsets, got {} then {} at index {j}",
+                    point_offsets[j],
+                    point_offsets[j + 1]
+                ),
+            ));
+        }
+        if point_offsets[m] != points.len() {
+            return Err(O2vError::invalid(
+                "point_offsets",
+                format!(
+                    "expected the last offset to equal the number of points {}, got {}",
+                    points.len(),
+                    point_offsets[m]
+                ),
+            ));
+        }
+        require_finite_points("points", points)?;
+        let min_points = (self.config.min_points as usize).max(1);
+        let boxes: Vec<CandidateBox> = (0..m)
+            .into_par_iter()
+            .map(|j| {
+                let pts = &points[point_offsets[j]..point_offsets[j + 1]];
+                if pts.len() < min_points {
+                    // skipped below; only the count matters
+                    CandidateBox {
+                        point_count: pts.len() as u64,
+                        ..candidate_box(&[])
+                    }
+                } else {
+                    candidate_box(pts)
+                }
+            })
+            .collect();
+        self.observe_instance_boxes(mask_features, mask_confidence, &boxes, frame_index)
+    }
+
+    fn push(&mut self, f: &[f32], w: f64, b: &CandidateBox, frame: u32) -> u32 {
+        let id = self.len() as u32;
+        let t = &mut self.table;
+        t.features.extend_from_slice(f);
+        t.weights.push(w as f32);
+        t.centroids.push(b.centroid);
+        t.extent_min.push(b.extent_min);
+        t.extent_max.push(b.extent_max);
+        t.point_counts.push(b.point_count);
+        t.first_frame.push(frame);
+        t.last_frame.push(frame);
+        t.observations.push(1);
+        id
+    }
+
+    fn merge(&mut self, i: usize, f: &[f32], w: f64, b: &CandidateBox, frame: u32) {
+        let d = self.dim;
+        let t = &mut self.table;
+        let wi = t.weights[i] as f64;
+        let (a, c) = if wi + w > 0.0 { (wi, w) } else { (1.0, 1.0) };
+        let row = &mut t.features[i * d..(i + 1) * d];
+        let mixed: Vec<f64> = row.iter().zip(f).map(|(&x, &y)| a * x as f64 + c * y as f64).collect();
+        let norm = mixed.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if norm > 0.0 {
+            row.iter_mut().zip(&mixed).for_each(|(r, v)| *r = (v / norm) as f32);
+        }
+        t.weights[i] = (wi + w) as f32;
+        let ni = t.point_counts[i] as f64;
+        let nj = b.point_count as f64;
+        let ci = t.centroids[i].as_dvec3();
+        t.centroids[i] = ((ci * ni + b.centroid.as_dvec3() * nj) / (ni + nj)).as_vec3();
+        t.extent_min[i] = t.extent_min[i].min(b.extent_min);
+        t.extent_max[i] = t.extent_max[i].max(b.extent_max);
+        t.point_counts[i] += b.point_count;
+        t.last_frame[i] = t.last_frame[i].max(frame);
+        t.first_frame[i] = t.first_frame[i].min(frame);
+        t.observations[i] += 1;
+    }
+
+    /// Top-`top_k` instances for each of `T` text features (`text_features` is `T x D`, each row normalised here):
+    /// score = cosine with the instance feature, sorted descending, ties by ascending id. Each result holds
+    /// `min(top_k, len)` hits.
+    ///
+    /// ```
+    /// let mut r = o2v_core::RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
+    /// let far = o2v_core::retrieval::CandidateBox { centroid: glam::Vec3::X * 5.0, ..b };
+    /// r.observe_instance_boxes(&[1.0, 0.0, 0.0, 1.0], &[1.0, 1.0], &[b, far], 0).unwrap();
+    /// let hits = r.query(&[0.0, 2.0], 5).unwrap();
+    /// assert_eq!(hits[0].ids, vec![1, 0]);
+    /// assert_eq!(hits[0].scores, vec![1.0, 0.0]);
+    /// ```
+    pub fn query(&self, text_features: &[f32], top_k: usize) -> Result<Vec<QueryHits>> {
+        let d = self.dim;
+        if d == 0 || text_features.len() % d != 0 {
+            return Err(O2vError::invalid(
+                "text_features",
+                format!("expected T x {d} values, got {}", text_features.len()),
+            ));
+        }
+        let texts = normalised_rows("text_features", text_features, d)?;
+        let t = &self.table;
+        let k = top_k.min(self.len());
+        Ok(texts
+            .par_chunks_exact(d)
+            .map(|q| {
+                let scores: Vec<f32> = if t.features.len() >= PARALLEL_WORK {
+                    t.features.par_chunks_exact(d).map(|row| dot(row, q)).collect()
+                } else {
+                    t.features.chunks_exact(d).map(|row| dot(row, q)).collect()
+                };
+                let mut order: Vec<u32> = (0..self.len() as u32).collect();
+                let cmp = |a: &u32, b: &u32| scores[*b as usize].total_cmp(&scores[*a as usize]).then(a.cmp(b));
+                if k < order.len() && k > 0 {
+                    order.select_nth_unstable_by(k - 1, cmp);
+                }
+                order.truncate(k);
+                order.sort_unstable_by(cmp);
+                QueryHits {
+                    scores: order.iter().map(|&i| scores[i as usize]).collect(),
+                    centroids: order.iter().map(|&i| t.centroids[i as usize]).collect(),
+                    extent_min: order.iter().map(|&i| t.extent_min[i as usize]).collect(),
+                    extent_max: order.iter().map(|&i| t.extent_max[i as usize]).collect(),
+                    ids: order,
+                }
+            })
+            .collect())
+    }
+}
+
+impl VoxelMap {
+    /// [`RetrievalMap::observe_instances`] on this map's instances.
+    pub fn observe_instances(
+        &mut self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        point_offsets: &[usize],
+        points: &[Vec3],
+        frame_index: u32,
+    ) -> Result<Vec<ObservationResult>> {
+        self.instances
+            .observe_instances(mask_features, mask_confidence, point_offsets, points, frame_index)
+    }
+
+    /// [`RetrievalMap::observe_instance_boxes`] on this map's instances.
+    pub fn observe_instance_boxes(
+        &mut self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        boxes: &[CandidateBox],
+        frame_index: u32,
+    ) -> Result<Vec<ObservationResult>> {
+        self.instances
+            .observe_instance_boxes(mask_features, mask_confidence, boxes, frame_index)
+    }
+
+    /// [`RetrievalMap::query`] on this map's instances.
+    pub fn query_instances(&self, text_features: &[f32], top_k: usize) -> Result<Vec<QueryHits>> {
+        self.instances.query(text_features, top_k)
     }
 }
