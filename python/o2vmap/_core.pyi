@@ -105,6 +105,77 @@ class VoxelMap:
     # ---- relevance (relevance.rs) ----
 
     # ---- retrieval map of instances (instances.rs) ----
+    # Merge rule (alpha in 1/m, distance_eps in m): candidate j merges into the best instance i (ties:
+    # lowest id) when cos(f_i, f_j) / max(|c_i - c_j|, instance_distance_eps) > instance_alpha, else it
+    # opens the next id. Candidates with fewer than max(instance_min_points, 1) points are skipped (id -1).
+    # Candidates of one call are processed in order (two masks of one frame may merge into one instance).
+    # On merge, with w_j = points x confidence: feature <- normalise(W_i f_i + w_j f_j), weight += w_j,
+    # centroid <- point-weighted mean, extent <- union of boxes, first/last frame <- min/max.
+    # Instance ids are stable and append-only.
+    @property
+    def num_instances(self) -> int:
+        """Number of instances in the retrieval map."""
+    def observe_instances(
+        self,
+        mask_features: npt.NDArray[np.float32],
+        mask_confidence: npt.NDArray[np.float32],
+        point_offsets: npt.NDArray[np.int64],
+        points: npt.NDArray[np.float32],
+        frame_index: int,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+        """Observe one frame's instance candidates from their 3D points.
+
+        Args:
+            mask_features: (M, D) features, D = feature_dim; each row is normalised (zero rows are an error).
+            mask_confidence: (M,) finite confidences >= 0.
+            point_offsets: (M + 1,) CSR offsets from 0 to N, non-decreasing; mask j owns
+                ``points[point_offsets[j]:point_offsets[j + 1]]``.
+            points: (N, 3) finite world points in meters.
+            frame_index: frame number >= 0.
+
+        A candidate's centroid is the mean of its points; its extent spans the 2nd to 98th percentile per axis
+        (linear interpolation, as ``np.quantile``).
+
+        Returns:
+            ``(instance_ids (M,) int64, -1 for skipped candidates; merged (M,) bool)``.
+        """
+    def observe_instance_boxes(
+        self,
+        mask_features: npt.NDArray[np.float32],
+        mask_confidence: npt.NDArray[np.float32],
+        centroids: npt.NDArray[np.float32],
+        extents_min: npt.NDArray[np.float32],
+        extents_max: npt.NDArray[np.float32],
+        point_counts: npt.NDArray[np.int64],
+        frame_index: int,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+        """Observe candidates given centroids (M, 3), extents (M, 3) with min <= max, point counts (M,) >= 0.
+
+        Same rule and return value as :meth:`observe_instances`.
+        """
+    def query_instances(
+        self, text_features: npt.NDArray[np.float32], top_k: int
+    ) -> tuple[
+        npt.NDArray[np.int64],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
+    ]:
+        """Top ``top_k`` (>= 1) instances per text feature (T, D) by cosine with the normalised text feature.
+
+        Returns:
+            ``(ids (T, K) int64, scores (T, K) float32, centroids (T, K, 3), extent_min (T, K, 3),
+            extent_max (T, K, 3))`` with K = top_k, sorted by score descending then id ascending; padded with
+            id -1, score -inf and NaN boxes when fewer than top_k instances exist.
+        """
+    def instances(self) -> dict[str, npt.NDArray[Any]]:
+        """All instances as a dict of arrays; row i is instance id i.
+
+        Keys: ``ids`` (I,) int64, ``features`` (I, D) float32 (unit norm), ``weights`` (I,) float32,
+        ``centroids`` / ``extent_min`` / ``extent_max`` (I, 3) float32, ``point_counts``, ``first_frame``,
+        ``last_frame``, ``observations`` (I,) int64.
+        """
 
     # ---- persistence (persist.rs) ----
 

@@ -238,8 +238,18 @@ fn normalised_rows(name: &'static str, rows: &[f32], dim: usize) -> Result<Vec<f
     Ok(out)
 }
 
+/// Dot product with 8 independent accumulators (vectorises; the summation order is fixed, so results are
+/// deterministic).
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 fn require_finite_points(name: &'static str, v: &[Vec3]) -> Result<()> {
