@@ -252,5 +252,7 @@ def test_query_bad_inputs() -> None:
         vm.query_instances(np.zeros((1, D), np.float32), 3)
     with pytest.raises(TypeError, match="text_features"):
         vm.query_instances(np.ones((1, D), np.float64), 3)
+    with pytest.raises(ValueError, match="text_features"):
+        vm.query_instances(np.full((1, D), np.nan, np.float32), 3)
     with pytest.raises(ValueError, match="top_k"):
         vm.query_instances(np.ones((1, D), np.float32), 0)

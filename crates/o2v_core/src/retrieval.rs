@@ -418,7 +418,8 @@ impl RetrievalMap {
         })
     }
 
-    /// Merge score of every instance against a unit feature `f` at centroid `c`: `cos / max(dist, eps)` (1/m).
+    /// Merge score of every instance against a unit feature `f` (`dim` values) at centroid `c`:
+    /// `cos / max(dist, eps)` in 1/m, indexed by instance id.
     pub fn scores(&self, f: &[f32], c: Vec3) -> Vec<f32> {
         let eps = self.config.distance_eps;
         let score = |(row, ci): (&[f32], &Vec3)| dot(row, f) / ci.distance(c).max(eps);

@@ -478,3 +478,25 @@ fn from_table_round_trips_and_checks_lengths() {
         "table"
     );
 }
+
+#[test]
+fn zero_weights_merge_unweighted() {
+    // confidence 0 on both: W_i + w_j = 0, so the feature becomes normalise(f_i + f_j)
+    let mut r = RetrievalMap::new(config(0.0, 0.1, 1), 2);
+    r.observe_instance_boxes(&[1.0, 0.0], &[0.0], &[boxed(Vec3::ZERO, 5)], 0)
+        .unwrap();
+    let out = r
+        .observe_instance_boxes(&[0.0, 1.0], &[0.0], &[boxed(Vec3::ZERO, 5)], 0)
+        .unwrap();
+    // cos 0 is not > alpha 0: a new instance; a positive cosine merges
+    assert_eq!(out[0], ObservationResult::Created(1));
+    let out = r
+        .observe_instance_boxes(&[1.0, 1.0], &[0.0], &[boxed(Vec3::ZERO, 5)], 1)
+        .unwrap();
+    assert_eq!(out[0].id(), Some(0));
+    let f = r.instance(0).unwrap().feature.to_vec();
+    let want = [1.0 + 0.5f64.sqrt(), 0.5f64.sqrt()];
+    let n = (want[0] * want[0] + want[1] * want[1]).sqrt();
+    assert!((f[0] as f64 - want[0] / n).abs() < 1e-6 && (f[1] as f64 - want[1] / n).abs() < 1e-6);
+    assert_eq!(r.instance(0).unwrap().weight, 0.0);
+}

@@ -88,8 +88,7 @@ impl PyVoxelMap {
                 })
             })
             .collect::<PyResult<_>>()?;
-        require_finite("mask_features", feats)?;
-        require_finite("points", pts)?;
+        // finiteness of features and points is checked by the core, with the GIL released
         let pts = as_points(pts);
         let out = self
             .with_write(py, |map| map.observe_instances(feats, conf, &offsets, pts, frame))?
@@ -132,7 +131,6 @@ impl PyVoxelMap {
         }
         let counts = slice(&counts, "point_counts")?;
         check_rows("point_counts", counts.len(), m)?;
-        require_finite("mask_features", feats)?;
         let mut boxes = Vec::with_capacity(m);
         for j in 0..m {
             let point_count = u64::try_from(counts[j]).map_err(|_| {
@@ -173,7 +171,6 @@ impl PyVoxelMap {
         let d = self.read()?.config.feature_dim;
         let text = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(d)])?;
         let text = slice(&text, "text_features")?;
-        require_finite("text_features", text)?;
         let k = usize::try_from(top_k)
             .ok()
             .filter(|&k| (1..=1 << 20).contains(&k))
