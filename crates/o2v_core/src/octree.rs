@@ -9,7 +9,7 @@
 //!   on leaf nodes; a node that has split is no longer a leaf but keeps its id.
 
 use crate::error::{O2vError, Result};
-use crate::key::{corner_offset, key_origin, voxel_key, KeyMap};
+use crate::key::{KeyMap, corner_offset, key_origin, voxel_key};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 
