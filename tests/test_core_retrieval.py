@@ -256,3 +256,21 @@ def test_query_bad_inputs() -> None:
         vm.query_instances(np.full((1, D), np.nan, np.float32), 3)
     with pytest.raises(ValueError, match="top_k"):
         vm.query_instances(np.ones((1, D), np.float32), 0)
+
+
+def test_instances_survive_save_and_load() -> None:
+    rng = np.random.default_rng(4)
+    vm = VoxelMap(feature_dim=D)
+    scene = _scene(rng)
+    for frame in range(3):
+        vm.observe_instances(*_frame(rng, scene, 20), frame)
+    assert vm.num_instances > 0
+    back = VoxelMap.from_bytes(vm.to_bytes())
+    a, b = vm.instances(), back.instances()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    # the loaded map keeps merging exactly like the original
+    f, conf, offsets, pts = _frame(rng, scene, 20)
+    np.testing.assert_array_equal(
+        vm.observe_instances(f, conf, offsets, pts, 3)[0], back.observe_instances(f, conf, offsets, pts, 3)[0]
+    )

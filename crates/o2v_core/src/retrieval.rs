@@ -720,14 +720,91 @@ impl VoxelMap {
     }
 }
 
-impl RetrievalMap {
-    /// Write the instances section (placeholder until the retrieval map lands).
-    pub fn encode(&self, e: &mut crate::persist::Encoder) {
-        e.tag(b"INST");
+fn flat(v: &[Vec3]) -> Vec<f32> {
+    v.iter().flat_map(|p| p.to_array()).collect()
+}
+
+fn unflat(v: Vec<f32>, what: &str) -> Result<Vec<Vec3>> {
+    if v.len() % 3 != 0 {
+        return Err(O2vError::Format(format!(
+            "instances: {what} has {} values, not a multiple of 3",
+            v.len()
+        )));
     }
-    /// Read the instances section (placeholder until the retrieval map lands).
-    pub fn decode(d: &mut crate::persist::Decoder, config: &crate::MapConfig) -> crate::Result<Self> {
+    Ok(v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect())
+}
+
+impl RetrievalMap {
+    /// Write the instances section of a saved map (tag `INST`, then every column of the [`InstanceTable`];
+    /// floats keep their bit patterns, so save -> load is bit for bit).
+    pub fn encode(&self, e: &mut crate::persist::Encoder) {
+        let t = &self.table;
+        e.tag(b"INST");
+        e.u64(t.len() as u64);
+        e.f32s(&t.features);
+        e.f32s(&t.weights);
+        e.f32s(&flat(&t.centroids));
+        e.f32s(&flat(&t.extent_min));
+        e.f32s(&flat(&t.extent_max));
+        // u64 counts as (lo, hi) u32 pairs
+        let counts: Vec<u32> = t
+            .point_counts
+            .iter()
+            .flat_map(|&c| [c as u32, (c >> 32) as u32])
+            .collect();
+        e.u32s(&counts);
+        e.u32s(&t.first_frame);
+        e.u32s(&t.last_frame);
+        e.u32s(&t.observations);
+    }
+
+    /// Read the instances section written by [`RetrievalMap::encode`]; inconsistent lengths are a
+    /// [`O2vError::Format`] error.
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, VoxelMap};
+    /// let mut m = VoxelMap::new(MapConfig { feature_dim: 2, ..Default::default() }).unwrap();
+    /// let pts = vec![glam::Vec3::ONE; 30];
+    /// m.observe_instances(&[0.6, 0.8], &[0.5], &[0, 30], &pts, 4).unwrap();
+    /// let back = VoxelMap::from_bytes(&m.to_bytes()).unwrap();
+    /// assert_eq!(back.instances.table(), m.instances.table());
+    /// ```
+    pub fn decode(d: &mut crate::persist::Decoder, config: &crate::MapConfig) -> Result<Self> {
         d.tag(b"INST")?;
-        Ok(RetrievalMap::new(config.retrieval.clone(), config.feature_dim))
+        let n = d.u64("instances: count")?;
+        let features = d.f32s("instances: features")?;
+        let weights = d.f32s("instances: weights")?;
+        let centroids = unflat(d.f32s("instances: centroids")?, "centroids")?;
+        let extent_min = unflat(d.f32s("instances: extent_min")?, "extent_min")?;
+        let extent_max = unflat(d.f32s("instances: extent_max")?, "extent_max")?;
+        let counts = d.u32s("instances: point_counts")?;
+        if counts.len() % 2 != 0 {
+            return Err(O2vError::Format(
+                "instances: point_counts has an odd number of words".into(),
+            ));
+        }
+        let point_counts = counts
+            .chunks_exact(2)
+            .map(|c| c[0] as u64 | ((c[1] as u64) << 32))
+            .collect();
+        let table = InstanceTable {
+            features,
+            weights,
+            centroids,
+            extent_min,
+            extent_max,
+            point_counts,
+            first_frame: d.u32s("instances: first_frame")?,
+            last_frame: d.u32s("instances: last_frame")?,
+            observations: d.u32s("instances: observations")?,
+        };
+        if table.len() as u64 != n {
+            return Err(O2vError::Format(format!(
+                "instances: header says {n} instances, found {}",
+                table.len()
+            )));
+        }
+        RetrievalMap::from_table(config.retrieval.clone(), config.feature_dim, table)
+            .map_err(|e| O2vError::Format(format!("instances: inconsistent section ({e})")))
     }
 }

@@ -2,7 +2,7 @@
 //! append-only, queries are ordered, bad input is rejected with the argument's name.
 
 use glam::Vec3;
-use o2v_core::retrieval::{candidate_box, CandidateBox, ObservationResult, RetrievalMap};
+use o2v_core::retrieval::{CandidateBox, ObservationResult, RetrievalMap, candidate_box};
 use o2v_core::{MapConfig, O2vError, RetrievalConfig, VoxelMap};
 use proptest::prelude::*;
 
@@ -499,4 +499,48 @@ fn zero_weights_merge_unweighted() {
     let n = (want[0] * want[0] + want[1] * want[1]).sqrt();
     assert!((f[0] as f64 - want[0] / n).abs() < 1e-6 && (f[1] as f64 - want[1] / n).abs() < 1e-6);
     assert_eq!(r.instance(0).unwrap().weight, 0.0);
+}
+
+#[test]
+fn save_load_round_trips_instances_bit_for_bit() {
+    let mut map = VoxelMap::new(MapConfig {
+        feature_dim: 8,
+        ..Default::default()
+    })
+    .unwrap();
+    let feats: Vec<f32> = (0..24).map(|i| ((i * 7) % 11) as f32 - 4.5).collect();
+    let boxes = [
+        boxed(Vec3::ZERO, 30),
+        boxed(Vec3::new(0.05, 0.0, 0.0), 1 << 33),
+        boxed(Vec3::splat(4.0), 25),
+    ];
+    map.observe_instance_boxes(&feats, &[0.3, 0.7, 1.0], &boxes, 9).unwrap();
+    assert!(map.instances.len() >= 2);
+    let bytes = map.to_bytes();
+    let back = VoxelMap::from_bytes(&bytes).unwrap();
+    assert_eq!(back.instances.table(), map.instances.table());
+    assert_eq!(back.to_bytes(), bytes);
+    assert!(VoxelMap::from_bytes(&bytes[..bytes.len() - 9]).is_err());
+    // a section whose columns disagree in length is rejected with a format error
+    let section = |observations: &[u32]| {
+        let mut e = o2v_core::persist::Encoder::default();
+        e.tag(b"INST");
+        e.u64(1);
+        e.f32s(&[0.0; 8]);
+        e.f32s(&[1.0]);
+        for _ in 0..3 {
+            e.f32s(&[0.0; 3]);
+        }
+        e.u32s(&[5, 0]);
+        e.u32s(&[0]);
+        e.u32s(&[0]);
+        e.u32s(observations);
+        e.buf
+    };
+    let ok = section(&[1]);
+    let back = RetrievalMap::decode(&mut o2v_core::persist::Decoder::new(&ok), &map.config).unwrap();
+    assert_eq!(back.table().point_counts, vec![5]);
+    let bad = section(&[]);
+    let err = RetrievalMap::decode(&mut o2v_core::persist::Decoder::new(&bad), &map.config).unwrap_err();
+    assert!(matches!(err, O2vError::Format(_)), "{err}");
 }

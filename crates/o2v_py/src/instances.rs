@@ -1,7 +1,7 @@
 //! `VoxelMap` methods of the retrieval map: observe instance candidates (from points or boxes), query instances by
 //! text feature, read the instance table. Validation and conversion only; the algorithm is `o2v_core::retrieval`.
 
-use crate::arrays::{array, as_points, require_finite, slice, to_1d, to_2d, to_3d, Dim};
+use crate::arrays::{Dim, array, as_points, require_finite, slice, to_1d, to_2d, to_3d};
 use crate::errors::IntoPyResult;
 use crate::map::PyVoxelMap;
 use numpy::{PyArray1, PyArray2, PyArray3};
