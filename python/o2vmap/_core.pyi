@@ -188,4 +188,3 @@ class VoxelMap:
     @staticmethod
     def from_bytes(data: bytes) -> VoxelMap:
         """Decode :meth:`to_bytes` output; raises :class:`O2vFormatError` when it is not a valid map."""
-
