@@ -26,4 +26,5 @@ pub use corners::TrilinearLookup;
 pub use error::{O2vError, Result};
 pub use map::VoxelMap;
 pub use octree::{BaseVoxel, NO_NODE, Node, Octree};
-pub use retrieval::RetrievalMap;
+pub use raycast::{RayHits, RaySamples, RaySampling};
+pub use retrieval::{CandidateBox, InstanceTable, ObservationResult, QueryHits, RetrievalMap};

@@ -80,7 +80,37 @@ def corner_lookup_case(rng: np.random.Generator, n_points: int = 1_000_000) -> C
     return Case("corner_lookup", lambda: m.corner_lookup(query), lambda: ref.corner_lookup(query), check)
 
 
+def raycast_case(rng: np.random.Generator, n_rays: int = 100_000) -> Case:
+    """3D-DDA traversal of ``n_rays`` rays from inside a room-sized map (the reference is a vectorised numpy DDA)."""
+    from o2vmap import _core
+    from o2vmap.reference.raycast import raycast_dda
+
+    m = _core.VoxelMap(voxel_size=0.16)
+    m.allocate_points(_room_surface_points(rng, 300_000))
+    keys = m.base_voxels()[0]
+    origins = rng.uniform([0.5, 0.5, 0.3], [5.5, 4.5, 2.7], size=(n_rays, 3)).astype(np.float32)
+    d = rng.normal(size=(n_rays, 3))
+    directions = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    t_max = np.full(n_rays, 12.0, dtype=np.float32)
+    steps = {"n": 0}
+
+    def reference() -> Any:
+        out = raycast_dda(keys, 0.16, origins, directions, t_max)
+        steps["n"] = int(out[4])
+        return out[:4]
+
+    def check(a: Any, b: Any) -> None:
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+    def extra(ms: float, out: Any) -> dict[str, float]:
+        return {"ns_per_voxel_step": round(ms * 1e6 / max(steps["n"], 1), 2), "voxel_steps": steps["n"]}
+
+    return Case("raycast", lambda: m.raycast(origins, directions, t_max), reference, check, extra)
+
+
 CASES: dict[str, Callable[[np.random.Generator], Case]] = {
+    "raycast": raycast_case,
     "corner_lookup": corner_lookup_case,
 }
 
