@@ -1,0 +1,149 @@
+"""Settings of the neural implicit field: tables, encodings, decoders, sampling, optimisation, rendering, meshing.
+
+Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: on the 2-core
+development machine it maps the 7-Scenes 640x480 stream (every 2nd frame) at >= 2 mapped frames per second with
+``iters_per_frame = 6`` Adam steps of ``num_rays = 1024`` rays, 12 stratified + 8 near-surface samples per ray.
+On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096) for better maps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class TableConfig:
+    """Per-corner feature tables phi_d (geometry) and phi_c (color)."""
+
+    feature_dim: int = 32
+    """Length of each corner's geometry feature and of its color feature."""
+    initial_capacity: int = 1024
+    """Rows allocated at first; capacity doubles whenever the map has more corners."""
+    init_std: float = 0.01
+    """New rows start as N(0, init_std^2) drawn from a generator seeded by the field seed and the row index."""
+
+
+@dataclass
+class EncodingConfig:
+    """Positional encoding of the world point p fed to the decoders with the interpolated feature."""
+
+    kind: Literal["gaussian", "nerf", "none"] = "gaussian"
+    """'gaussian': random Fourier features [sin(pB), cos(pB)], B ~ N(0, sigma^2) (fixed, seeded); 'nerf':
+    [p, sin(2^k pi p), cos(2^k pi p)] for k < num_frequencies; 'none': no encoding."""
+    num_frequencies: int = 16
+    """Number of frequencies (the encoding has 2 * num_frequencies values, plus 3 for 'nerf')."""
+    sigma: float = 8.0
+    """Standard deviation (radians per meter) of the Gaussian Fourier matrix B."""
+
+
+@dataclass
+class DecoderConfig:
+    """ConvONet / NICE-SLAM style MLP decoders f_d (occupancy) and f_c (color)."""
+
+    hidden_dim: int = 32
+    """Width of each hidden layer."""
+    num_layers: int = 5
+    """Number of hidden layers (each Linear + ReLU)."""
+    skips: tuple[int, ...] = (2,)
+    """Hidden layers whose input is concatenated with the decoder input (feature + encoding) again."""
+    occupancy_bias: float = -2.0
+    """Initial bias of the occupancy output logit (sigmoid(-2) ~ 0.12: space starts mostly empty)."""
+
+
+@dataclass
+class SamplingConfig:
+    """Pixels per iteration and samples per ray."""
+
+    num_rays: int = 1024
+    """M: pixels sampled per optimisation step (from the current frame and the keyframe window)."""
+    current_fraction: float = 0.5
+    """Share of the M pixels taken from the current frame; the rest come from the keyframe window."""
+    n_stratified: int = 12
+    """Stratified samples over the union of the voxel intervals a training ray crosses (core traversal)."""
+    n_surface: int = 8
+    """Samples in [(1 - surface_band) d, (1 + surface_band) d] around the measured depth d."""
+    surface_band: float = 0.05
+    """Relative half width of the near-surface band."""
+    truncation: float = 0.3
+    """Training rays stop at depth + truncation (meters along z) so samples stay near the observed surface."""
+    near: float = 0.05
+    """Rays start at this z-depth (meters)."""
+    far: float = 8.0
+    """Rays without a measured depth (rendering) end at this z-depth (meters)."""
+
+
+@dataclass
+class RenderConfig:
+    """Rendering at arbitrary poses (no measured depth)."""
+
+    n_coarse: int = 32
+    """Stratified samples over the voxel intervals in the first pass."""
+    n_fine: int = 16
+    """Samples around the first pass's depth (a second pass); 0 = single pass."""
+    fine_band: float = 0.04
+    """Relative half width of the second pass band around the coarse depth."""
+    chunk_rays: int = 8192
+    """Rays per chunk (bounds memory at any resolution)."""
+    keep_samples: int = 4
+    """Per pixel, how many highest-weight samples (points, t, weights) are returned for semantic rendering."""
+
+
+@dataclass
+class OptimConfig:
+    """Online optimisation."""
+
+    iters_per_frame: int = 6
+    """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
+    first_frame_iters: int = 60
+    """Adam steps on the very first frame (the map starts empty)."""
+    lr_tables: float = 0.02
+    """Learning rate of the corner feature tables."""
+    lr_decoders: float = 0.005
+    """Learning rate of the decoders (and of the encoding, if learnable)."""
+    lambda_color: float = 0.2
+    """lambda_c: weight of the color term of the loss."""
+    keyframe_every: int = 5
+    """Every keyframe_every-th mapped frame becomes a keyframe (the first frame always does)."""
+    window: int = 5
+    """Keyframes mixed into each batch: the newest plus random earlier ones (seeded)."""
+    max_keyframes: int = 200
+    """Keyframes kept in memory (oldest dropped beyond this)."""
+    allocate_stride: int = 4
+    """Back-project every allocate_stride-th pixel (in u and v) of a frame's depth to allocate voxels."""
+
+
+@dataclass
+class MeshConfig:
+    """Marching cubes inside allocated voxels."""
+
+    subdivisions: int = 8
+    """Grid points per voxel edge (grid step = voxel_size / subdivisions)."""
+    level: float = 0.5
+    """Occupancy iso-level."""
+    chunk_points: int = 262144
+    """Grid points evaluated per chunk."""
+
+
+@dataclass
+class FieldConfig:
+    """All settings of the neural field and its online trainer."""
+
+    tables: TableConfig = field(default_factory=TableConfig)
+    """Corner feature tables."""
+    encoding: EncodingConfig = field(default_factory=EncodingConfig)
+    """Positional encoding."""
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    """Decoder MLPs."""
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    """Training rays and samples."""
+    render: RenderConfig = field(default_factory=RenderConfig)
+    """Rendering at arbitrary poses."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Online optimisation."""
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    """Mesh extraction."""
+    device: str = "cpu"
+    """Torch device of the tables and decoders ('cpu', 'cuda', 'cuda:0', ...)."""
+    seed: int = 0
+    """Seed of every random choice (init, encoding matrix, pixels, sample jitter, keyframe picks)."""

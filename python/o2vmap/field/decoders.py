@@ -1,0 +1,72 @@
+"""ConvONet / NICE-SLAM style MLP decoders: occupancy f_d and color f_c."""
+
+from __future__ import annotations
+
+import torch
+
+from o2vmap.field.config import DecoderConfig
+
+
+class MLPDecoder(torch.nn.Module):
+    """An MLP with ReLU hidden layers and skip connections re-feeding the input.
+
+    Hidden layer ``i`` in ``skips`` takes ``cat(h, x)`` where ``x`` is the decoder input.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, config: DecoderConfig) -> None:
+        """Build the layers.
+
+        Args:
+            in_dim: Input length (feature + positional encoding).
+            out_dim: Output length (1 for occupancy, 3 for color).
+            config: Decoder settings.
+        """
+        super().__init__()
+        if config.num_layers < 1:
+            raise ValueError(f"config.num_layers: expected >= 1, got {config.num_layers}")
+        if config.hidden_dim < 1:
+            raise ValueError(f"config.hidden_dim: expected >= 1, got {config.hidden_dim}")
+        self.skips = tuple(int(s) for s in config.skips if 0 < int(s) < config.num_layers)
+        layers = []
+        for i in range(config.num_layers):
+            d_in = in_dim if i == 0 else config.hidden_dim
+            if i in self.skips:
+                d_in += in_dim
+            layers.append(torch.nn.Linear(d_in, config.hidden_dim))
+        self.layers = torch.nn.ModuleList(layers)
+        self.output = torch.nn.Linear(config.hidden_dim, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Map ``(P, in_dim)`` to ``(P, out_dim)`` logits."""
+        h = x
+        for i, layer in enumerate(self.layers):
+            if i in self.skips:
+                h = torch.cat([h, x], dim=-1)
+            h = torch.relu(layer(h))
+        return self.output(h)
+
+
+class OccupancyDecoder(MLPDecoder):
+    """f_d: interpolated geometry feature + encoding -> occupancy in [0, 1] (sigmoid)."""
+
+    def __init__(self, in_dim: int, config: DecoderConfig) -> None:
+        """Build the decoder with the output bias set to ``config.occupancy_bias``."""
+        super().__init__(in_dim, 1, config)
+        with torch.no_grad():
+            self.output.bias.fill_(config.occupancy_bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Return ``(P,)`` occupancies in [0, 1]."""
+        return torch.sigmoid(super().forward(x)).squeeze(-1)
+
+
+class ColorDecoder(MLPDecoder):
+    """f_c: interpolated color feature + encoding -> RGB in [0, 1] (sigmoid)."""
+
+    def __init__(self, in_dim: int, config: DecoderConfig) -> None:
+        """Build the decoder."""
+        super().__init__(in_dim, 3, config)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Return ``(P, 3)`` colors in [0, 1]."""
+        return torch.sigmoid(super().forward(x))

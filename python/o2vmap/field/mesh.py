@@ -1,0 +1,144 @@
+"""Mesh extraction: occupancy on a grid inside allocated voxels, marching cubes, colors from f_c, binary PLY."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from o2vmap.field.config import MeshConfig
+from o2vmap.field.model import NeuralField
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh with per-vertex colors."""
+
+    vertices: npt.NDArray[np.float32]
+    """``(V, 3)`` world positions."""
+    faces: npt.NDArray[np.int32]
+    """``(F, 3)`` vertex indices."""
+    colors: npt.NDArray[np.uint8]
+    """``(V, 3)`` RGB."""
+
+
+@torch.no_grad()
+def extract_mesh(field: NeuralField, config: MeshConfig | None = None) -> Mesh:
+    """Marching cubes of the occupancy at ``config.level`` over the allocated voxels.
+
+    A grid of step ``voxel_size / subdivisions`` covers the allocated voxels' bounding box; the field is evaluated
+    (in chunks) only at grid points inside allocated voxels, other points count as empty, and cubes are computed
+    only where the grid point is inside an allocated voxel.
+
+    Args:
+        field: The neural field.
+        config: Mesh settings (the field's when None).
+
+    Returns:
+        The mesh (empty arrays when nothing is allocated or no surface crosses the level).
+    """
+    from skimage.measure import marching_cubes
+
+    cfg = config or field.config.mesh
+    if cfg.subdivisions < 1:
+        raise ValueError(f"config.subdivisions: expected >= 1, got {cfg.subdivisions}")
+    vmap = field.voxel_map
+    empty = Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8))
+    keys, _, _ = vmap.base_voxels()
+    if keys.shape[0] == 0:
+        return empty
+    size = float(vmap.voxel_size)
+    step = size / cfg.subdivisions
+    lo = keys.min(axis=0).astype(np.float64) * size - step
+    hi = (keys.max(axis=0).astype(np.float64) + 1) * size + step
+    shape = tuple(int(x) for x in np.ceil((hi - lo) / step).astype(np.int64) + 1)
+    n = int(np.prod(shape))
+    occ = np.zeros(n, np.float32)
+    inside = np.zeros(n, bool)
+    chunk = max(1, int(cfg.chunk_points))
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        ijk = np.stack(np.unravel_index(np.arange(s, e), shape), axis=1)
+        pts = (lo + ijk * step).astype(np.float32)
+        sel = vmap.base_of_points(pts) >= 0
+        inside[s:e] = sel
+        if sel.any():
+            o, _ = field(torch.from_numpy(pts[sel]), need_color=False)
+            occ[s:e][sel] = o.cpu().numpy()
+    occ = occ.reshape(shape)
+    inside = inside.reshape(shape)
+    if not inside.any() or occ.max() <= cfg.level or occ[inside].min() >= cfg.level:
+        return empty
+    verts, faces, _, _ = marching_cubes(occ, level=cfg.level, spacing=(step, step, step), mask=inside)
+    verts = (verts + lo).astype(np.float32)
+    colors = np.zeros((verts.shape[0], 3), np.float32)
+    for s in range(0, verts.shape[0], chunk):
+        _, c = field(torch.from_numpy(verts[s : s + chunk]))
+        colors[s : s + chunk] = c.cpu().numpy()
+    return Mesh(verts, faces.astype(np.int32), np.clip(np.round(colors * 255), 0, 255).astype(np.uint8))
+
+
+def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> Path:
+    """Write a binary little-endian PLY (x, y, z float; red, green, blue uchar; faces) atomically.
+
+    Args:
+        path: Destination file; written to a temporary file in the same folder, then renamed.
+        mesh: The mesh.
+
+    Returns:
+        The destination path.
+    """
+    path = Path(path)
+    v = np.asarray(mesh.vertices, np.float32)
+    f = np.asarray(mesh.faces)
+    c = np.asarray(mesh.colors, np.uint8)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"mesh.vertices: expected shape (V, 3), got {v.shape}")
+    if c.shape != v.shape:
+        raise ValueError(f"mesh.colors: expected shape {v.shape}, got {c.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"mesh.faces: expected shape (F, 3), got {f.shape}")
+    if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
+        raise ValueError("mesh.faces: vertex index out of range")
+    vert = np.empty(v.shape[0], dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    vert["p"] = v
+    vert["c"] = c
+    face = np.empty(f.shape[0], dtype=[("n", "u1"), ("i", "<i4", 3)])
+    face["n"] = 3
+    face["i"] = f
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment o2vmap neural field mesh\n"
+        f"element vertex {v.shape[0]}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {f.shape[0]}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(header.encode("ascii"))
+            fh.write(vert.tobytes())
+            fh.write(face.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_ply(path: str | os.PathLike[str]) -> Mesh:
+    """Read a PLY written by :func:`write_ply` (for tests and tools)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    nv = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+    nf = int(next(h for h in header if h.startswith("element face")).split()[-1])
+    vert = np.frombuffer(data, dtype=[("p", "<f4", 3), ("c", "u1", 3)], count=nv, offset=end)
+    face = np.frombuffer(data, dtype=[("n", "u1"), ("i", "<i4", 3)], count=nf, offset=end + vert.nbytes)
+    return Mesh(vert["p"].copy(), face["i"].astype(np.int32), vert["c"].copy())

@@ -1,0 +1,212 @@
+"""Volume rendering with occupancies: ray weights, depth and color, and chunked rendering of whole images."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from o2vmap.field.config import FieldConfig
+from o2vmap.field.model import NeuralField
+from o2vmap.field.sampling import check_intrinsics, pixel_rays, sample_rays
+
+
+def ray_weights(occupancy: torch.Tensor) -> torch.Tensor:
+    """Weights ``w_i = o_i * prod_{j<i} (1 - o_j)`` along each row (samples sorted by t).
+
+    Args:
+        occupancy: ``(R, S)`` occupancies in [0, 1] (0 for invalid samples).
+
+    Returns:
+        ``(R, S)`` weights; each row sums to ``1 - prod_i (1 - o_i)`` <= 1.
+    """
+    if occupancy.ndim != 2:
+        raise ValueError(f"occupancy: expected shape (R, S), got {tuple(occupancy.shape)}")
+    free = torch.cumprod(1.0 - occupancy, dim=1)
+    transmittance = torch.cat([torch.ones_like(free[:, :1]), free[:, :-1]], dim=1)
+    return occupancy * transmittance
+
+
+@dataclass
+class RayRender:
+    """Rendered rays (torch, on the field's device)."""
+
+    depth: torch.Tensor
+    """``(R,)`` D = sum_i w_i t_i (z-depth for camera rays with z = 1 directions)."""
+    color: torch.Tensor
+    """``(R, 3)`` I = sum_i w_i c_i."""
+    accumulation: torch.Tensor
+    """``(R,)`` sum_i w_i."""
+    weights: torch.Tensor
+    """``(R, S)`` the weights w_i."""
+    t: torch.Tensor
+    """``(R, S)`` sample positions along the rays."""
+
+
+def render_samples(
+    field: NeuralField,
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    t: torch.Tensor,
+    valid: torch.Tensor,
+    need_color: bool = True,
+) -> RayRender:
+    """Render rays from given samples, one batched field pass over all valid samples.
+
+    Args:
+        field: The neural field.
+        origins: ``(R, 3)`` ray origins.
+        directions: ``(R, 3)`` directions (t in their units).
+        t: ``(R, S)`` samples, ascending among valid ones.
+        valid: ``(R, S)`` which samples count (others get occupancy 0).
+        need_color: Whether to run the color decoder.
+
+    Returns:
+        The rendered depth, color, accumulation and weights.
+    """
+    dev = field.device
+    origins = origins.to(dev, torch.float32)
+    directions = directions.to(dev, torch.float32)
+    t = t.to(dev, torch.float32)
+    valid = valid.to(dev, torch.bool)
+    r, s = t.shape
+    if origins.shape != (r, 3) or directions.shape != (r, 3) or valid.shape != (r, s):
+        raise ValueError(
+            f"origins/directions/valid: expected (R, 3), (R, 3), (R, S) for t of shape {(r, s)}, got "
+            f"{tuple(origins.shape)}, {tuple(directions.shape)}, {tuple(valid.shape)}"
+        )
+    idx = torch.nonzero(valid.reshape(-1), as_tuple=True)[0]
+    pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3)[idx]
+    occ_v, col_v = field(pts, need_color=need_color)
+    occ = t.new_zeros(r * s).index_put((idx,), occ_v).reshape(r, s)
+    col = t.new_zeros(r * s, 3).index_put((idx,), col_v).reshape(r, s, 3)
+    w = ray_weights(occ)
+    return RayRender(
+        depth=(w * t).sum(dim=1),
+        color=(w[..., None] * col).sum(dim=1),
+        accumulation=w.sum(dim=1),
+        weights=w,
+        t=t,
+    )
+
+
+@dataclass
+class ImageRender:
+    """A rendered view (numpy, on the CPU)."""
+
+    depth: npt.NDArray[np.float32]
+    """``(H, W)`` z-depth in meters."""
+    color: npt.NDArray[np.float32]
+    """``(H, W, 3)`` RGB in [0, 1]."""
+    accumulation: npt.NDArray[np.float32]
+    """``(H, W)`` accumulated weight (0: the ray met nothing)."""
+    sample_points: npt.NDArray[np.float32]
+    """``(H, W, n, 3)`` world points of the n highest-weight samples of each pixel (sorted by t)."""
+    sample_t: npt.NDArray[np.float32]
+    """``(H, W, n)`` their t (z-depth)."""
+    sample_weights: npt.NDArray[np.float32]
+    """``(H, W, n)`` their weights (0 where a pixel has fewer samples)."""
+
+
+@torch.no_grad()
+def render_rays(
+    field: NeuralField,
+    origins: npt.NDArray[np.float32],
+    directions: npt.NDArray[np.float32],
+    config: FieldConfig | None = None,
+    seed: int = 0,
+) -> RayRender:
+    """Render rays with no measured depth: coarse stratified pass, then a pass around the coarse depth.
+
+    Args:
+        field: The neural field.
+        origins: ``(R, 3)`` origins.
+        directions: ``(R, 3)`` directions with z = 1 in the camera frame (t = z-depth).
+        config: Settings (the field's when None).
+        seed: Seed of the sample jitter.
+
+    Returns:
+        The merged two-pass render of the rays (samples of both passes, sorted).
+    """
+    cfg = config or field.config
+    rc, sc = cfg.render, cfg.sampling
+    r = origins.shape[0]
+    t_max = np.full(r, sc.far, np.float32)
+    t, valid = sample_rays(field.voxel_map, origins, directions, t_max, None, rc.n_coarse, 0, seed=seed)
+    o_t = torch.from_numpy(origins)
+    d_t = torch.from_numpy(directions)
+    out = render_samples(field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=rc.n_fine == 0)
+    if rc.n_fine == 0:
+        return out
+    coarse = out.depth / out.accumulation.clamp_min(1e-6)
+    coarse = torch.where(out.accumulation > 0.5, coarse, torch.zeros_like(coarse)).cpu().numpy()
+    t2, v2 = sample_rays(
+        field.voxel_map, origins, directions, t_max, coarse, 0, rc.n_fine, rc.fine_band, seed=seed + 1
+    )
+    t_all = np.concatenate([t, t2], axis=1)
+    v_all = np.concatenate([valid, v2], axis=1)
+    key = np.where(v_all, t_all, np.inf)
+    order = np.argsort(key, axis=1, kind="stable")
+    t_all = np.take_along_axis(t_all, order, axis=1)
+    v_all = np.take_along_axis(v_all, order, axis=1)
+    return render_samples(field, o_t, d_t, torch.from_numpy(t_all), torch.from_numpy(v_all))
+
+
+@torch.no_grad()
+def render(
+    field: NeuralField,
+    pose: npt.ArrayLike,
+    K: npt.ArrayLike,
+    width: int,
+    height: int,
+    config: FieldConfig | None = None,
+) -> ImageRender:
+    """Render depth, color, accumulation and near-surface samples of a pinhole view, in bounded-memory chunks.
+
+    Args:
+        field: The neural field.
+        pose: ``(4, 4)`` camera-to-world (OpenCV).
+        K: ``(3, 3)`` intrinsics of a ``width x height`` image (scale them to render at another size).
+        width: Image width in pixels.
+        height: Image height in pixels.
+        config: Settings (the field's when None).
+
+    Returns:
+        The rendered view.
+    """
+    cfg = config or field.config
+    if int(width) <= 0 or int(height) <= 0:
+        raise ValueError(f"width, height: expected positive sizes, got {width} x {height}")
+    check_intrinsics(K)
+    width, height = int(width), int(height)
+    vv, uu = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    origins, dirs = pixel_rays(pose, K, uu.reshape(-1), vv.reshape(-1))
+    n = width * height
+    keep = cfg.render.keep_samples
+    depth = np.zeros(n, np.float32)
+    color = np.zeros((n, 3), np.float32)
+    acc = np.zeros(n, np.float32)
+    s_t = np.zeros((n, keep), np.float32)
+    s_w = np.zeros((n, keep), np.float32)
+    chunk = max(1, int(cfg.render.chunk_rays))
+    for c, s in enumerate(range(0, n, chunk)):
+        e = min(n, s + chunk)
+        out = render_rays(field, origins[s:e], dirs[s:e], cfg, seed=cfg.seed + 7919 * c)
+        depth[s:e] = out.depth.cpu().numpy()
+        color[s:e] = out.color.cpu().numpy()
+        acc[s:e] = out.accumulation.cpu().numpy()
+        k = min(keep, out.weights.shape[1])
+        top = torch.topk(out.weights, k, dim=1).indices.sort(dim=1).values
+        s_t[s:e, :k] = torch.gather(out.t, 1, top).cpu().numpy()
+        s_w[s:e, :k] = torch.gather(out.weights, 1, top).cpu().numpy()
+    pts = origins[:, None, :] + s_t[..., None] * dirs[:, None, :]
+    return ImageRender(
+        depth=depth.reshape(height, width),
+        color=color.reshape(height, width, 3),
+        accumulation=acc.reshape(height, width),
+        sample_points=pts.reshape(height, width, keep, 3).astype(np.float32),
+        sample_t=s_t.reshape(height, width, keep),
+        sample_weights=s_w.reshape(height, width, keep),
+    )

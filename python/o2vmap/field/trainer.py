@@ -1,0 +1,254 @@
+"""Online optimisation of the field: a few Adam steps per frame on the new frame plus a keyframe window."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from o2vmap.field.config import FieldConfig
+from o2vmap.field.losses import mapping_loss
+from o2vmap.field.model import NeuralField
+from o2vmap.field.rendering import ImageRender, render, render_samples
+from o2vmap.field.sampling import check_intrinsics, check_pose, pixel_rays, sample_rays
+
+
+@dataclass
+class _Keyframe:
+    """A stored frame: colors in [0, 1] and depth as flat arrays over its valid-depth pixels."""
+
+    pose: npt.NDArray[np.float64]
+    K: npt.NDArray[np.float64]
+    u: npt.NDArray[np.float32]
+    v: npt.NDArray[np.float32]
+    depth: npt.NDArray[np.float32]
+    rgb: npt.NDArray[np.float32]
+
+
+@dataclass
+class StepStats:
+    """What one :meth:`FieldTrainer.step` did."""
+
+    frame_index: int
+    """Index of this frame among the frames given to the trainer."""
+    iterations: int
+    """Adam steps run."""
+    loss: float
+    """Total loss of the last step."""
+    depth_loss: float
+    """Depth term of the last step (m^2)."""
+    color_loss: float
+    """Color term of the last step."""
+    new_voxels: int
+    """Base voxels allocated from this frame's depth."""
+    keyframe: bool
+    """Whether this frame became a keyframe."""
+    seconds: float
+    """Wall time of the step."""
+
+
+def _frame_arrays(frame: object | None, rgb: object, depth: object, pose: object, K: object) -> tuple:
+    """Take rgb, depth, pose, K from explicit arguments or from a frame object's attributes."""
+    if frame is not None:
+        rgb = frame.rgb if rgb is None else rgb
+        depth = frame.depth if depth is None else depth
+        pose = frame.pose if pose is None else pose
+        if K is None:
+            K = getattr(frame, "K", None)
+            if K is None and getattr(frame, "intrinsics", None) is not None:
+                intr = frame.intrinsics
+                K = getattr(intr, "K", None)
+                if K is None:
+                    K = [[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]]
+    for name, val in (("rgb", rgb), ("depth", depth), ("pose", pose), ("K", K)):
+        if val is None:
+            raise ValueError(f"{name}: missing (pass it or a frame with a '{name}' attribute)")
+    return rgb, depth, pose, K
+
+
+class FieldTrainer:
+    """Maps a stream of posed RGB-D frames into a :class:`NeuralField` on a core ``VoxelMap``.
+
+    Each :meth:`step` allocates the voxels where the frame's depth lands, grows the tables (Adam state carried
+    over), then runs ``iters_per_frame`` Adam steps on M rays: ``current_fraction`` of them from the new frame, the
+    rest from a window of keyframes (the newest plus random earlier ones). Pixels are drawn among those with valid
+    depth. Every choice is seeded by ``config.seed`` and the frame index.
+
+    Example:
+        >>> trainer = FieldTrainer(VoxelMap(voxel_size=0.16), FieldConfig())  # doctest: +SKIP
+        >>> stats = trainer.step(rgb=rgb, depth=depth, pose=pose, K=K)  # doctest: +SKIP
+        >>> view = trainer.render(pose, K, 160, 120)  # doctest: +SKIP
+    """
+
+    def __init__(self, voxel_map: object, config: FieldConfig | None = None) -> None:
+        """Create the field and its optimizer.
+
+        Args:
+            voxel_map: The core ``o2vmap._core.VoxelMap`` (shared with the rest of the mapper).
+            config: Settings (defaults when None).
+        """
+        self.config = config or FieldConfig()
+        self.voxel_map = voxel_map
+        self.field = NeuralField(voxel_map, self.config)
+        oc = self.config.optim
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": list(self.field.tables.parameters()), "lr": oc.lr_tables},
+                {
+                    "params": [p for n, p in self.field.named_parameters() if not n.startswith("tables.")],
+                    "lr": oc.lr_decoders,
+                },
+            ]
+        )
+        self.keyframes: list[_Keyframe] = []
+        self.frames_seen = 0
+        self.total_iterations = 0
+
+    def step(
+        self,
+        frame: object | None = None,
+        *,
+        rgb: npt.ArrayLike | None = None,
+        depth: npt.ArrayLike | None = None,
+        pose: npt.ArrayLike | None = None,
+        K: npt.ArrayLike | None = None,
+        iterations: int | None = None,
+    ) -> StepStats:
+        """Integrate one frame: allocate voxels, grow tables, run the Adam steps.
+
+        Args:
+            frame: Any object with ``rgb``, ``depth``, ``pose`` and ``K`` (or ``intrinsics`` with fx, fy, cx, cy)
+                attributes; explicit keyword arrays override its attributes.
+            rgb: ``(H, W, 3)`` uint8 (or float in [0, 1]) colors.
+            depth: ``(H, W)`` float depth in meters, 0 / NaN = no measurement.
+            pose: ``(4, 4)`` camera-to-world (OpenCV).
+            K: ``(3, 3)`` intrinsics.
+            iterations: Adam steps for this frame (default: ``first_frame_iters`` then ``iters_per_frame``).
+
+        Returns:
+            What the step did.
+        """
+        t0 = time.perf_counter()
+        rgb, depth, pose, K = _frame_arrays(frame, rgb, depth, pose, K)
+        kf = self._prepare(rgb, depth, pose, K)
+        oc = self.config.optim
+        index = self.frames_seen
+        new_vox = self._allocate(kf)
+        self.field.sync_tables(self.optimizer)
+        is_key = index % max(1, oc.keyframe_every) == 0
+        if iterations is None:
+            iterations = oc.first_frame_iters if index == 0 else oc.iters_per_frame
+        stats = {"total": float("nan"), "depth": float("nan"), "color": float("nan")}
+        rng = np.random.default_rng([self.config.seed, index])
+        for it in range(int(iterations)):
+            stats = self._iteration(kf, rng, seed=(self.config.seed * 1_000_003 + self.total_iterations) % 2**31)
+            self.total_iterations += 1
+            del it
+        if is_key:
+            self.keyframes.append(kf)
+            if len(self.keyframes) > oc.max_keyframes:
+                self.keyframes.pop(0)
+        self.frames_seen += 1
+        return StepStats(
+            frame_index=index,
+            iterations=int(iterations),
+            loss=stats["total"],
+            depth_loss=stats["depth"],
+            color_loss=stats["color"],
+            new_voxels=new_vox,
+            keyframe=is_key,
+            seconds=time.perf_counter() - t0,
+        )
+
+    def render(self, pose: npt.ArrayLike, K: npt.ArrayLike, width: int, height: int) -> ImageRender:
+        """Render a view of the current field (see :func:`o2vmap.field.rendering.render`)."""
+        return render(self.field, pose, K, width, height, self.config)
+
+    # ---- internals ----
+
+    def _prepare(self, rgb: object, depth: object, pose: object, K: object) -> _Keyframe:
+        """Validate a frame and keep its valid-depth pixels."""
+        T = check_pose(pose)
+        Km = check_intrinsics(K)
+        d = np.asarray(depth, dtype=np.float32)
+        if d.ndim != 2 or d.size == 0:
+            raise ValueError(f"depth: expected a non-empty (H, W) array, got shape {d.shape}")
+        c = np.asarray(rgb)
+        if c.shape != (*d.shape, 3):
+            raise ValueError(f"rgb: expected shape {(*d.shape, 3)} to match depth, got {c.shape}")
+        c = c.astype(np.float32) / 255.0 if c.dtype == np.uint8 else c.astype(np.float32)
+        ok = np.isfinite(d) & (d > self.config.sampling.near) & (d < self.config.sampling.far)
+        if not ok.any():
+            raise ValueError("depth: the frame has no valid depth pixel (empty frame)")
+        v, u = np.nonzero(ok)
+        return _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), d[v, u], c[v, u])
+
+    def _allocate(self, kf: _Keyframe) -> int:
+        """Allocate base voxels at the back-projected depth (every allocate_stride-th pixel in u and v)."""
+        stride = max(1, self.config.optim.allocate_stride)
+        sel = (kf.u.astype(np.int64) % stride == 0) & (kf.v.astype(np.int64) % stride == 0)
+        if not sel.any():
+            sel[:] = True
+        o, d = pixel_rays(kf.pose, kf.K, kf.u[sel], kf.v[sel])
+        pts = o + d * kf.depth[sel, None]
+        return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32)))
+
+    def _batch(self, kf: _Keyframe, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """Draw M pixels: from the current frame and from the keyframe window."""
+        sc, oc = self.config.sampling, self.config.optim
+        m = int(sc.num_rays)
+        sources: list[tuple[_Keyframe, int]] = []
+        if self.keyframes and oc.window > 0:
+            m_cur = int(round(m * sc.current_fraction))
+            n_win = min(oc.window, len(self.keyframes))
+            picks = [len(self.keyframes) - 1]
+            if n_win > 1 and len(self.keyframes) > 1:
+                others = rng.choice(len(self.keyframes) - 1, size=n_win - 1, replace=False)
+                picks += [int(i) for i in others]
+            per = np.full(len(picks), (m - m_cur) // len(picks))
+            per[: (m - m_cur) - per.sum()] += 1
+            sources = [(kf, m_cur)] + [(self.keyframes[i], int(n)) for i, n in zip(picks, per, strict=True)]
+        else:
+            sources = [(kf, m)]
+        orig, dirs, dep, col = [], [], [], []
+        for src, n in sources:
+            if n <= 0:
+                continue
+            idx = rng.integers(0, src.depth.shape[0], size=n)
+            o, d = pixel_rays(src.pose, src.K, src.u[idx], src.v[idx])
+            orig.append(o)
+            dirs.append(d)
+            dep.append(src.depth[idx])
+            col.append(src.rgb[idx])
+        return np.concatenate(orig), np.concatenate(dirs), np.concatenate(dep), np.concatenate(col)
+
+    def _iteration(self, kf: _Keyframe, rng: np.random.Generator, seed: int) -> dict[str, float]:
+        """One Adam step on a fresh batch of rays."""
+        sc = self.config.sampling
+        origins, dirs, depth, color = self._batch(kf, rng)
+        t_max = (depth + sc.truncation).astype(np.float32)
+        t, valid = sample_rays(
+            self.voxel_map, origins, dirs, t_max, depth, sc.n_stratified, sc.n_surface, sc.surface_band, seed=seed
+        )
+        out = render_samples(
+            self.field,
+            torch.from_numpy(origins),
+            torch.from_numpy(dirs),
+            torch.from_numpy(t),
+            torch.from_numpy(valid),
+        )
+        dev = self.field.device
+        loss, parts = mapping_loss(
+            out.depth,
+            out.color,
+            torch.from_numpy(depth).to(dev),
+            torch.from_numpy(color).to(dev),
+            self.config.optim.lambda_color,
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return parts
