@@ -26,8 +26,10 @@ def test_growth_keeps_rows_and_adam_state():
         opt.step()
     old_geo = tables.geometry.detach().clone()
     old_col = tables.color.detach().clone()
-    old_state = {k: {n: v.clone() if torch.is_tensor(v) else v for n, v in opt.state[p].items()}
-                 for k, p in (("g", tables.geometry), ("c", tables.color))}
+    old_state = {
+        k: {n: v.clone() if torch.is_tensor(v) else v for n, v in opt.state[p].items()}
+        for k, p in (("g", tables.geometry), ("c", tables.color))
+    }
     assert tables.grow(20, opt)
     assert tables.capacity == 32  # 8 -> 16 -> 32
     assert not tables.grow(32, opt)
@@ -85,6 +87,7 @@ def test_field_grows_with_map_and_is_deterministic():
         vm.allocate_points(pts)
         occ, col = f(torch.from_numpy(pts))
         return f, occ, col
+
     f1, o1, c1 = make()
     _, o2, c2 = make()
     assert f1.tables.capacity >= f1.voxel_map.num_corners

@@ -1,7 +1,9 @@
 """Neural implicit geometry and color field on the sparse voxel map (torch).
 
-Corner feature tables indexed by the core's corner ids, decoded by small MLPs into occupancy and color, rendered
-along rays with ``w_i = o_i prod_{j<i} (1 - o_j)``, optimised online by :class:`FieldTrainer`, meshed by marching
+Corner feature tables indexed by the core's corner ids, decoded by small MLPs into occupancy and color,
+rendered
+along rays with ``w_i = o_i prod_{j<i} (1 - o_j)``, optimised online by :class:`FieldTrainer`, meshed by
+marching
 cubes inside the allocated voxels.
 """
 

@@ -1,8 +1,10 @@
-"""Settings of the neural implicit field: tables, encodings, decoders, sampling, optimisation, rendering, meshing.
+"""Settings of the neural implicit field: tables, encoding, decoders, sampling, optimisation, meshing.
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: on the 2-core
-development machine it maps the 7-Scenes 640x480 stream (every 2nd frame) at >= 2 mapped frames per second with
-``iters_per_frame = 6`` Adam steps of ``num_rays = 1024`` rays, 12 stratified + 8 near-surface samples per ray.
+development machine it maps the 7-Scenes 640x480 stream (every 2nd frame) at >= 2 mapped frames per second
+with
+``iters_per_frame = 6`` Adam steps of ``num_rays = 1024`` rays, 12 stratified + 8 near-surface samples per
+ray.
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096) for better maps.
 """
 
@@ -21,7 +23,8 @@ class TableConfig:
     initial_capacity: int = 1024
     """Rows allocated at first; capacity doubles whenever the map has more corners."""
     init_std: float = 0.01
-    """New rows start as N(0, init_std^2) drawn from a generator seeded by the field seed and the row index."""
+    """New rows start as N(0, init_std^2) drawn from a generator seeded by the field seed and the row
+    index."""
 
 
 @dataclass
@@ -79,10 +82,10 @@ class RenderConfig:
 
     n_coarse: int = 32
     """Stratified samples over the voxel intervals in the first pass."""
-    n_fine: int = 16
-    """Samples around the first pass's depth (a second pass); 0 = single pass."""
-    fine_band: float = 0.04
-    """Relative half width of the second pass band around the coarse depth."""
+    two_pass: bool = True
+    """True: a second pass with the training distribution (SamplingConfig: n_stratified over the voxels up to
+    coarse depth + truncation, n_surface in the surface band) around the coarse depth; False: the coarse
+    pass only."""
     chunk_rays: int = 8192
     """Rays per chunk (bounds memory at any resolution)."""
     keep_samples: int = 4

@@ -1,4 +1,4 @@
-"""Mesh extraction: occupancy on a grid inside allocated voxels, marching cubes, colors from f_c, binary PLY."""
+"""Mesh extraction: occupancy on a grid in allocated voxels, marching cubes, f_c colors, binary PLY."""
 
 from __future__ import annotations
 
@@ -31,8 +31,10 @@ class Mesh:
 def extract_mesh(field: NeuralField, config: MeshConfig | None = None) -> Mesh:
     """Marching cubes of the occupancy at ``config.level`` over the allocated voxels.
 
-    A grid of step ``voxel_size / subdivisions`` covers the allocated voxels' bounding box; the field is evaluated
-    (in chunks) only at grid points inside allocated voxels, other points count as empty, and cubes are computed
+    A grid of step ``voxel_size / subdivisions`` covers the allocated voxels' bounding box; the field is
+    evaluated
+    (in chunks) only at grid points inside allocated voxels, other points count as empty, and cubes are
+    computed
     only where the grid point is inside an allocated voxel.
 
     Args:

@@ -1,4 +1,4 @@
-"""The field: corner tables + positional encoding + decoders, queried at world points of the sparse voxel map."""
+"""The field: corner tables + positional encoding + decoders, queried at world points of the voxel map."""
 
 from __future__ import annotations
 
@@ -45,11 +45,11 @@ class NeuralField(torch.nn.Module):
         self.to(self.device)
 
     def sync_tables(self, optimizer: torch.optim.Optimizer | None = None) -> bool:
-        """Grow the tables to the map's corner count, carrying ``optimizer``'s state over. True if they grew."""
+        """Grow the tables to the map's corner count, carrying ``optimizer``'s state; True if they grew."""
         return self.tables.grow(int(self.voxel_map.num_corners), optimizer)
 
     def lookup(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Core trilinear lookup of ``(P, 3)`` points: ``(corner_ids (P,8), weights (P,8), valid (P,))`` on device."""
+        """Core trilinear lookup of ``(P, 3)`` points: ``(corner_ids (P,8), weights (P,8), valid (P,))``."""
         pts = np.ascontiguousarray(points.detach().to("cpu", torch.float32).numpy())
         ids, weights, valid = self.voxel_map.corner_lookup(pts)
         dev = self.device

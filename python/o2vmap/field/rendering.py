@@ -137,20 +137,29 @@ def render_rays(
     t, valid = sample_rays(field.voxel_map, origins, directions, t_max, None, rc.n_coarse, 0, seed=seed)
     o_t = torch.from_numpy(origins)
     d_t = torch.from_numpy(directions)
-    out = render_samples(field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=rc.n_fine == 0)
-    if rc.n_fine == 0:
+    out = render_samples(
+        field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=not rc.two_pass
+    )
+    if not rc.two_pass:
         return out
     coarse = out.depth / out.accumulation.clamp_min(1e-6)
-    coarse = torch.where(out.accumulation > 0.5, coarse, torch.zeros_like(coarse)).cpu().numpy()
-    t2, v2 = sample_rays(
-        field.voxel_map, origins, directions, t_max, coarse, 0, rc.n_fine, rc.fine_band, seed=seed + 1
+    hit = (out.accumulation > 0.5).cpu().numpy()
+    coarse = np.where(hit, coarse.cpu().numpy(), 0.0).astype(np.float32)
+    # final pass: the training distribution (stratified + near-surface) around the coarse depth, so
+    # occupancies
+    # are integrated as they were fitted
+    t_end = np.where(hit, coarse + sc.truncation, sc.far).astype(np.float32)
+    t_all, v_all = sample_rays(
+        field.voxel_map,
+        origins,
+        directions,
+        t_end,
+        coarse,
+        sc.n_stratified,
+        sc.n_surface,
+        sc.surface_band,
+        seed=seed + 1,
     )
-    t_all = np.concatenate([t, t2], axis=1)
-    v_all = np.concatenate([valid, v2], axis=1)
-    key = np.where(v_all, t_all, np.inf)
-    order = np.argsort(key, axis=1, kind="stable")
-    t_all = np.take_along_axis(t_all, order, axis=1)
-    v_all = np.take_along_axis(v_all, order, axis=1)
     return render_samples(field, o_t, d_t, torch.from_numpy(t_all), torch.from_numpy(v_all))
 
 

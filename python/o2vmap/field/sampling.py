@@ -1,7 +1,8 @@
 """Rays from pixels and poses, and samples along them inside the voxels each ray crosses.
 
 Camera rays use ``d_cam = K^-1 [u, v, 1]`` (z = 1 in the camera frame), so the ray parameter ``t`` equals the
-z-depth and measured depth plugs in directly. Pixel ``(u, v)`` is the pixel whose center is at ``(u, v)`` (OpenCV).
+z-depth and measured depth plugs in directly. Pixel ``(u, v)`` is the pixel whose center is at ``(u, v)``
+(OpenCV).
 Sampling calls the core's ``VoxelMap.sample_rays`` when the extension has it, otherwise the plain reference
 :func:`o2vmap.reference.field.sample_rays_reference` (same contract, slower).
 """

@@ -1,4 +1,4 @@
-"""Growable per-corner feature tables indexed by the core's stable corner ids, with Adam state carried over."""
+"""Growable per-corner feature tables indexed by the core's stable corner ids, Adam state carried over."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ _ROW_SEED_STRIDE = 1_000_003
 def _init_rows(start: int, stop: int, dim: int, std: float, seed: int) -> torch.Tensor:
     """Deterministic initial values of rows ``start..stop``, independent of the growth path.
 
-    Rows are drawn in doubling blocks ``[0, c0), [c0, 2 c0), [2 c0, 4 c0), ...`` (``start`` and ``stop`` are block
+    Rows are drawn in doubling blocks ``[0, c0), [c0, 2 c0), [2 c0, 4 c0), ...`` (``start`` and ``stop``
+    are block
     bounds), each from a generator seeded by the seed and the block start.
     """
     blocks = []
@@ -28,7 +29,8 @@ def _init_rows(start: int, stop: int, dim: int, std: float, seed: int) -> torch.
 class CornerTables(torch.nn.Module):
     """Geometry and color feature tables, one row per corner id, grown in doubling capacity blocks.
 
-    Rows beyond the map's current corner count exist (capacity) but are never indexed. Growing replaces the two
+    Rows beyond the map's current corner count exist (capacity) but are never indexed. Growing replaces the
+    two
     parameters by larger ones holding the same leading rows; :meth:`grow` also carries the Adam moments of an
     optimizer over to the new parameters, so existing rows keep their optimisation state.
 
@@ -73,7 +75,8 @@ class CornerTables(torch.nn.Module):
         Args:
             num_rows: Rows needed (the map's corner count).
             optimizer: An optimizer holding :attr:`geometry` / :attr:`color`; its parameter references and
-                per-parameter state (``exp_avg``, ``exp_avg_sq``, ... padded with zeros) move to the new tensors.
+                per-parameter state (``exp_avg``, ``exp_avg_sq``, ... padded with zeros) move to the new
+                tensors.
 
         Returns:
             True when the tables grew.
@@ -95,7 +98,9 @@ class CornerTables(torch.nn.Module):
             setattr(self, name, new)
         return True
 
-    def interpolate(self, corner_ids: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def interpolate(
+        self, corner_ids: torch.Tensor, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Trilinear features of points from their 8 corners.
 
         Args:
@@ -108,7 +113,8 @@ class CornerTables(torch.nn.Module):
         ids = corner_ids.clamp_min(0)
         if ids.numel() and int(ids.max()) >= self.capacity:
             raise ValueError(
-                f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity} (call grow first)"
+                f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity} "
+                " (call grow first)"
             )
         w = weights.to(self.geometry.dtype)
         # one embedding_bag over both tables: weighted sum of 8 rows without materialising (P, 8, C)
@@ -129,7 +135,9 @@ def _move_param_state(optimizer: torch.optim.Optimizer, old: torch.Tensor, new: 
     moved = {}
     for key, value in state.items():
         if torch.is_tensor(value) and value.shape == old.shape:
-            pad = torch.zeros(new.shape[0] - old.shape[0], *old.shape[1:], dtype=value.dtype, device=value.device)
+            pad = torch.zeros(
+                new.shape[0] - old.shape[0], *old.shape[1:], dtype=value.dtype, device=value.device
+            )
             moved[key] = torch.cat([value, pad], dim=0)
         else:
             moved[key] = value

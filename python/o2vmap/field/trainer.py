@@ -73,8 +73,10 @@ class FieldTrainer:
     """Maps a stream of posed RGB-D frames into a :class:`NeuralField` on a core ``VoxelMap``.
 
     Each :meth:`step` allocates the voxels where the frame's depth lands, grows the tables (Adam state carried
-    over), then runs ``iters_per_frame`` Adam steps on M rays: ``current_fraction`` of them from the new frame, the
-    rest from a window of keyframes (the newest plus random earlier ones). Pixels are drawn among those with valid
+    over), then runs ``iters_per_frame`` Adam steps on M rays: ``current_fraction`` of them from the new
+    frame, the
+    rest from a window of keyframes (the newest plus random earlier ones). Pixels are drawn among those
+    with valid
     depth. Every choice is seeded by ``config.seed`` and the frame index.
 
     Example:
@@ -120,7 +122,8 @@ class FieldTrainer:
         """Integrate one frame: allocate voxels, grow tables, run the Adam steps.
 
         Args:
-            frame: Any object with ``rgb``, ``depth``, ``pose`` and ``K`` (or ``intrinsics`` with fx, fy, cx, cy)
+            frame: Any object with ``rgb``, ``depth``, ``pose`` and ``K`` (or ``intrinsics`` with fx, fy,
+            cx, cy)
                 attributes; explicit keyword arrays override its attributes.
             rgb: ``(H, W, 3)`` uint8 (or float in [0, 1]) colors.
             depth: ``(H, W)`` float depth in meters, 0 / NaN = no measurement.
@@ -144,7 +147,9 @@ class FieldTrainer:
         stats = {"total": float("nan"), "depth": float("nan"), "color": float("nan")}
         rng = np.random.default_rng([self.config.seed, index])
         for it in range(int(iterations)):
-            stats = self._iteration(kf, rng, seed=(self.config.seed * 1_000_003 + self.total_iterations) % 2**31)
+            stats = self._iteration(
+                kf, rng, seed=(self.config.seed * 1_000_003 + self.total_iterations) % 2**31
+            )
             self.total_iterations += 1
             del it
         if is_key:
@@ -231,7 +236,15 @@ class FieldTrainer:
         origins, dirs, depth, color = self._batch(kf, rng)
         t_max = (depth + sc.truncation).astype(np.float32)
         t, valid = sample_rays(
-            self.voxel_map, origins, dirs, t_max, depth, sc.n_stratified, sc.n_surface, sc.surface_band, seed=seed
+            self.voxel_map,
+            origins,
+            dirs,
+            t_max,
+            depth,
+            sc.n_stratified,
+            sc.n_surface,
+            sc.surface_band,
+            seed=seed,
         )
         out = render_samples(
             self.field,

@@ -1,6 +1,7 @@
 """Plain references for the field: ray sampling over allocated voxels and volume-rendering weights.
 
-They define the contracts that the fast paths (the core's ``sample_rays``, the batched renderer) are tested against.
+They define the contracts that the fast paths (the core's ``sample_rays``, the batched renderer) are tested
+against.
 """
 
 from __future__ import annotations
@@ -23,11 +24,13 @@ def sample_rays_reference(
     jitter: bool = True,
     substeps: int = 4,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
-    """Reference of ``VoxelMap.sample_rays`` by dense marching (cells of voxel_size / substeps along each ray).
+    """Reference of ``VoxelMap.sample_rays`` by dense marching (cells of voxel_size / substeps along rays).
 
-    The occupied length of each ray (cells whose center lies in an allocated voxel, over ``[0, t_max]``) is cut into
+    The occupied length of each ray (cells whose center lies in an allocated voxel, over ``[0, t_max]``) is
+    cut into
     ``n_stratified`` equal strata, one sample in each (inverse CDF); ``n_surface`` stratified samples cover
-    ``[(1 - band) d, (1 + band) d]`` where ``d`` is a positive finite depth and are valid inside allocated voxels.
+    ``[(1 - band) d, (1 + band) d]`` where ``d`` is a positive finite depth and are valid inside allocated
+    voxels.
 
     Returns:
         ``(t (R, k + j), valid (R, k + j))``: valid samples first, ascending; invalid ones hold ``t_max``.
@@ -65,7 +68,9 @@ def sample_rays_reference(
         has_d = np.isfinite(d) & (d > 0)
         d0 = np.where(has_d, d, 0.0)
         off = rng.random((e - s, j)) if jitter else np.full((e - s, j), 0.5)
-        t_srf = d0[:, None] * (1 - surface_band + 2 * surface_band * (np.arange(j)[None, :] + off) / max(j, 1))
+        t_srf = d0[:, None] * (
+            1 - surface_band + 2 * surface_band * (np.arange(j)[None, :] + off) / max(j, 1)
+        )
         p_srf = origins[s:e, None, :] + t_srf[..., None] * directions[s:e, None, :]
         in_vox = voxel_map.base_of_points(np.ascontiguousarray(p_srf.reshape(-1, 3), dtype=np.float32))
         v_srf = has_d[:, None] & (in_vox.reshape(e - s, j) >= 0) & (t_srf <= t_max64[s:e, None])

@@ -1,0 +1,210 @@
+"""``o2vmap bench field``: the neural field on 7-Scenes kitchen frames against a 2 cm TSDF peer.
+
+Every ``--stride``-th of frames ``0 .. --frames - 1`` is mapped (FieldTrainer, default CPU preset); frames
+``--heldout-first .. --heldout-first + --heldout - 1`` (default 101-110) are held out. On each held-out
+frame the field
+is rendered at 1/``--eval-scale`` resolution (the intrinsics scaled so each rendered pixel is the ray of
+full-res pixel
+``(s u, s v)``), and compared with that frame's measured depth and color:
+
+- ``depth_l1_m``: mean |rendered - measured| over pixels with measured depth (a pixel rendered with no
+surface counts
+  as depth 0, so holes are not hidden);
+- ``psnr_db``: color PSNR over all evaluated pixels (colors in [0, 1]);
+- ``tsdf_depth_l1_m``: the same depth L1 for an Open3D ScalableTSDFVolume (voxel 2 cm, truncation 8 cm)
+integrated from
+  the same mapped frames, its marching-cubes mesh ray cast at the same pixels;
+- ``mapping_fps``: mapped frames / seconds inside ``FieldTrainer.step`` (frame decoding excluded);
+  ``iters_per_s``: Adam steps / the same seconds.
+
+Prints one JSON object with ``--json`` (details go to stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+_FX = _FY = 585.0
+_CX, _CY = 320.0, 240.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the benchmark's options."""
+    default = Path(os.environ.get("O2V_DATA", "/work/shared/data")) / "7scenes-kitchen"
+    parser.add_argument("--data", type=Path, default=default, help="7-Scenes folder (frame-XXXXXX.*)")
+    parser.add_argument("--frames", type=int, default=100, help="map among frames 0 .. frames-1")
+    parser.add_argument("--stride", type=int, default=2, help="map every stride-th frame")
+    parser.add_argument("--heldout-first", type=int, default=101, help="first held-out frame")
+    parser.add_argument("--heldout", type=int, default=10, help="number of held-out frames")
+    parser.add_argument(
+        "--eval-scale", type=int, default=4, help="render held-out views at 1/scale resolution"
+    )
+    parser.add_argument("--iters", type=int, default=None, help="Adam steps per frame (default: the preset)")
+    parser.add_argument("--rays", type=int, default=None, help="rays per step (default: the preset)")
+    parser.add_argument("--device", default="cpu", help="torch device")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch and core threads (1: the machine is shared)"
+    )
+    parser.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF peer")
+    parser.add_argument("--mesh", type=Path, default=None, help="also write the field's mesh to this PLY")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def load_frame(
+    root: Path, index: int
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float64]]:
+    """Read a 7-Scenes frame: rgb (H, W, 3) uint8, depth (H, W) m (0 = none), pose (4, 4) cam-to-world."""
+    import cv2
+
+    stem = root / f"frame-{index:06d}"
+    bgr = cv2.imread(str(stem) + ".color.jpg", cv2.IMREAD_COLOR)
+    raw = cv2.imread(str(stem) + ".depth.png", cv2.IMREAD_UNCHANGED)
+    if bgr is None or raw is None:
+        raise FileNotFoundError(f"frame {index}: cannot read {stem}.color.jpg / .depth.png")
+    depth = raw.astype(np.float32) / 1000.0
+    depth[(raw == 0) | (raw == 65535)] = 0.0
+    pose = np.loadtxt(str(stem) + ".pose.txt", dtype=np.float64).reshape(4, 4)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth, pose
+
+
+def _intrinsics(scale: int = 1) -> npt.NDArray[np.float64]:
+    """K of the 640x480 images, or of the 1/scale grid of pixels (s u, s v)."""
+    return np.array([[_FX / scale, 0, _CX / scale], [0, _FY / scale, _CY / scale], [0, 0, 1]])
+
+
+def _depth_l1(pred: npt.NDArray[np.float32], gt: npt.NDArray[np.float32]) -> tuple[float, float]:
+    """Mean |pred - gt| over gt > 0 (non-finite pred counts as 0), and the share of those with pred > 0."""
+    ok = gt > 0
+    p = np.where(np.isfinite(pred), pred, 0.0)[ok]
+    return float(np.abs(p - gt[ok]).mean()), float((p > 0).mean())
+
+
+def _tsdf_depths(
+    frames: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float64]]],
+    eval_poses: list[npt.NDArray[np.float64]],
+    scale: int,
+) -> tuple[list[npt.NDArray[np.float32]], float]:
+    """Integrate a 2 cm TSDF with Open3D and ray cast its mesh at the eval poses (z-depth per pixel)."""
+    import open3d as o3d
+
+    t0 = time.perf_counter()
+    vol = o3d.pipelines.integration.ScalableTSDFVolume(
+        voxel_length=0.02, sdf_trunc=0.08, color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8
+    )
+    intr = o3d.camera.PinholeCameraIntrinsic(640, 480, _FX, _FY, _CX, _CY)
+    for rgb, depth, pose in frames:
+        img = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb)),
+            o3d.geometry.Image(np.ascontiguousarray(depth)),
+            depth_scale=1.0,
+            depth_trunc=6.0,
+            convert_rgb_to_intensity=False,
+        )
+        vol.integrate(img, intr, np.linalg.inv(pose))
+    mesh = vol.extract_triangle_mesh()
+    seconds = time.perf_counter() - t0
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    from o2vmap.field.sampling import pixel_rays
+
+    h, w = 480 // scale, 640 // scale
+    vv, uu = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    out = []
+    for pose in eval_poses:
+        o, d = pixel_rays(pose, _intrinsics(scale), uu.reshape(-1), vv.reshape(-1))
+        norm = np.linalg.norm(d, axis=1, keepdims=True)
+        rays = np.concatenate([o, d / norm], axis=1).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        z = np.where(np.isfinite(hit), hit / norm[:, 0], 0.0).astype(np.float32)
+        out.append(z.reshape(h, w))
+    return out, seconds
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark; returns the exit code."""
+    import torch
+
+    from o2vmap import _core
+    from o2vmap.field import FieldConfig, FieldTrainer
+
+    root = Path(args.data)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--data: 7-Scenes folder not found at {root} (set O2V_DATA)")
+    if args.stride < 1 or args.frames < 1 or args.eval_scale < 1:
+        raise ValueError("--stride, --frames, --eval-scale: expected positive integers")
+    torch.set_num_threads(max(1, args.threads))
+    _core.set_num_threads(max(1, args.threads))
+    cfg = FieldConfig(device=args.device)
+    if args.iters is not None:
+        cfg.optim.iters_per_frame = args.iters
+    if args.rays is not None:
+        cfg.sampling.num_rays = args.rays
+    vmap = _core.VoxelMap(voxel_size=0.16)
+    trainer = FieldTrainer(vmap, cfg)
+    K = _intrinsics()
+    mapped = []
+    step_seconds = 0.0
+    iters = 0
+    t_all = time.perf_counter()
+    for i in range(0, args.frames, args.stride):
+        rgb, depth, pose = load_frame(root, i)
+        stats = trainer.step(rgb=rgb, depth=depth, pose=pose, K=K)
+        step_seconds += stats.seconds
+        iters += stats.iterations
+        mapped.append((rgb, depth, pose))
+        print(
+            f"frame {i:4d}: loss {stats.loss:.4f} depth {stats.depth_loss:.4f} color {stats.color_loss:.4f} "
+            f"+{stats.new_voxels} voxels {stats.seconds * 1000:.0f} ms",
+            file=sys.stderr,
+        )
+    wall = time.perf_counter() - t_all
+    s = args.eval_scale
+    held = [load_frame(root, i) for i in range(args.heldout_first, args.heldout_first + args.heldout)]
+    l1s, covs, psnrs = [], [], []
+    t0 = time.perf_counter()
+    for rgb, depth, pose in held:
+        view = trainer.render(pose, _intrinsics(s), 640 // s, 480 // s)
+        l1, cov = _depth_l1(view.depth, depth[::s, ::s])
+        l1s.append(l1)
+        covs.append(cov)
+        mse = float(((view.color - rgb[::s, ::s].astype(np.float32) / 255.0) ** 2).mean())
+        psnrs.append(-10.0 * np.log10(max(mse, 1e-12)))
+    render_s = time.perf_counter() - t0
+    result = {
+        "mapping_fps": len(mapped) / step_seconds,
+        "iters_per_s": iters / step_seconds,
+        "depth_l1_m": float(np.mean(l1s)),
+        "psnr_db": float(np.mean(psnrs)),
+        "tsdf_depth_l1_m": None,
+        "frames": len(mapped),
+    }
+    print(
+        f"field: {vmap.num_base_voxels} voxels, {vmap.num_corners} corners, stream wall {wall:.1f} s, "
+        f"render {render_s / len(held):.2f} s/view at {640 // s}x{480 // s}, coverage {np.mean(covs):.3f}",
+        file=sys.stderr,
+    )
+    if not args.no_tsdf:
+        depths, tsdf_s = _tsdf_depths(mapped, [p for _, _, p in held], s)
+        t_l1, t_cov = zip(
+            *(_depth_l1(d, h[1][::s, ::s]) for d, h in zip(depths, held, strict=True)), strict=True
+        )
+        result["tsdf_depth_l1_m"] = float(np.mean(t_l1))
+        print(f"tsdf: integrate+mesh {tsdf_s:.1f} s, coverage {np.mean(t_cov):.3f}", file=sys.stderr)
+    if args.mesh is not None:
+        from o2vmap.field.mesh import extract_mesh, write_ply
+
+        write_ply(args.mesh, extract_mesh(trainer.field))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k}: {v}")
+    return 0

@@ -1,0 +1,107 @@
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from o2vmap import _core
+from o2vmap.field import FieldConfig, FieldTrainer
+
+W, H = 40, 30
+K = np.array([[30.0, 0, 20], [0, 30, 15], [0, 0, 1]])
+PLANE_Z = 1.0
+
+
+def _frame(x: float) -> SimpleNamespace:
+    pose = np.eye(4)
+    pose[0, 3] = x
+    vv, uu = np.mgrid[0:H, 0:W]
+    wx = x + (uu - 20) / 30 * PLANE_Z
+    rgb = np.stack(
+        [0.5 + 0.4 * np.sin(8 * wx), 0.5 + 0.4 * np.cos(6 * (vv - 15) / 30), np.full_like(wx, 0.3)], -1
+    )
+    return SimpleNamespace(
+        rgb=(rgb * 255).astype(np.uint8), depth=np.full((H, W), PLANE_Z, np.float32), pose=pose, K=K
+    )
+
+
+@pytest.fixture(scope="module")
+def plane_trainer() -> FieldTrainer:
+    torch.set_num_threads(1)
+    _core.set_num_threads(1)
+    cfg = FieldConfig(seed=0)
+    cfg.sampling.num_rays = 256
+    cfg.optim.first_frame_iters = 80
+    trainer = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+    for i in range(12):
+        trainer.step(_frame(0.02 * i), iterations=None if i == 0 else 8)
+    return trainer
+
+
+def test_trained_plane_renders_its_depth(plane_trainer):
+    view = plane_trainer.render(_frame(0.1).pose, K, W, H)
+    assert view.depth.shape == (H, W) and view.color.shape == (H, W, 3) and view.accumulation.shape == (H, W)
+    err = np.abs(view.depth - PLANE_Z)
+    assert np.median(err) < 0.02, f"median depth error {np.median(err):.4f} m"
+    assert np.median(view.accumulation) > 0.95
+    k = plane_trainer.config.render.keep_samples
+    assert view.sample_points.shape == (H, W, k, 3) and view.sample_weights.shape == (H, W, k)
+    # the kept samples are the ones near the surface
+    near = np.abs(view.sample_t - PLANE_Z) < 0.1
+    assert (view.sample_weights * near).sum() > 0.9 * view.sample_weights.sum()
+    psnr = -10 * np.log10(((view.color - _frame(0.1).rgb / 255.0) ** 2).mean())
+    assert psnr > 18
+
+
+def test_trainer_keyframes_and_stats(plane_trainer):
+    assert plane_trainer.frames_seen == 12
+    assert len(plane_trainer.keyframes) == 3  # frames 0, 5, 10
+    assert plane_trainer.field.tables.capacity >= plane_trainer.voxel_map.num_corners
+
+
+def test_trainer_is_deterministic():
+    def run() -> np.ndarray:
+        cfg = FieldConfig(seed=5)
+        cfg.sampling.num_rays = 64
+        tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+        tr.step(_frame(0.0), iterations=3)
+        tr.step(_frame(0.05), iterations=2)
+        return tr.field.tables.geometry.detach().numpy().copy()
+
+    np.testing.assert_array_equal(run(), run())
+
+
+def test_bad_inputs_raise_naming_the_argument():
+    tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), FieldConfig())
+    f = _frame(0.0)
+    with pytest.raises(ValueError, match="rgb"):
+        tr.step(rgb=f.rgb[:, :, :2], depth=f.depth, pose=f.pose, K=K)
+    with pytest.raises(ValueError, match="depth"):
+        tr.step(rgb=f.rgb, depth=f.depth[0], pose=f.pose, K=K)
+    bad_pose = f.pose.copy()
+    bad_pose[1, 3] = np.nan
+    with pytest.raises(ValueError, match="pose"):
+        tr.step(rgb=f.rgb, depth=f.depth, pose=bad_pose, K=K)
+    with pytest.raises(ValueError, match="pose"):
+        tr.step(rgb=f.rgb, depth=f.depth, pose=np.eye(3), K=K)
+    with pytest.raises(ValueError, match="K"):
+        tr.step(rgb=f.rgb, depth=f.depth, pose=f.pose, K=np.eye(2))
+    with pytest.raises(ValueError, match="empty frame"):
+        tr.step(rgb=f.rgb, depth=np.zeros_like(f.depth), pose=f.pose, K=K)
+    with pytest.raises(ValueError, match="depth"):
+        tr.step(rgb=np.zeros((0, 0, 3), np.uint8), depth=np.zeros((0, 0), np.float32), pose=f.pose, K=K)
+    with pytest.raises(ValueError, match="rgb"):
+        tr.step(SimpleNamespace(rgb=None, depth=f.depth, pose=f.pose, K=K))
+    with pytest.raises(ValueError, match="width"):
+        tr.render(f.pose, K, 0, 10)
+    assert tr.frames_seen == 0
+
+
+def test_frame_with_intrinsics_object_is_accepted():
+    f = _frame(0.0)
+    intr = SimpleNamespace(fx=30.0, fy=30.0, cx=20.0, cy=15.0, width=W, height=H)
+    tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), FieldConfig())
+    stats = tr.step(SimpleNamespace(rgb=f.rgb, depth=f.depth, pose=f.pose, intrinsics=intr), iterations=1)
+    assert stats.iterations == 1 and stats.new_voxels > 0 and stats.keyframe
