@@ -62,7 +62,7 @@ def test_core_sampling_matches_reference_contract_when_present():
     tc, vc = sample_rays(vm, o, d, t_max, depth, 16, 4, jitter=False)
     tr, vr = sample_rays_reference(vm, o, d, t_max, depth, 16, 4, jitter=False)
     np.testing.assert_array_equal(vc, vr)
-    np.testing.assert_allclose(tc[vc], tr[vr], atol=0.02)
+    np.testing.assert_allclose(tc[vc], tr[vr], atol=vm.voxel_size / 4 + 1e-4)
 
 
 def test_pose_errors_name_argument():

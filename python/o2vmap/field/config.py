@@ -70,6 +70,9 @@ class SamplingConfig:
     """Relative half width of the near-surface band."""
     truncation: float = 0.3
     """Training rays stop at depth + truncation (meters along z) so samples stay near the observed surface."""
+    color_min_weight: float = 1e-3
+    """The color decoder runs only at samples whose (detached) ray weight exceeds this (0 = at every valid
+    sample); the skipped ones add at most this much each to the rendered color."""
     near: float = 0.05
     """Rays start at this z-depth (meters)."""
     far: float = 8.0

@@ -126,6 +126,9 @@ def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> Path:
             fh.write(header.encode("ascii"))
             fh.write(vert.tobytes())
             fh.write(face.tobytes())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

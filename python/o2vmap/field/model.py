@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -59,6 +61,51 @@ class NeuralField(torch.nn.Module):
             torch.from_numpy(valid).to(dev),
         )
 
+    def encode(self, points: torch.Tensor) -> EncodedPoints:
+        """Look up and interpolate the corner features of ``(P, 3)`` world points and encode them.
+
+        Args:
+            points: World points on any device (moved to the field's device).
+
+        Returns:
+            The points inside allocated voxels with their features and encodings.
+        """
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points: expected shape (P, 3), got {tuple(points.shape)}")
+        points = points.to(self.device, torch.float32)
+        n = points.shape[0]
+        if n == 0:
+            z = points.new_zeros(0, self.tables.feature_dim)
+            return EncodedPoints(n, torch.zeros(0, dtype=torch.long, device=self.device), z, z, z[:, :0])
+        self.sync_tables()
+        ids, weights, valid = self.lookup(points)
+        idx = torch.nonzero(valid, as_tuple=True)[0]
+        geo, colf = self.tables.interpolate(ids[idx], weights[idx])
+        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]))
+
+    def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
+        """Occupancy ``(P,)`` in [0, 1] of encoded points (0 outside allocated voxels)."""
+        occ = enc.geometry.new_zeros(enc.num_points)
+        if enc.index.numel() == 0:
+            return occ
+        return occ.index_put((enc.index,), self.occupancy(torch.cat([enc.geometry, enc.encoding], dim=-1)))
+
+    def decode_color(self, enc: EncodedPoints, subset: torch.Tensor | None = None) -> torch.Tensor:
+        """Color ``(P, 3)`` in [0, 1] of encoded points (0 outside allocated voxels or outside ``subset``).
+
+        Args:
+            enc: Encoded points.
+            subset: Optional bool mask over the ``enc.index`` rows: decode only those (saves work where the
+                ray weight is negligible).
+        """
+        col = enc.color.new_zeros(enc.num_points, 3)
+        idx, cf, pe = enc.index, enc.color, enc.encoding
+        if subset is not None:
+            idx, cf, pe = idx[subset], cf[subset], pe[subset]
+        if idx.numel() == 0:
+            return col
+        return col.index_put((idx,), self.color(torch.cat([cf, pe], dim=-1)))
+
     def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy ``(P,)`` and color ``(P, 3)`` at ``(P, 3)`` world points, in one batched pass.
 
@@ -69,23 +116,23 @@ class NeuralField(torch.nn.Module):
         Returns:
             ``(occupancy in [0, 1], color in [0, 1])``; both 0 outside allocated voxels.
         """
-        if points.ndim != 2 or points.shape[1] != 3:
-            raise ValueError(f"points: expected shape (P, 3), got {tuple(points.shape)}")
-        points = points.to(self.device, torch.float32)
-        n = points.shape[0]
-        occ = points.new_zeros(n)
-        col = points.new_zeros(n, 3)
-        if n == 0:
-            return occ, col
-        self.sync_tables()
-        ids, weights, valid = self.lookup(points)
-        idx = torch.nonzero(valid, as_tuple=True)[0]
-        if idx.numel() == 0:
-            return occ, col
-        p = points[idx]
-        geo, colf = self.tables.interpolate(ids[idx], weights[idx])
-        enc = self.encoding(p)
-        occ = occ.index_put((idx,), self.occupancy(torch.cat([geo, enc], dim=-1)))
-        if need_color:
-            col = col.index_put((idx,), self.color(torch.cat([colf, enc], dim=-1)))
+        enc = self.encode(points)
+        occ = self.decode_occupancy(enc)
+        col = self.decode_color(enc) if need_color else occ.new_zeros(enc.num_points, 3)
         return occ, col
+
+
+@dataclass
+class EncodedPoints:
+    """Points after the corner lookup: those inside allocated voxels with interpolated features and encodings."""
+
+    num_points: int
+    """P, the number of queried points."""
+    index: torch.Tensor
+    """``(V,)`` int64 positions (among the P) of the points inside allocated voxels."""
+    geometry: torch.Tensor
+    """``(V, feature_dim)`` interpolated phi_d."""
+    color: torch.Tensor
+    """``(V, feature_dim)`` interpolated phi_c."""
+    encoding: torch.Tensor
+    """``(V, E)`` positional encodings."""

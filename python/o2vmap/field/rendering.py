@@ -52,6 +52,7 @@ def render_samples(
     t: torch.Tensor,
     valid: torch.Tensor,
     need_color: bool = True,
+    color_min_weight: float = 0.0,
 ) -> RayRender:
     """Render rays from given samples, one batched field pass over all valid samples.
 
@@ -62,6 +63,8 @@ def render_samples(
         t: ``(R, S)`` samples, ascending among valid ones.
         valid: ``(R, S)`` which samples count (others get occupancy 0).
         need_color: Whether to run the color decoder.
+        color_min_weight: Decode color only at samples whose (detached) weight exceeds this; the others count
+            as color 0 (their share of I is below ``color_min_weight`` each). 0 = every valid sample.
 
     Returns:
         The rendered depth, color, accumulation and weights.
@@ -79,10 +82,18 @@ def render_samples(
         )
     idx = torch.nonzero(valid.reshape(-1), as_tuple=True)[0]
     pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3)[idx]
-    occ_v, col_v = field(pts, need_color=need_color)
+    enc = field.encode(pts)
+    occ_v = field.decode_occupancy(enc)
     occ = t.new_zeros(r * s).index_put((idx,), occ_v).reshape(r, s)
-    col = t.new_zeros(r * s, 3).index_put((idx,), col_v).reshape(r, s, 3)
     w = ray_weights(occ)
+    col_v = t.new_zeros(idx.numel(), 3)
+    if need_color:
+        subset = None
+        if color_min_weight > 0:
+            w_valid = w.detach().reshape(-1)[idx]
+            subset = w_valid[enc.index] > color_min_weight
+        col_v = field.decode_color(enc, subset)
+    col = t.new_zeros(r * s, 3).index_put((idx,), col_v).reshape(r, s, 3)
     return RayRender(
         depth=(w * t).sum(dim=1),
         color=(w[..., None] * col).sum(dim=1),
@@ -160,7 +171,14 @@ def render_rays(
         sc.surface_band,
         seed=seed + 1,
     )
-    return render_samples(field, o_t, d_t, torch.from_numpy(t_all), torch.from_numpy(v_all))
+    return render_samples(
+        field,
+        o_t,
+        d_t,
+        torch.from_numpy(t_all),
+        torch.from_numpy(v_all),
+        color_min_weight=sc.color_min_weight,
+    )
 
 
 @torch.no_grad()

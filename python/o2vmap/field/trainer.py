@@ -252,6 +252,7 @@ class FieldTrainer:
             torch.from_numpy(dirs),
             torch.from_numpy(t),
             torch.from_numpy(valid),
+            color_min_weight=sc.color_min_weight,
         )
         dev = self.field.device
         loss, parts = mapping_loss(

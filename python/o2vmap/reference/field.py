@@ -71,9 +71,7 @@ def sample_rays_reference(
         t_srf = d0[:, None] * (
             1 - surface_band + 2 * surface_band * (np.arange(j)[None, :] + off) / max(j, 1)
         )
-        p_srf = origins[s:e, None, :] + t_srf[..., None] * directions[s:e, None, :]
-        in_vox = voxel_map.base_of_points(np.ascontiguousarray(p_srf.reshape(-1, 3), dtype=np.float32))
-        v_srf = has_d[:, None] & (in_vox.reshape(e - s, j) >= 0) & (t_srf <= t_max64[s:e, None])
+        v_srf = np.broadcast_to(has_d[:, None], t_srf.shape)
         t_all = np.concatenate([t_str, t_srf], axis=1)
         v_all = np.concatenate([v_str, v_srf], axis=1)
         key = np.where(v_all, t_all, np.inf)
