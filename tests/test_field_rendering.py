@@ -56,12 +56,7 @@ def test_render_samples_invalid_and_outside_points_have_zero_weight():
     t = torch.tensor([[0.5, 1.1, 1.2, 2.0, 3.0]])
     valid = torch.tensor([[True, True, False, True, False]])
     out = render_samples(field, o, d, t, valid)
-    assert (
-        out.weights[0, 0] == 0
-        and out.weights[0, 2] == 0
-        and out.weights[0, 3] == 0
-        and out.weights[0, 4] == 0
-    )
+    assert out.weights[0, 0] == 0 and out.weights[0, 2] == 0 and out.weights[0, 3] == 0 and out.weights[0, 4] == 0
     assert out.weights[0, 1] > 0
     torch.testing.assert_close(out.depth, out.weights[0, 1:2] * 1.1)
     assert out.color.shape == (1, 3) and bool(((out.color >= 0) & (out.color <= 1)).all())
@@ -71,6 +66,4 @@ def test_render_samples_shape_errors():
     vm = _core.VoxelMap(voxel_size=0.5)
     field = NeuralField(vm, FieldConfig())
     with pytest.raises(ValueError, match="origins"):
-        render_samples(
-            field, torch.zeros(2, 3), torch.zeros(3, 3), torch.zeros(2, 4), torch.ones(2, 4, dtype=bool)
-        )
+        render_samples(field, torch.zeros(2, 3), torch.zeros(3, 3), torch.zeros(2, 4), torch.ones(2, 4, dtype=bool))

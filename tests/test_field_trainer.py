@@ -19,12 +19,8 @@ def _frame(x: float) -> SimpleNamespace:
     pose[0, 3] = x
     vv, uu = np.mgrid[0:H, 0:W]
     wx = x + (uu - 20) / 30 * PLANE_Z
-    rgb = np.stack(
-        [0.5 + 0.4 * np.sin(8 * wx), 0.5 + 0.4 * np.cos(6 * (vv - 15) / 30), np.full_like(wx, 0.3)], -1
-    )
-    return SimpleNamespace(
-        rgb=(rgb * 255).astype(np.uint8), depth=np.full((H, W), PLANE_Z, np.float32), pose=pose, K=K
-    )
+    rgb = np.stack([0.5 + 0.4 * np.sin(8 * wx), 0.5 + 0.4 * np.cos(6 * (vv - 15) / 30), np.full_like(wx, 0.3)], -1)
+    return SimpleNamespace(rgb=(rgb * 255).astype(np.uint8), depth=np.full((H, W), PLANE_Z, np.float32), pose=pose, K=K)
 
 
 @pytest.fixture(scope="module")

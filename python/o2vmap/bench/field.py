@@ -44,15 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=int, default=2, help="map every stride-th frame")
     parser.add_argument("--heldout-first", type=int, default=101, help="first held-out frame")
     parser.add_argument("--heldout", type=int, default=10, help="number of held-out frames")
-    parser.add_argument(
-        "--eval-scale", type=int, default=4, help="render held-out views at 1/scale resolution"
-    )
+    parser.add_argument("--eval-scale", type=int, default=4, help="render held-out views at 1/scale resolution")
     parser.add_argument("--iters", type=int, default=None, help="Adam steps per frame (default: the preset)")
     parser.add_argument("--rays", type=int, default=None, help="rays per step (default: the preset)")
     parser.add_argument("--device", default="cpu", help="torch device")
-    parser.add_argument(
-        "--threads", type=int, default=1, help="torch and core threads (1: the machine is shared)"
-    )
+    parser.add_argument("--threads", type=int, default=1, help="torch and core threads (1: the machine is shared)")
     parser.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF peer")
     parser.add_argument("--mesh", type=Path, default=None, help="also write the field's mesh to this PLY")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -193,9 +189,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.no_tsdf:
         depths, tsdf_s = _tsdf_depths(mapped, [p for _, _, p in held], s)
-        t_l1, t_cov = zip(
-            *(_depth_l1(d, h[1][::s, ::s]) for d, h in zip(depths, held, strict=True)), strict=True
-        )
+        t_l1, t_cov = zip(*(_depth_l1(d, h[1][::s, ::s]) for d, h in zip(depths, held, strict=True)), strict=True)
         result["tsdf_depth_l1_m"] = float(np.mean(t_l1))
         print(f"tsdf: integrate+mesh {tsdf_s:.1f} s, coverage {np.mean(t_cov):.3f}", file=sys.stderr)
     if args.mesh is not None:

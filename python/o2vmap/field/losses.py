@@ -5,9 +5,7 @@ from __future__ import annotations
 import torch
 
 
-def depth_loss(
-    rendered: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor | None = None
-) -> torch.Tensor:
+def depth_loss(rendered: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared depth error over rays with a valid measurement: ``1/|V| sum_{m in V} (D_m - D^_m)^2``.
 
     Args:
@@ -19,9 +17,7 @@ def depth_loss(
         A scalar (0 when no ray is valid).
     """
     if rendered.shape != measured.shape:
-        raise ValueError(
-            f"rendered, measured: shapes differ: {tuple(rendered.shape)} vs {tuple(measured.shape)}"
-        )
+        raise ValueError(f"rendered, measured: shapes differ: {tuple(rendered.shape)} vs {tuple(measured.shape)}")
     if valid is None:
         valid = torch.isfinite(measured) & (measured > 0)
     if not bool(valid.any()):
@@ -40,9 +36,7 @@ def color_loss(rendered: torch.Tensor, measured: torch.Tensor) -> torch.Tensor:
         A scalar.
     """
     if rendered.shape != measured.shape:
-        raise ValueError(
-            f"rendered, measured: shapes differ: {tuple(rendered.shape)} vs {tuple(measured.shape)}"
-        )
+        raise ValueError(f"rendered, measured: shapes differ: {tuple(rendered.shape)} vs {tuple(measured.shape)}")
     if rendered.shape[0] == 0:
         return rendered.sum() * 0.0
     return ((rendered - measured) ** 2).sum(dim=-1).mean()
@@ -75,6 +69,4 @@ def mapping_loss(
 
 def occupancy_bce(occupancy: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Binary cross-entropy of occupancies against 0/1 targets (direct supervision, e.g. fitting a shape)."""
-    return torch.nn.functional.binary_cross_entropy(
-        occupancy.clamp(1e-6, 1 - 1e-6), target.to(occupancy.dtype)
-    )
+    return torch.nn.functional.binary_cross_entropy(occupancy.clamp(1e-6, 1 - 1e-6), target.to(occupancy.dtype))

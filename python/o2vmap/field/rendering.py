@@ -148,9 +148,7 @@ def render_rays(
     t, valid = sample_rays(field.voxel_map, origins, directions, t_max, None, rc.n_coarse, 0, seed=seed)
     o_t = torch.from_numpy(origins)
     d_t = torch.from_numpy(directions)
-    out = render_samples(
-        field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=not rc.two_pass
-    )
+    out = render_samples(field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=not rc.two_pass)
     if not rc.two_pass:
         return out
     coarse = out.depth / out.accumulation.clamp_min(1e-6)

@@ -98,9 +98,7 @@ class CornerTables(torch.nn.Module):
             setattr(self, name, new)
         return True
 
-    def interpolate(
-        self, corner_ids: torch.Tensor, weights: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def interpolate(self, corner_ids: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Trilinear features of points from their 8 corners.
 
         Args:
@@ -113,8 +111,7 @@ class CornerTables(torch.nn.Module):
         ids = corner_ids.clamp_min(0)
         if ids.numel() and int(ids.max()) >= self.capacity:
             raise ValueError(
-                f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity} "
-                " (call grow first)"
+                f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity}  (call grow first)"
             )
         w = weights.to(self.geometry.dtype)
         # one embedding_bag over both tables: weighted sum of 8 rows without materialising (P, 8, C)
@@ -135,9 +132,7 @@ def _move_param_state(optimizer: torch.optim.Optimizer, old: torch.Tensor, new: 
     moved = {}
     for key, value in state.items():
         if torch.is_tensor(value) and value.shape == old.shape:
-            pad = torch.zeros(
-                new.shape[0] - old.shape[0], *old.shape[1:], dtype=value.dtype, device=value.device
-            )
+            pad = torch.zeros(new.shape[0] - old.shape[0], *old.shape[1:], dtype=value.dtype, device=value.device)
             moved[key] = torch.cat([value, pad], dim=0)
         else:
             moved[key] = value

@@ -147,9 +147,7 @@ class FieldTrainer:
         stats = {"total": float("nan"), "depth": float("nan"), "color": float("nan")}
         rng = np.random.default_rng([self.config.seed, index])
         for it in range(int(iterations)):
-            stats = self._iteration(
-                kf, rng, seed=(self.config.seed * 1_000_003 + self.total_iterations) % 2**31
-            )
+            stats = self._iteration(kf, rng, seed=(self.config.seed * 1_000_003 + self.total_iterations) % 2**31)
             self.total_iterations += 1
             del it
         if is_key:

@@ -68,9 +68,7 @@ def sample_rays_reference(
         has_d = np.isfinite(d) & (d > 0)
         d0 = np.where(has_d, d, 0.0)
         off = rng.random((e - s, j)) if jitter else np.full((e - s, j), 0.5)
-        t_srf = d0[:, None] * (
-            1 - surface_band + 2 * surface_band * (np.arange(j)[None, :] + off) / max(j, 1)
-        )
+        t_srf = d0[:, None] * (1 - surface_band + 2 * surface_band * (np.arange(j)[None, :] + off) / max(j, 1))
         v_srf = np.broadcast_to(has_d[:, None], t_srf.shape)
         t_all = np.concatenate([t_str, t_srf], axis=1)
         v_all = np.concatenate([v_str, v_srf], axis=1)
