@@ -101,3 +101,14 @@ def test_frame_with_intrinsics_object_is_accepted():
     tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), FieldConfig())
     stats = tr.step(SimpleNamespace(rgb=f.rgb, depth=f.depth, pose=f.pose, intrinsics=intr), iterations=1)
     assert stats.iterations == 1 and stats.new_voxels > 0 and stats.keyframe
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
+def test_trainer_runs_on_cuda():
+    cfg = FieldConfig(device="cuda")
+    cfg.sampling.num_rays = 128
+    tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+    stats = tr.step(_frame(0.0), iterations=3)
+    assert np.isfinite(stats.loss) and tr.field.tables.geometry.is_cuda
+    view = tr.render(_frame(0.0).pose, K, W, H)
+    assert view.depth.shape == (H, W)

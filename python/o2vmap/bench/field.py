@@ -148,11 +148,14 @@ def run(args: argparse.Namespace) -> int:
     K = _intrinsics()
     mapped = []
     step_seconds = 0.0
+    step_cpu = 0.0
     iters = 0
     t_all = time.perf_counter()
     for i in range(0, args.frames, args.stride):
         rgb, depth, pose = load_frame(root, i)
+        c0 = time.process_time()
         stats = trainer.step(rgb=rgb, depth=depth, pose=pose, K=K)
+        step_cpu += time.process_time() - c0
         step_seconds += stats.seconds
         iters += stats.iterations
         mapped.append((rgb, depth, pose))
@@ -164,10 +167,11 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t_all
     s = args.eval_scale
     held = [load_frame(root, i) for i in range(args.heldout_first, args.heldout_first + args.heldout)]
-    l1s, covs, psnrs = [], [], []
+    l1s, covs, psnrs, field_depths = [], [], [], []
     t0 = time.perf_counter()
     for rgb, depth, pose in held:
         view = trainer.render(pose, _intrinsics(s), 640 // s, 480 // s)
+        field_depths.append(view.depth)
         l1, cov = _depth_l1(view.depth, depth[::s, ::s])
         l1s.append(l1)
         covs.append(cov)
@@ -184,14 +188,26 @@ def run(args: argparse.Namespace) -> int:
     }
     print(
         f"field: {vmap.num_base_voxels} voxels, {vmap.num_corners} corners, stream wall {wall:.1f} s, "
-        f"render {render_s / len(held):.2f} s/view at {640 // s}x{480 // s}, coverage {np.mean(covs):.3f}",
+        f"render {render_s / len(held):.2f} s/view at {640 // s}x{480 // s}, coverage {np.mean(covs):.3f}; "
+        f"step CPU time {step_cpu:.1f} s for {step_seconds:.1f} s wall (single-thread, unloaded-equivalent "
+        f"{len(mapped) / step_cpu:.2f} mapped FPS, {iters / step_cpu:.1f} iters/s)",
         file=sys.stderr,
     )
     if not args.no_tsdf:
         depths, tsdf_s = _tsdf_depths(mapped, [p for _, _, p in held], s)
         t_l1, t_cov = zip(*(_depth_l1(d, h[1][::s, ::s]) for d, h in zip(depths, held, strict=True)), strict=True)
         result["tsdf_depth_l1_m"] = float(np.mean(t_l1))
-        print(f"tsdf: integrate+mesh {tsdf_s:.1f} s, coverage {np.mean(t_cov):.3f}", file=sys.stderr)
+        both_f, both_t = [], []
+        for fd, td, h in zip(field_depths, depths, held, strict=True):
+            gt = h[1][::s, ::s]
+            ok = (gt > 0) & (fd > 0) & (td > 0)
+            both_f.append(np.abs(fd[ok] - gt[ok]).mean())
+            both_t.append(np.abs(td[ok] - gt[ok]).mean())
+        print(
+            f"tsdf: integrate+mesh {tsdf_s:.1f} s, coverage {np.mean(t_cov):.3f}; depth L1 where both have a "
+            f"surface: field {np.mean(both_f):.4f} m, tsdf {np.mean(both_t):.4f} m",
+            file=sys.stderr,
+        )
     if args.mesh is not None:
         from o2vmap.field.mesh import extract_mesh, write_ply
 
