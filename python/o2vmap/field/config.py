@@ -101,7 +101,7 @@ class OptimConfig:
 
     iters_per_frame: int = 6
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
-    first_frame_iters: int = 60
+    first_frame_iters: int = 30
     """Adam steps on the very first frame (the map starts empty)."""
     lr_tables: float = 0.02
     """Learning rate of the corner feature tables."""

@@ -151,7 +151,10 @@ def render_rays(
     out = render_samples(field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=not rc.two_pass)
     if not rc.two_pass:
         return out
-    coarse = out.depth / out.accumulation.clamp_min(1e-6)
+    # coarse depth: the weight median (robust to a faint floater in front, unlike the weighted mean)
+    cdf = torch.cumsum(out.weights, dim=1)
+    first = torch.argmax((cdf >= 0.5 * out.accumulation[:, None]).to(torch.uint8), dim=1)
+    coarse = torch.gather(out.t, 1, first[:, None])[:, 0]
     hit = (out.accumulation > 0.5).cpu().numpy()
     coarse = np.where(hit, coarse.cpu().numpy(), 0.0).astype(np.float32)
     # final pass: the training distribution (stratified + near-surface) around the coarse depth, so
