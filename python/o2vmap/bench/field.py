@@ -87,8 +87,8 @@ def _tsdf_depths(
     frames: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float64]]],
     eval_poses: list[npt.NDArray[np.float64]],
     scale: int,
-) -> tuple[list[npt.NDArray[np.float32]], float]:
-    """Integrate a 2 cm TSDF with Open3D and ray cast its mesh at the eval poses (z-depth per pixel)."""
+) -> tuple[list[npt.NDArray[np.float32]], list[npt.NDArray[np.float32]], float]:
+    """Integrate a 2 cm TSDF with Open3D and ray cast its mesh at the eval poses: z-depths, colors, seconds."""
     import open3d as o3d
 
     t0 = time.perf_counter()
@@ -113,15 +113,28 @@ def _tsdf_depths(
 
     h, w = 480 // scale, 640 // scale
     vv, uu = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    out = []
+    out, colors = [], []
+    tri = np.asarray(mesh.triangles)
+    vcol = np.asarray(mesh.vertex_colors)
     for pose in eval_poses:
         o, d = pixel_rays(pose, _intrinsics(scale), uu.reshape(-1), vv.reshape(-1))
         norm = np.linalg.norm(d, axis=1, keepdims=True)
         rays = np.concatenate([o, d / norm], axis=1).astype(np.float32)
-        hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        hit = ans["t_hit"].numpy()
         z = np.where(np.isfinite(hit), hit / norm[:, 0], 0.0).astype(np.float32)
         out.append(z.reshape(h, w))
-    return out, seconds
+        ok = np.isfinite(hit)
+        prim = ans["primitive_ids"].numpy()[ok].astype(np.int64)
+        uv = ans["primitive_uvs"].numpy()[ok]
+        col = np.zeros((hit.shape[0], 3), np.float32)
+        if tri.size and vcol.size:
+            f = tri[prim]
+            col[ok] = (
+                vcol[f[:, 0]] * (1 - uv[:, :1] - uv[:, 1:2]) + vcol[f[:, 1]] * uv[:, :1] + vcol[f[:, 2]] * uv[:, 1:2]
+            )
+        colors.append(col.reshape(h, w, 3))
+    return out, colors, seconds
 
 
 def run(args: argparse.Namespace) -> int:
@@ -194,7 +207,13 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     if not args.no_tsdf:
-        depths, tsdf_s = _tsdf_depths(mapped, [p for _, _, p in held], s)
+        depths, tsdf_colors, tsdf_s = _tsdf_depths(mapped, [p for _, _, p in held], s)
+        tsdf_psnr = np.mean(
+            [
+                -10 * np.log10(max(float(((c - h[0][::s, ::s] / 255.0) ** 2).mean()), 1e-12))
+                for c, h in zip(tsdf_colors, held, strict=True)
+            ]
+        )
         t_l1, t_cov = zip(*(_depth_l1(d, h[1][::s, ::s]) for d, h in zip(depths, held, strict=True)), strict=True)
         result["tsdf_depth_l1_m"] = float(np.mean(t_l1))
         both_f, both_t = [], []
@@ -205,7 +224,8 @@ def run(args: argparse.Namespace) -> int:
             both_t.append(np.abs(td[ok] - gt[ok]).mean())
         print(
             f"tsdf: integrate+mesh {tsdf_s:.1f} s, coverage {np.mean(t_cov):.3f}; depth L1 where both have a "
-            f"surface: field {np.mean(both_f):.4f} m, tsdf {np.mean(both_t):.4f} m",
+            f"surface: field {np.mean(both_f):.4f} m, tsdf {np.mean(both_t):.4f} m; tsdf mesh color PSNR "
+            f"{tsdf_psnr:.2f} dB (holes black)",
             file=sys.stderr,
         )
     if args.mesh is not None:

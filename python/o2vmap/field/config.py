@@ -1,11 +1,12 @@
 """Settings of the neural implicit field: tables, encoding, decoders, sampling, optimisation, meshing.
 
-Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: on the 2-core
-development machine it maps the 7-Scenes 640x480 stream (every 2nd frame) at >= 2 mapped frames per second
-with
-``iters_per_frame = 6`` Adam steps of ``num_rays = 1024`` rays, 12 stratified + 8 near-surface samples per
-ray.
-On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096) for better maps.
+Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
+``iters_per_frame = 6`` Adam steps (30 on the first frame) of ``num_rays = 1024`` rays with 12 stratified +
+8 near-surface samples each; held-out views render in two passes (32 coarse samples, then the training sample
+distribution around the coarse depth). Measured on the 7-Scenes kitchen stream (640x480, every 2nd frame) on
+the 2-core development machine: ~100 ms of single-thread CPU time per Adam step, i.e. ~1.4-1.5 mapped frames per
+second of CPU time; wall-clock rates there were much lower because the cores were shared. To reach 2 FPS on such
+a CPU use ``iters_per_frame = 4``; on a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
 from __future__ import annotations
