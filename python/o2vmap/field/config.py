@@ -6,7 +6,8 @@ Every setting is a dataclass field with a docstring. The defaults are the **CPU 
 distribution around the coarse depth). Measured on the 7-Scenes kitchen stream (640x480, every 2nd frame) on
 the 2-core development machine: ~100 ms of single-thread CPU time per Adam step, i.e. ~1.4-1.5 mapped frames per
 second of CPU time; wall-clock rates there were much lower because the cores were shared. To reach 2 FPS on such
-a CPU, ``iters_per_frame = 4`` should do (estimated from the step cost, not measured); on a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
+a CPU, ``iters_per_frame = 4`` should do (estimated from the step cost, not measured); on a GPU raise
+``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
 from __future__ import annotations
