@@ -112,3 +112,20 @@ def test_trainer_runs_on_cuda():
     assert np.isfinite(stats.loss) and tr.field.tables.geometry.is_cuda
     view = tr.render(_frame(0.0).pose, K, W, H)
     assert view.depth.shape == (H, W)
+
+
+def test_datasets_frame_is_accepted():
+    from o2vmap.datasets.frame import Frame
+    from o2vmap.datasets.intrinsics import Intrinsics
+
+    f = _frame(0.0)
+    frame = Frame(
+        rgb=f.rgb,
+        depth=f.depth,
+        pose=f.pose,
+        intrinsics=Intrinsics(width=W, height=H, fx=30.0, fy=30.0, cx=20.0, cy=15.0),
+        index=0,
+        timestamp=0.0,
+    )
+    tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), FieldConfig())
+    assert tr.step(frame, iterations=1).new_voxels > 0
