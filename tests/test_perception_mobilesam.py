@@ -76,9 +76,13 @@ def test_label_maps_consistent_with_mobilesam_masks(coffee_masks: MaskSet) -> No
     np.testing.assert_array_equal((lab >= 0).sum(0), np.minimum(depth, 3))
 
 
-def test_fast_generator_matches_segment_anything_reference(coffee: np.ndarray) -> None:
+def test_fast_generator_matches_segment_anything_reference(
+    segmenter: MobileSamSegmenter, coffee_masks: MaskSet, coffee: np.ndarray
+) -> None:
     config = MobileSamConfig(points_per_side=4)
-    fast = MobileSamSegmenter(config).segment(coffee)
+    fast_segmenter = MobileSamSegmenter(config)
+    fast_segmenter._last_embedding = segmenter._last_embedding  # same model and frame: reuse the encoding
+    fast = fast_segmenter.segment(coffee)
     ref = MobileSamSegmenter(config, reference=True).segment(coffee)
     assert len(ref) >= 2
     inter = (fast.masks[:, None] & ref.masks[None]).reshape(len(fast), len(ref), -1).sum(-1)
@@ -113,3 +117,31 @@ def test_mobilesam_bad_input(segmenter: MobileSamSegmenter) -> None:
         make_segmenter("mobilesam", checkpoint="/nonexistent/mobile_sam.pt")
     with pytest.raises(ValueError, match="checkpoint"):
         make_segmenter("sam")
+
+
+def test_shared_decoder_matches_segment_anything_decoder(
+    segmenter: MobileSamSegmenter, coffee: np.ndarray
+) -> None:
+    embeddings, _ = segmenter.embed_image(coffee)
+    points = np.array([[320.0, 200.0], [100.0, 50.0], [400.0, 330.0]])
+    plain = MobileSamSegmenter(MobileSamConfig(shared_decoder=False))
+    for multimask in (True, False):
+        segmenter.config.multimask = plain.config.multimask = multimask
+        try:
+            fast_logits, fast_iou = segmenter.decode_points(embeddings, points, (480, 640))
+            ref_logits, ref_iou = plain.decode_points(embeddings, points, (480, 640))
+        finally:
+            segmenter.config.multimask = plain.config.multimask = True
+        assert fast_logits.shape == ref_logits.shape == (3 * (3 if multimask else 1), 256, 256)
+        torch.testing.assert_close(fast_logits, ref_logits, atol=1e-3, rtol=1e-4)
+        torch.testing.assert_close(fast_iou, ref_iou, atol=1e-4, rtol=1e-4)
+
+
+def test_embedding_memo_is_keyed_on_pixels(segmenter: MobileSamSegmenter, coffee: np.ndarray) -> None:
+    first, size = segmenter.embed_image(coffee)
+    again, _ = segmenter.embed_image(coffee.copy())
+    assert again is first and size == (768, 1024)
+    changed = coffee.copy()
+    changed[:40] = 0
+    other, _ = segmenter.embed_image(changed)
+    assert other is not first and not torch.equal(other, first)

@@ -8,6 +8,7 @@ filtering) on the same model instead; tests compare the two.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 
@@ -17,6 +18,7 @@ import torch.nn.functional as F
 
 from o2vmap.perception.config import MaskGeneratorConfig
 from o2vmap.perception.masks import MaskSet
+from o2vmap.perception.sam_decoder import decode_shared
 from o2vmap.perception.segmenter import Segmenter, check_rgb
 
 logger = logging.getLogger(__name__)
@@ -80,15 +82,25 @@ class SamMaskGenerator(Segmenter):
         if self.points_per_side < 1 or config.points_per_batch < 1:
             raise ValueError("points_per_side and points_per_batch must be >= 1")
         self.transform = ResizeLongestSide(model.image_encoder.img_size)
+        self._last_embedding: tuple[bytes, torch.Tensor, tuple[int, int]] | None = None
 
     @torch.inference_mode()
     def embed_image(self, rgb: np.ndarray) -> tuple[torch.Tensor, tuple[int, int]]:
-        """Image embeddings ``(1, 256, 64, 64)`` and the resized input size ``(h, w)`` before padding."""
+        """Image embeddings ``(1, 256, 64, 64)`` and the resized input size ``(h, w)`` before padding.
+
+        The last image's embeddings are kept (keyed by a digest of its pixels), so segmenting or decoding the
+        same frame again does not re-run the encoder.
+        """
+        digest = hashlib.blake2b(rgb.tobytes(), digest_size=16).digest() + repr(rgb.shape).encode()
+        if self._last_embedding is not None and self._last_embedding[0] == digest:
+            return self._last_embedding[1], self._last_embedding[2]
         resized = self.transform.apply_image(rgb)
         x = torch.as_tensor(resized, device=self.device).permute(2, 0, 1).contiguous()[None]
         input_size = (int(x.shape[-2]), int(x.shape[-1]))
         x = self.model.preprocess(x.float()).to(self.dtype)
-        return self.model.image_encoder(x), input_size
+        embeddings = self.model.image_encoder(x)
+        self._last_embedding = (digest, embeddings, input_size)
+        return embeddings, input_size
 
     @torch.inference_mode()
     def decode_points(self, embeddings: torch.Tensor, points: np.ndarray, image_size: tuple[int, int]):
@@ -103,13 +115,24 @@ class SamMaskGenerator(Segmenter):
         coords_t = torch.as_tensor(coords, dtype=torch.float32, device=self.device)[:, None, :]
         labels = torch.ones(coords_t.shape[:2], dtype=torch.int64, device=self.device)
         sparse, dense = self.model.prompt_encoder(points=(coords_t, labels), boxes=None, masks=None)
-        low_res, iou = self.model.mask_decoder(
-            image_embeddings=embeddings,
-            image_pe=self.model.prompt_encoder.get_dense_pe(),
-            sparse_prompt_embeddings=sparse.to(self.dtype),
-            dense_prompt_embeddings=dense.to(self.dtype),
-            multimask_output=self.config.multimask,
-        )
+        image_pe = self.model.prompt_encoder.get_dense_pe().to(self.dtype)
+        if self.config.shared_decoder:
+            low_res, iou = decode_shared(
+                self.model.mask_decoder,
+                embeddings,
+                image_pe,
+                sparse.to(self.dtype),
+                dense[:1].to(self.dtype),
+                self.config.multimask,
+            )
+        else:
+            low_res, iou = self.model.mask_decoder(
+                image_embeddings=embeddings,
+                image_pe=image_pe,
+                sparse_prompt_embeddings=sparse.to(self.dtype),
+                dense_prompt_embeddings=dense.to(self.dtype),
+                multimask_output=self.config.multimask,
+            )
         return low_res.flatten(0, 1).float(), iou.flatten().float()
 
     def segment(self, rgb: np.ndarray) -> MaskSet:

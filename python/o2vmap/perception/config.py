@@ -54,6 +54,8 @@ class MaskGeneratorConfig(DeviceConfig):
     """Masks smaller than this many pixels (at full resolution) are dropped."""
     multimask: bool = True
     """Decode the 3 multimask outputs per point (as SAM's generator does) rather than one."""
+    shared_decoder: bool = True
+    """Decode prompts with the image-side work shared across them (same result as SAM's decoder, faster)."""
 
 
 @dataclass

@@ -1,9 +1,9 @@
 """Simulated language features from ground truth, for measuring fusion only (outputs say they are simulated).
 
 A mask's feature is the mix of the sentence embeddings of the ground-truth classes under it, weighted by their
-pixel share in the mask, plus Gaussian noise scaled by how little of the dominant object is visible in the mask
-(``noise * (1 - visible share)``), then normalised. Text queries use the same sentence model, so a query for a
-class scores highest on masks of that class.
+pixel share in the mask, plus Gaussian noise scaled by how little of the dominant object is visible in the
+mask (``noise * (1 - visible share)``), then normalised. Text queries use the same sentence model, so a query
+for a class scores highest on masks of that class.
 """
 
 from __future__ import annotations
