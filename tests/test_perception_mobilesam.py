@@ -119,22 +119,37 @@ def test_mobilesam_bad_input(segmenter: MobileSamSegmenter) -> None:
         make_segmenter("sam")
 
 
-def test_shared_decoder_matches_segment_anything_decoder(
-    segmenter: MobileSamSegmenter, coffee: np.ndarray
+def test_fast_decoders_match_segment_anything_decoder(
+    segmenter: MobileSamSegmenter, coffee_masks: MaskSet, coffee: np.ndarray
 ) -> None:
     embeddings, _ = segmenter.embed_image(coffee)
     points = np.array([[320.0, 200.0], [100.0, 50.0], [400.0, 330.0]])
     plain = MobileSamSegmenter(MobileSamConfig(shared_decoder=False))
+    shared_torch = MobileSamSegmenter(MobileSamConfig(decoder_backend="torch"))
+    fast = [shared_torch]
+    if segmenter.decoder_backend == "onnxruntime":
+        fast.append(segmenter)
+    assert plain.decoder_backend == "torch" and shared_torch.decoder_backend == "torch"
     for multimask in (True, False):
-        segmenter.config.multimask = plain.config.multimask = multimask
+        for seg in (plain, *fast):
+            seg.config.multimask = multimask
         try:
-            fast_logits, fast_iou = segmenter.decode_points(embeddings, points, (480, 640))
             ref_logits, ref_iou = plain.decode_points(embeddings, points, (480, 640))
+            for seg in fast:
+                logits, iou = seg.decode_points(embeddings, points, (480, 640))
+                assert logits.shape == ref_logits.shape == (3 * (3 if multimask else 1), 256, 256)
+                torch.testing.assert_close(logits, ref_logits, atol=2e-3, rtol=1e-4)
+                torch.testing.assert_close(iou, ref_iou, atol=1e-4, rtol=1e-4)
         finally:
-            segmenter.config.multimask = plain.config.multimask = True
-        assert fast_logits.shape == ref_logits.shape == (3 * (3 if multimask else 1), 256, 256)
-        torch.testing.assert_close(fast_logits, ref_logits, atol=1e-3, rtol=1e-4)
-        torch.testing.assert_close(fast_iou, ref_iou, atol=1e-4, rtol=1e-4)
+            for seg in (plain, *fast):
+                seg.config.multimask = True
+
+
+def test_onnxruntime_decoder_is_the_cpu_default(segmenter: MobileSamSegmenter) -> None:
+    pytest.importorskip("onnxruntime")
+    assert segmenter.decoder_backend == "onnxruntime"
+    with pytest.raises(ValueError, match="decoder_backend"):
+        make_segmenter("mobilesam", decoder_backend="tensorrt")
 
 
 def test_embedding_memo_is_keyed_on_pixels(segmenter: MobileSamSegmenter, coffee: np.ndarray) -> None:

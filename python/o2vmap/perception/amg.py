@@ -83,6 +83,23 @@ class SamMaskGenerator(Segmenter):
             raise ValueError("points_per_side and points_per_batch must be >= 1")
         self.transform = ResizeLongestSide(model.image_encoder.img_size)
         self._last_embedding: tuple[bytes, torch.Tensor, tuple[int, int]] | None = None
+        self._onnx = None
+        backend = config.decoder_backend
+        if backend not in ("auto", "torch", "onnxruntime"):
+            raise ValueError(f"decoder_backend must be auto, torch or onnxruntime, got {backend!r}")
+        from o2vmap.perception.sam_onnx import OnnxSharedDecoder, onnxruntime_available
+
+        on_cpu_fp32 = self.device.type == "cpu" and self.dtype == torch.float32
+        if backend == "onnxruntime" and not on_cpu_fp32:
+            raise ValueError("decoder_backend='onnxruntime' runs on the CPU in fp32 only")
+        if backend == "onnxruntime":
+            self._onnx = OnnxSharedDecoder(model.mask_decoder, config.onnx_cache_dir)
+        elif backend == "auto" and on_cpu_fp32 and config.shared_decoder and onnxruntime_available():
+            try:
+                self._onnx = OnnxSharedDecoder(model.mask_decoder, config.onnx_cache_dir)
+            except (OSError, RuntimeError) as exc:  # e.g. a read-only cache folder
+                logger.warning("onnxruntime decoder unavailable (%s); decoding with torch", exc)
+        self.decoder_backend = "onnxruntime" if self._onnx is not None else "torch"
 
     @torch.inference_mode()
     def embed_image(self, rgb: np.ndarray) -> tuple[torch.Tensor, tuple[int, int]]:
@@ -116,7 +133,9 @@ class SamMaskGenerator(Segmenter):
         labels = torch.ones(coords_t.shape[:2], dtype=torch.int64, device=self.device)
         sparse, dense = self.model.prompt_encoder(points=(coords_t, labels), boxes=None, masks=None)
         image_pe = self.model.prompt_encoder.get_dense_pe().to(self.dtype)
-        if self.config.shared_decoder:
+        if self._onnx is not None:
+            low_res, iou = self._onnx(embeddings, image_pe, sparse, dense, self.config.multimask)
+        elif self.config.shared_decoder:
             low_res, iou = decode_shared(
                 self.model.mask_decoder,
                 embeddings,

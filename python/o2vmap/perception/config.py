@@ -56,6 +56,11 @@ class MaskGeneratorConfig(DeviceConfig):
     """Decode the 3 multimask outputs per point (as SAM's generator does) rather than one."""
     shared_decoder: bool = True
     """Decode prompts with the image-side work shared across them (same result as SAM's decoder, faster)."""
+    decoder_backend: str = "auto"
+    """``"torch"``, ``"onnxruntime"`` (CPU only; exported once per machine) or ``"auto"``: onnxruntime on CPU
+    when installed, torch otherwise."""
+    onnx_cache_dir: str | None = None
+    """Folder of the exported decoder graph; None: ``$O2VMAP_CACHE/onnx`` or ``~/.cache/o2vmap/onnx``."""
 
 
 @dataclass

@@ -37,7 +37,7 @@ def decode_shared(
     image_pe: torch.Tensor,
     sparse_prompt_embeddings: torch.Tensor,
     dense_prompt_embedding: torch.Tensor,
-    multimask_output: bool,
+    multimask_output: bool | None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Masks and IoU predictions of B prompts on one image, as ``MaskDecoder.forward``.
 
@@ -47,10 +47,10 @@ def decode_shared(
         image_pe: ``(1, C, h, w)`` dense positional encoding.
         sparse_prompt_embeddings: ``(B, T, C)`` point/box prompt embeddings.
         dense_prompt_embedding: ``(1, C, h, w)`` (or ``(B, ...)`` with identical rows) no-mask embedding.
-        multimask_output: Return the 3 multimask outputs (else the single-mask output).
+        multimask_output: The 3 multimask outputs (True), the single-mask output (False) or all 4 (None).
 
     Returns:
-        Low-resolution mask logits ``(B, K, 4h, 4w)`` and IoU predictions ``(B, K)``, K = 3 or 1.
+        Low-resolution mask logits ``(B, K, 4h, 4w)`` and IoU predictions ``(B, K)``, K = 3, 1 or 4.
     """
     if image_embeddings.shape[0] != 1:
         raise ValueError("decode_shared decodes prompts of one image: image_embeddings must have batch 1")
@@ -102,5 +102,7 @@ def decode_shared(
     b, cu, hu, wu = upscaled.shape
     masks = (hyper_in @ upscaled.view(b, cu, hu * wu)).view(b, -1, hu, wu)
     iou_pred = decoder.iou_prediction_head(iou_token_out)
+    if multimask_output is None:
+        return masks, iou_pred
     sl = slice(1, None) if multimask_output else slice(0, 1)
     return masks[:, sl], iou_pred[:, sl]
