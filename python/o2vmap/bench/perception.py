@@ -48,11 +48,16 @@ def _frame(width: int, height: int) -> np.ndarray:
     return cv2.resize(data.coffee(), (width, height), interpolation=cv2.INTER_AREA)
 
 
-def _time(fn: Callable[[], object], repeats: int) -> tuple[float, object]:
+_CPU_MS: dict[str, float] = {}
+"""Process CPU milliseconds of the last timing of each backend (printed in the text output)."""
+
+
+def _time(fn: Callable[[], object], repeats: int, name: str = "") -> tuple[float, object]:
     result = fn()  # warm-up
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         result = fn()
+    _CPU_MS[name] = (time.process_time() - cpu) / repeats * 1000.0
     return (time.perf_counter() - start) / repeats * 1000.0, result
 
 
@@ -78,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         if name == "mobilesam":
             config = {"points_per_side": args.points_per_side, "device": args.device}
         segmenter = make_segmenter(name, **config)
-        ms, mask_set = _time(lambda s=segmenter: s.segment(rgb), args.repeats)
+        ms, mask_set = _time(lambda s=segmenter: s.segment(rgb), args.repeats, name)
         assert isinstance(mask_set, MaskSet)
         mask_sets[name] = mask_set
         results["segmenters"][name] = {"ms_per_frame": round(ms, 1), "masks_per_frame": len(mask_set)}
@@ -88,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         if name == "clip":
             config.update(model_name="ViT-B-16", allow_random_weights=True)
         embedder = make_embedder(name, **config)
-        ms, _ = _time(lambda e=embedder: e.encode_masks(rgb, masks), args.repeats)
+        ms, _ = _time(lambda e=embedder: e.encode_masks(rgb, masks), args.repeats, name)
         results["embedders"][name] = {"ms_per_mask": round(ms / len(masks), 2)}
     if args.json:
         print(json.dumps(results))
@@ -100,13 +105,19 @@ def run(args: argparse.Namespace) -> int:
     )
     for name, row in results["segmenters"].items():
         bar = f" (bar {BARS_MS[name]:.0f})" if name in BARS_MS else ""
+        cpu = _CPU_MS.get(name, float("nan"))
         print(
-            f"segmenter {name:13s} {row['ms_per_frame']:9.1f} ms/frame{bar}  {row['masks_per_frame']} masks"
+            f"segmenter {name:13s} {row['ms_per_frame']:9.1f} ms/frame{bar}  {row['masks_per_frame']} masks  "
+            f"(process CPU {cpu:.0f} ms)"
         )
     for name, row in results["embedders"].items():
         bar = f" (bar {BARS_MS[name]:.0f})" if name in BARS_MS else ""
         note = " (random weights: timing only)" if name == "clip" else ""
-        print(f"embedder  {name:13s} {row['ms_per_mask']:9.2f} ms/mask{bar}{note}  over {len(masks)} masks")
+        cpu = _CPU_MS.get(name, float("nan")) / len(masks)
+        print(
+            f"embedder  {name:13s} {row['ms_per_mask']:9.2f} ms/mask{bar}{note}  over {len(masks)} masks  "
+            f"(process CPU {cpu:.1f} ms/mask)"
+        )
     return 0
 
 
