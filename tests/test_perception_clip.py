@@ -61,6 +61,19 @@ def test_clip_without_local_weights_refuses(tmp_path) -> None:
         ClipEmbedder(ClipConfig(pretrained="openai", cache_dir=str(tmp_path)))
 
 
+def test_cached_pretrained_tag_is_found_offline(tmp_path) -> None:
+    # Hugging Face hub cache layout for the tag's repository; nothing is downloaded
+    repo = tmp_path / "models--timm--vit_base_patch16_clip_224.openai"
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text("abc123")
+    weights = repo / "snapshots" / "abc123" / "open_clip_pytorch_model.bin"
+    weights.parent.mkdir(parents=True)
+    weights.write_bytes(b"not really weights")
+    config = ClipConfig(model_name="ViT-B-16", pretrained="openai", cache_dir=str(tmp_path))
+    assert find_local_clip_weights(config) == weights
+    assert find_local_clip_weights(ClipConfig(model_name="ViT-B-16", cache_dir=str(tmp_path))) == weights
+
+
 def test_clip_loads_a_local_checkpoint_file(clip: ClipEmbedder, tmp_path) -> None:
     path = tmp_path / "clip.pt"
     torch.save(clip.model.state_dict(), path)

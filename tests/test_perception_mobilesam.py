@@ -117,6 +117,10 @@ def test_mobilesam_bad_input(segmenter: MobileSamSegmenter) -> None:
         make_segmenter("mobilesam", checkpoint="/nonexistent/mobile_sam.pt")
     with pytest.raises(ValueError, match="checkpoint"):
         make_segmenter("sam")
+    with pytest.raises(FileNotFoundError, match="SAM checkpoint"):
+        make_segmenter("sam", checkpoint="/nonexistent/sam_vit_b.pth")
+    with pytest.raises(ValueError, match="model_type"):
+        make_segmenter("sam", checkpoint="/nonexistent/sam_vit_b.pth", model_type="vit_x")
 
 
 def test_fast_decoders_match_segment_anything_decoder(

@@ -76,7 +76,7 @@ class SamMaskGenerator(Segmenter):
         self.model = model
         self.config = config
         self.reference = reference
-        param = next(model.parameters())
+        param = next(model.image_encoder.parameters())
         self.device, self.dtype = param.device, param.dtype
         self.points_per_side = config.points_per_side or (32 if self.device.type == "cuda" else 8)
         if self.points_per_side < 1 or config.points_per_batch < 1:

@@ -53,7 +53,7 @@ def _cached_tag_file(model_name: str, tag: str, cache_dir: str | None) -> Path |
     dirs = _cache_dirs(cache_dir)
     hub = cfg.get("hf_hub", "")
     if hub:
-        repo_id, filename = os.path.split(hub.rstrip("/")) if hub.count("/") > 1 else (hub.rstrip("/"), "")
+        repo_id, filename = os.path.split(hub)  # "org/name/" or "org/name/file.bin", as open_clip splits it
         from huggingface_hub import try_to_load_from_cache
 
         for folder in dirs:

@@ -77,7 +77,9 @@ def get_mobile_sam(checkpoint: str | None, device: torch.device, dtype: torch.dt
     key = (str(checkpoint), str(device), str(dtype))
     with _LOCK:
         if key not in _MODELS:
-            _MODELS[key] = build_mobile_sam(checkpoint).to(device=device, dtype=dtype)
+            model = build_mobile_sam(checkpoint).to(device=device, dtype=dtype)
+            model.prompt_encoder.float()  # its point encoding computes in fp32; outputs are cast per call
+            _MODELS[key] = model
         return _MODELS[key]
 
 

@@ -56,5 +56,7 @@ class SamSegmenter(SamMaskGenerator):
         key = (config.model_type, str(config.checkpoint), str(device), str(dtype))
         with _LOCK:
             if key not in _MODELS:
-                _MODELS[key] = build_sam(config.model_type, config.checkpoint).to(device=device, dtype=dtype)
+                model = build_sam(config.model_type, config.checkpoint).to(device=device, dtype=dtype)
+                model.prompt_encoder.float()  # its point encoding computes in fp32
+                _MODELS[key] = model
         super().__init__(_MODELS[key], config, reference=reference)
