@@ -74,12 +74,17 @@ def test_cached_pretrained_tag_is_found_offline(tmp_path) -> None:
     assert find_local_clip_weights(ClipConfig(model_name="ViT-B-16", cache_dir=str(tmp_path))) == weights
 
 
-def test_clip_loads_a_local_checkpoint_file(clip: ClipEmbedder, tmp_path) -> None:
+def test_clip_loads_a_local_checkpoint_file(tmp_path) -> None:
+    small = ClipEmbedder(ClipConfig(model_name="ViT-S-32", allow_random_weights=True))  # small: quick to save
     path = tmp_path / "clip.pt"
-    torch.save(clip.model.state_dict(), path)
-    loaded = ClipEmbedder(ClipConfig(model_name="ViT-B-16", pretrained=str(path)))
+    torch.save(small.model.state_dict(), path)
+    loaded = ClipEmbedder(ClipConfig(model_name="ViT-S-32", pretrained=str(path)))
     assert not loaded.random_weights and str(path) in loaded.weights
-    np.testing.assert_allclose(loaded.encode_text(["a cup"]), clip.encode_text(["a cup"]), atol=1e-5)
+    np.testing.assert_allclose(loaded.encode_text(["a cup"]), small.encode_text(["a cup"]), atol=1e-5)
+    rgb = np.full((48, 64, 3), 90, np.uint8)
+    np.testing.assert_allclose(
+        loaded.encode_masks(rgb, _masks())[0], small.encode_masks(rgb, _masks())[0], atol=1e-5
+    )
 
 
 def test_device_config() -> None:
