@@ -92,3 +92,13 @@ def test_conse_relevancy_prefers_the_right_query(conse) -> None:
     feats, _ = conse.encode_masks(rgb, _whole(rgb))
     rel = conse.relevancy(feats, ["a cat", "a rocket"])
     assert rel.shape == (1, 2) and rel[0, 0] > rel[0, 1]
+
+
+def test_class_embeddings_cache_matches_fresh_encoding(conse, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("O2VMAP_CACHE", str(tmp_path))
+    first = conse._class_embeddings()  # computed and written
+    files = list((tmp_path / "conse").glob("class_embeddings_*.npy"))
+    assert len(files) == 1
+    np.testing.assert_allclose(np.load(files[0]), first)
+    np.testing.assert_allclose(conse._class_embeddings(), first)  # read back
+    np.testing.assert_allclose(conse.class_embeddings.numpy(), first, atol=1e-6)

@@ -9,13 +9,16 @@ queries rather than threshold cosines.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import threading
 from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+from o2vmap.perception.cache import cache_dir
 from o2vmap.perception.config import ConseConfig
 from o2vmap.perception.efficientnet_lite import (
     INPUT_SIZE,
@@ -82,9 +85,29 @@ class ConseEmbedder(Embedder):
         self.classifier = _classifier(self.config.classifier_weights, self.device, self.dtype)
         self.sentences = get_sentence_encoder(self.config.sentence_model, str(self.device))
         self.class_names = imagenet_class_names()
-        self.class_embeddings = torch.from_numpy(
-            self.sentences.encode([self.config.class_template.format(n) for n in self.class_names])
-        )  # (1000, 384) on CPU
+        self.class_embeddings = torch.from_numpy(self._class_embeddings())  # (1000, 384) on CPU
+
+    def _class_embeddings(self) -> np.ndarray:
+        """Sentence embeddings of the 1000 class sentences, kept in the o2vmap cache folder once computed."""
+        sentences = [self.config.class_template.format(n) for n in self.class_names]
+        weights = self.sentences.model_dir / "model.safetensors"
+        h = hashlib.blake2b(digest_size=12)
+        h.update(f"{weights.resolve()}:{weights.stat().st_size}:{weights.stat().st_mtime_ns}".encode())
+        h.update("\n".join(sentences).encode())
+        path = cache_dir("conse") / f"class_embeddings_{h.hexdigest()}.npy"
+        if path.is_file():
+            cached = np.load(path)
+            if cached.shape == (len(sentences), DIM):
+                return cached.astype(np.float32)
+        emb = self.sentences.encode(sentences)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+            np.save(tmp, emb)
+            os.replace(tmp, path)
+        except OSError as exc:  # a read-only cache is not an error
+            logger.info("could not cache ConSE class embeddings at %s: %s", path, exc)
+        return emb
 
     @torch.inference_mode()
     def class_probabilities(self, crops: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from o2vmap.perception.cache import cache_dir
 from o2vmap.perception.sam_decoder import decode_shared
 
 logger = logging.getLogger(__name__)
@@ -38,7 +39,7 @@ def onnxruntime_available() -> bool:
 
 def default_cache_dir() -> Path:
     """``$O2VMAP_CACHE`` or ``~/.cache/o2vmap``, with an ``onnx`` subfolder."""
-    return Path(os.environ.get("O2VMAP_CACHE", Path.home() / ".cache" / "o2vmap")) / "onnx"
+    return cache_dir("onnx")
 
 
 class _SharedDecoder(nn.Module):
