@@ -79,9 +79,7 @@ def test_clip_loads_a_local_checkpoint_file(tmp_path) -> None:
     assert not loaded.random_weights and str(path) in loaded.weights
     np.testing.assert_allclose(loaded.encode_text(["a cup"]), small.encode_text(["a cup"]), atol=1e-5)
     rgb = np.full((48, 64, 3), 90, np.uint8)
-    np.testing.assert_allclose(
-        loaded.encode_masks(rgb, _masks())[0], small.encode_masks(rgb, _masks())[0], atol=1e-5
-    )
+    np.testing.assert_allclose(loaded.encode_masks(rgb, _masks())[0], small.encode_masks(rgb, _masks())[0], atol=1e-5)
 
 
 def test_device_config() -> None:

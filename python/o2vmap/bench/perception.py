@@ -33,12 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points-per-side", type=int, default=8, help="MobileSAM point grid (default 8)")
     parser.add_argument("--masks", type=int, default=16, help="masks per embedder timing (default 16)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument(
-        "--segmenters", default=",".join(SEGMENTERS), help=f"comma list of {', '.join(SEGMENTERS)}"
-    )
-    parser.add_argument(
-        "--embedders", default=",".join(EMBEDDERS), help=f"comma list of {', '.join(EMBEDDERS)}"
-    )
+    parser.add_argument("--segmenters", default=",".join(SEGMENTERS), help=f"comma list of {', '.join(SEGMENTERS)}")
+    parser.add_argument("--embedders", default=",".join(EMBEDDERS), help=f"comma list of {', '.join(EMBEDDERS)}")
 
 
 def _frame(width: int, height: int) -> np.ndarray:
@@ -99,10 +95,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(results))
         return 0
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(
-        f"frame {args.width}x{args.height}, device {args.device}, "
-        f"load average {load:.1f}, {os.cpu_count()} CPUs"
-    )
+    print(f"frame {args.width}x{args.height}, device {args.device}, load average {load:.1f}, {os.cpu_count()} CPUs")
     for name, row in results["segmenters"].items():
         bar = f" (bar {BARS_MS[name]:.0f})" if name in BARS_MS else ""
         cpu = _CPU_MS.get(name, float("nan"))

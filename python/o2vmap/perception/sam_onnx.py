@@ -90,9 +90,7 @@ def export_decoder(decoder: nn.Module, path: Path, tokens: int = 2) -> None:
 class OnnxSharedDecoder:
     """onnxruntime session of the shared-image decoder of one SAM model (CPU, fp32)."""
 
-    def __init__(
-        self, decoder: nn.Module, cache_dir: str | Path | None = None, threads: int | None = None
-    ) -> None:
+    def __init__(self, decoder: nn.Module, cache_dir: str | Path | None = None, threads: int | None = None) -> None:
         """Export (once per machine) and open the session.
 
         Args:
@@ -114,9 +112,7 @@ class OnnxSharedDecoder:
                 options = ort.SessionOptions()
                 options.intra_op_num_threads = threads
                 options.inter_op_num_threads = 1
-                _SESSIONS[key] = ort.InferenceSession(
-                    str(self.path), options, providers=["CPUExecutionProvider"]
-                )
+                _SESSIONS[key] = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         self.session = _SESSIONS[key]
 
     def __call__(
