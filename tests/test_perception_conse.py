@@ -102,3 +102,21 @@ def test_class_embeddings_cache_matches_fresh_encoding(conse, tmp_path, monkeypa
     np.testing.assert_allclose(np.load(files[0]), first)
     np.testing.assert_allclose(conse._class_embeddings(), first)  # read back
     np.testing.assert_allclose(conse.class_embeddings.numpy(), first, atol=1e-6)
+
+
+@pytest.mark.parametrize(("kernel", "stride", "size"), [(3, 1, 17), (5, 1, 16), (3, 2, 224), (5, 2, 15), (1, 1, 9)])
+def test_same_padding_conv_matches_plain_tensorflow_padding(kernel: int, stride: int, size: int) -> None:
+    import math
+
+    import torch
+    import torch.nn.functional as F
+
+    from o2vmap.perception.efficientnet_lite import Conv2dSame
+
+    torch.manual_seed(0)
+    conv = Conv2dSame(4, 4, kernel, stride=stride, groups=4, bias=False)
+    x = torch.randn(2, 4, size, size)
+    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)  # TF "same": extra on bottom/right
+    ref = F.conv2d(F.pad(x, [total // 2, total - total // 2] * 2), conv.weight, None, stride, 0, 1, 4)
+    torch.testing.assert_close(conv(x), ref)
+    assert conv(x).shape[-1] == math.ceil(size / stride)
