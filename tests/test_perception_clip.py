@@ -58,12 +58,28 @@ def test_clip_without_local_weights_refuses(tmp_path) -> None:
         ClipEmbedder(ClipConfig(pretrained="openai", cache_dir=str(tmp_path)))
 
 
-def test_clip_loads_a_local_checkpoint_file(clip: ClipEmbedder, tmp_path) -> None:
+def test_cached_pretrained_tag_is_found_offline(tmp_path) -> None:
+    # Hugging Face hub cache layout for the tag's repository; nothing is downloaded
+    repo = tmp_path / "models--timm--vit_base_patch16_clip_224.openai"
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text("abc123")
+    weights = repo / "snapshots" / "abc123" / "open_clip_pytorch_model.bin"
+    weights.parent.mkdir(parents=True)
+    weights.write_bytes(b"not really weights")
+    config = ClipConfig(model_name="ViT-B-16", pretrained="openai", cache_dir=str(tmp_path))
+    assert find_local_clip_weights(config) == weights
+    assert find_local_clip_weights(ClipConfig(model_name="ViT-B-16", cache_dir=str(tmp_path))) == weights
+
+
+def test_clip_loads_a_local_checkpoint_file(tmp_path) -> None:
+    small = ClipEmbedder(ClipConfig(model_name="ViT-S-32", allow_random_weights=True))  # small: quick to save
     path = tmp_path / "clip.pt"
-    torch.save(clip.model.state_dict(), path)
-    loaded = ClipEmbedder(ClipConfig(model_name="ViT-B-16", pretrained=str(path)))
+    torch.save(small.model.state_dict(), path)
+    loaded = ClipEmbedder(ClipConfig(model_name="ViT-S-32", pretrained=str(path)))
     assert not loaded.random_weights and str(path) in loaded.weights
-    np.testing.assert_allclose(loaded.encode_text(["a cup"]), clip.encode_text(["a cup"]), atol=1e-5)
+    np.testing.assert_allclose(loaded.encode_text(["a cup"]), small.encode_text(["a cup"]), atol=1e-5)
+    rgb = np.full((48, 64, 3), 90, np.uint8)
+    np.testing.assert_allclose(loaded.encode_masks(rgb, _masks())[0], small.encode_masks(rgb, _masks())[0], atol=1e-5)
 
 
 def test_device_config() -> None:

@@ -76,9 +76,13 @@ def test_label_maps_consistent_with_mobilesam_masks(coffee_masks: MaskSet) -> No
     np.testing.assert_array_equal((lab >= 0).sum(0), np.minimum(depth, 3))
 
 
-def test_fast_generator_matches_segment_anything_reference(coffee: np.ndarray) -> None:
+def test_fast_generator_matches_segment_anything_reference(
+    segmenter: MobileSamSegmenter, coffee_masks: MaskSet, coffee: np.ndarray
+) -> None:
     config = MobileSamConfig(points_per_side=4)
-    fast = MobileSamSegmenter(config).segment(coffee)
+    fast_segmenter = MobileSamSegmenter(config)
+    fast_segmenter._last_embedding = segmenter._last_embedding  # same model and frame: reuse the encoding
+    fast = fast_segmenter.segment(coffee)
     ref = MobileSamSegmenter(config, reference=True).segment(coffee)
     assert len(ref) >= 2
     inter = (fast.masks[:, None] & ref.masks[None]).reshape(len(fast), len(ref), -1).sum(-1)
@@ -111,3 +115,50 @@ def test_mobilesam_bad_input(segmenter: MobileSamSegmenter) -> None:
         make_segmenter("mobilesam", checkpoint="/nonexistent/mobile_sam.pt")
     with pytest.raises(ValueError, match="checkpoint"):
         make_segmenter("sam")
+    with pytest.raises(FileNotFoundError, match="SAM checkpoint"):
+        make_segmenter("sam", checkpoint="/nonexistent/sam_vit_b.pth")
+    with pytest.raises(ValueError, match="model_type"):
+        make_segmenter("sam", checkpoint="/nonexistent/sam_vit_b.pth", model_type="vit_x")
+
+
+def test_fast_decoders_match_segment_anything_decoder(
+    segmenter: MobileSamSegmenter, coffee_masks: MaskSet, coffee: np.ndarray
+) -> None:
+    embeddings, _ = segmenter.embed_image(coffee)
+    points = np.array([[320.0, 200.0], [100.0, 50.0], [400.0, 330.0]])
+    plain = MobileSamSegmenter(MobileSamConfig(shared_decoder=False))
+    shared_torch = MobileSamSegmenter(MobileSamConfig(decoder_backend="torch"))
+    fast = [shared_torch]
+    if segmenter.decoder_backend == "onnxruntime":
+        fast.append(segmenter)
+    assert plain.decoder_backend == "torch" and shared_torch.decoder_backend == "torch"
+    for multimask in (True, False):
+        for seg in (plain, *fast):
+            seg.config.multimask = multimask
+        try:
+            ref_logits, ref_iou = plain.decode_points(embeddings, points, (480, 640))
+            for seg in fast:
+                logits, iou = seg.decode_points(embeddings, points, (480, 640))
+                assert logits.shape == ref_logits.shape == (3 * (3 if multimask else 1), 256, 256)
+                torch.testing.assert_close(logits, ref_logits, atol=2e-3, rtol=1e-4)
+                torch.testing.assert_close(iou, ref_iou, atol=1e-4, rtol=1e-4)
+        finally:
+            for seg in (plain, *fast):
+                seg.config.multimask = True
+
+
+def test_onnxruntime_decoder_is_the_cpu_default(segmenter: MobileSamSegmenter) -> None:
+    pytest.importorskip("onnxruntime")
+    assert segmenter.decoder_backend == "onnxruntime"
+    with pytest.raises(ValueError, match="decoder_backend"):
+        make_segmenter("mobilesam", decoder_backend="tensorrt")
+
+
+def test_embedding_memo_is_keyed_on_pixels(segmenter: MobileSamSegmenter, coffee: np.ndarray) -> None:
+    first, size = segmenter.embed_image(coffee)
+    again, _ = segmenter.embed_image(coffee.copy())
+    assert again is first and size == (768, 1024)
+    changed = coffee.copy()
+    changed[:40] = 0
+    other, _ = segmenter.embed_image(changed)
+    assert other is not first and not torch.equal(other, first)

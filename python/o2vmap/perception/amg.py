@@ -8,6 +8,7 @@ filtering) on the same model instead; tests compare the two.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 
@@ -17,6 +18,7 @@ import torch.nn.functional as F
 
 from o2vmap.perception.config import MaskGeneratorConfig
 from o2vmap.perception.masks import MaskSet
+from o2vmap.perception.sam_decoder import decode_shared
 from o2vmap.perception.segmenter import Segmenter, check_rgb
 
 logger = logging.getLogger(__name__)
@@ -74,21 +76,48 @@ class SamMaskGenerator(Segmenter):
         self.model = model
         self.config = config
         self.reference = reference
-        param = next(model.parameters())
+        param = next(model.image_encoder.parameters())
         self.device, self.dtype = param.device, param.dtype
         self.points_per_side = config.points_per_side or (32 if self.device.type == "cuda" else 8)
         if self.points_per_side < 1 or config.points_per_batch < 1:
             raise ValueError("points_per_side and points_per_batch must be >= 1")
         self.transform = ResizeLongestSide(model.image_encoder.img_size)
+        self._last_embedding: tuple[bytes, torch.Tensor, tuple[int, int]] | None = None
+        self._onnx = None
+        backend = config.decoder_backend
+        if backend not in ("auto", "torch", "onnxruntime"):
+            raise ValueError(f"decoder_backend must be auto, torch or onnxruntime, got {backend!r}")
+        from o2vmap.perception.sam_onnx import OnnxSharedDecoder, onnxruntime_available
+
+        on_cpu_fp32 = self.device.type == "cpu" and self.dtype == torch.float32
+        if backend == "onnxruntime" and not on_cpu_fp32:
+            raise ValueError("decoder_backend='onnxruntime' runs on the CPU in fp32 only")
+        if backend == "onnxruntime":
+            self._onnx = OnnxSharedDecoder(model.mask_decoder, config.onnx_cache_dir)
+        elif backend == "auto" and on_cpu_fp32 and config.shared_decoder and onnxruntime_available():
+            try:
+                self._onnx = OnnxSharedDecoder(model.mask_decoder, config.onnx_cache_dir)
+            except (OSError, RuntimeError) as exc:  # e.g. a read-only cache folder
+                logger.warning("onnxruntime decoder unavailable (%s); decoding with torch", exc)
+        self.decoder_backend = "onnxruntime" if self._onnx is not None else "torch"
 
     @torch.inference_mode()
     def embed_image(self, rgb: np.ndarray) -> tuple[torch.Tensor, tuple[int, int]]:
-        """Image embeddings ``(1, 256, 64, 64)`` and the resized input size ``(h, w)`` before padding."""
+        """Image embeddings ``(1, 256, 64, 64)`` and the resized input size ``(h, w)`` before padding.
+
+        The last image's embeddings are kept (keyed by a digest of its pixels), so segmenting or decoding the
+        same frame again does not re-run the encoder.
+        """
+        digest = hashlib.blake2b(rgb.tobytes(), digest_size=16).digest() + repr(rgb.shape).encode()
+        if self._last_embedding is not None and self._last_embedding[0] == digest:
+            return self._last_embedding[1], self._last_embedding[2]
         resized = self.transform.apply_image(rgb)
         x = torch.as_tensor(resized, device=self.device).permute(2, 0, 1).contiguous()[None]
         input_size = (int(x.shape[-2]), int(x.shape[-1]))
         x = self.model.preprocess(x.float()).to(self.dtype)
-        return self.model.image_encoder(x), input_size
+        embeddings = self.model.image_encoder(x)
+        self._last_embedding = (digest, embeddings, input_size)
+        return embeddings, input_size
 
     @torch.inference_mode()
     def decode_points(self, embeddings: torch.Tensor, points: np.ndarray, image_size: tuple[int, int]):
@@ -103,13 +132,26 @@ class SamMaskGenerator(Segmenter):
         coords_t = torch.as_tensor(coords, dtype=torch.float32, device=self.device)[:, None, :]
         labels = torch.ones(coords_t.shape[:2], dtype=torch.int64, device=self.device)
         sparse, dense = self.model.prompt_encoder(points=(coords_t, labels), boxes=None, masks=None)
-        low_res, iou = self.model.mask_decoder(
-            image_embeddings=embeddings,
-            image_pe=self.model.prompt_encoder.get_dense_pe(),
-            sparse_prompt_embeddings=sparse.to(self.dtype),
-            dense_prompt_embeddings=dense.to(self.dtype),
-            multimask_output=self.config.multimask,
-        )
+        image_pe = self.model.prompt_encoder.get_dense_pe().to(self.dtype)
+        if self._onnx is not None:
+            low_res, iou = self._onnx(embeddings, image_pe, sparse, dense, self.config.multimask)
+        elif self.config.shared_decoder:
+            low_res, iou = decode_shared(
+                self.model.mask_decoder,
+                embeddings,
+                image_pe,
+                sparse.to(self.dtype),
+                dense[:1].to(self.dtype),
+                self.config.multimask,
+            )
+        else:
+            low_res, iou = self.model.mask_decoder(
+                image_embeddings=embeddings,
+                image_pe=image_pe,
+                sparse_prompt_embeddings=sparse.to(self.dtype),
+                dense_prompt_embeddings=dense.to(self.dtype),
+                multimask_output=self.config.multimask,
+            )
         return low_res.flatten(0, 1).float(), iou.flatten().float()
 
     def segment(self, rgb: np.ndarray) -> MaskSet:
