@@ -101,8 +101,108 @@ class VoxelMap:
     # ---- ray traversal and sampling (raycast.rs) ----
 
     # ---- feature queues, frame integration, splitting, voting (fusion.rs) ----
+    def integrate_frame(
+        self,
+        depth: npt.NDArray[np.float32],
+        K: npt.NDArray[np.float32],
+        T_wc: npt.NDArray[np.float32],
+        label_maps: npt.NDArray[np.int32],
+        mask_features: npt.NDArray[np.float32],
+        mask_confidence: npt.NDArray[np.float32],
+        frame_index: int,
+    ) -> dict[str, int]:
+        """Integrate one RGB-D frame's depth and masks: back-project, allocate, split, vote.
+
+        Camera: OpenCV pinhole (x right, y down, z forward); pixel ``(u, v)`` (column, row) is centred at
+        integer ``(u, v)``, so it back-projects to ``((u - cx) / fx * z, (v - cy) / fy * z, z)``, then to
+        ``R p + t``. Pixels are grouped into ``(leaf, scale, mask)`` pairs; a leaf that can still split and
+        receives, at one scale, two masks each with >= ``split_min_pixels`` pixels whose features have cosine
+        < ``split_threshold`` splits (children inherit its queues) and its pixels are regrouped into the
+        children, down to ``max_depth``. Then each pair casts one vote of weight
+        ``count * mask_confidence[mask]`` (see :meth:`queue`).
+
+        Args:
+            depth: ``(H, W)`` float32 depth in meters; NaN/inf, <= 0 and out-of-range pixels are skipped and
+                counted.
+            K: ``(3, 3)`` float32 ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (fx, fy > 0, zero skew).
+            T_wc: ``(4, 4)`` float32 rigid camera-to-world transform.
+            label_maps: ``(S, H, W)`` int32 mask ids per scale (``S = num_scales``), -1 = none, ids < M.
+            mask_features: ``(M, D)`` float32 finite non-zero mask features (normalised internally).
+            mask_confidence: ``(M,)`` float32 finite confidences >= 0.
+            frame_index: Frame number stored as the queues' last-seen frame.
+
+        Returns:
+            Stats: ``pixels_total``, ``pixels_used`` (landed in a voxel, labeled or not), ``rejected_invalid``
+            (NaN/inf), ``rejected_nonpositive`` (<= 0), ``rejected_out_of_range`` (outside
+            ``[depth_min, depth_max]``), ``rejected_unlabeled`` (used, but -1 at every scale),
+            ``voxels_allocated``, ``splits``, ``votes`` (pairs with positive weight) and ``pairs``.
+
+        Raises:
+            TypeError: a wrong dtype. ValueError: a wrong shape, bad ``K``, non-rigid or non-finite ``T_wc``,
+            ``label_maps`` ids out of range, non-finite ``mask_features`` or bad ``mask_confidence``; the map
+            is left unchanged.
+        """
+    def integrate_points(
+        self,
+        points: npt.NDArray[np.float32],
+        label_maps: npt.NDArray[np.int32],
+        mask_features: npt.NDArray[np.float32],
+        mask_confidence: npt.NDArray[np.float32],
+        frame_index: int,
+    ) -> dict[str, int]:
+        """Integrate world points ``(N, 3)`` with labels ``(S, N)`` int32; returns the stats dict.
+
+        This is what :meth:`integrate_frame` does after back-projection. Non-finite points count as
+        ``rejected_invalid``, points beyond the grid range as ``rejected_out_of_range``.
+        """
+    def fused_features(
+        self, scale: int | None = None
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """Fused feature ``normalise(sum_q K_q M_q)`` of every leaf (ascending leaf id).
+
+        Returns:
+            ``(leaf_ids (L,), features (L, S, D), observed (L, S))``, or ``(L, D)`` and ``(L,)`` for one
+            ``scale``; unobserved rows are zero.
+        """
+    def queue(
+        self, node: int, scale: int
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        """The feature queue of (``node``, ``scale``): ``(features (q, D), weights (q,), last_seen (q,))``.
+
+        Rule: an observation ``f`` (normalised) of weight ``k`` merges into the most similar entry when their
+        cosine is >= ``merge_threshold``: ``M <- (K M + k f) / (K + k)``, ``K <- K + k``; else it opens an
+        entry, replacing the lowest-``K`` one when the queue is full. ``M`` is the exact weighted mean of the
+        unit observations it absorbed (norm <= 1; directions are normalised when read). Empty arrays if never
+        observed.
+
+        Raises:
+            KeyError: unknown ``node``. ValueError: ``scale`` out of range.
+        """
 
     # ---- relevance (relevance.rs) ----
+    def text_scores(
+        self, text_features: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+        """Cosines of text features ``(T, D)`` (normalised here) against every leaf's fused features.
+
+        Returns:
+            ``(leaf_ids (L,) ascending, cosine (T, L, S), observed (L, S))``; cosine is ``-inf`` where
+            unobserved.
+        """
+    def relevance(
+        self, text_features: npt.NDArray[np.float32], negative_features: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        """LERF relevancy ``min_j softmax(10 [cos_pos, cos_neg_j])[0]`` at each leaf's best observed scale.
+
+        Args:
+            text_features: ``(T, D)`` float32 query features.
+            negative_features: ``(Nn, D)`` float32 canonical negatives ("object", "things", "stuff",
+                "texture"), Nn >= 1.
+
+        Returns:
+            ``(leaf_ids (L,), relevancy (T, L) in [0, 1], best_scale (T, L))``; 0 and -1 where no scale is
+            observed.
+        """
 
     # ---- retrieval map of instances (instances.rs) ----
 

@@ -311,7 +311,10 @@ impl FeatureQueues {
 
     fn check_scale(&self, scale: usize) -> Result<()> {
         if scale >= self.num_scales {
-            return Err(O2vError::invalid("scale", format!("expected 0..{}, got {scale}", self.num_scales)));
+            return Err(O2vError::invalid(
+                "scale",
+                format!("expected 0..{}, got {scale}", self.num_scales),
+            ));
         }
         Ok(())
     }
@@ -321,10 +324,16 @@ impl FeatureQueues {
     pub fn observe(&mut self, node: u32, scale: usize, f: &[f32], k: f32, frame: u32) -> Result<()> {
         self.check_scale(scale)?;
         if f.len() != self.dim {
-            return Err(O2vError::invalid("f", format!("expected {} values, got {}", self.dim, f.len())));
+            return Err(O2vError::invalid(
+                "f",
+                format!("expected {} values, got {}", self.dim, f.len()),
+            ));
         }
         if !(k.is_finite() && k >= 0.0) {
-            return Err(O2vError::invalid("k", format!("expected a finite weight >= 0, got {k}")));
+            return Err(O2vError::invalid(
+                "k",
+                format!("expected a finite weight >= 0, got {k}"),
+            ));
         }
         let unit = normalized(f).ok_or_else(|| O2vError::invalid("f", "expected a finite, non-zero feature"))?;
         if k == 0.0 {

@@ -106,7 +106,10 @@ impl Intrinsics {
         }
         let (fx, fy) = (k[0], k[4]);
         if !(fx > 0.0 && fy > 0.0) {
-            return Err(O2vError::invalid("K", format!("expected fx, fy > 0, got fx={fx}, fy={fy}")));
+            return Err(O2vError::invalid(
+                "K",
+                format!("expected fx, fy > 0, got fx={fx}, fy={fy}"),
+            ));
         }
         let tol = 1e-6 * fx.max(fy).max(1.0);
         if [k[1], k[3], k[6], k[7]].iter().any(|v| v.abs() > tol) || (k[8] - 1.0).abs() > 1e-6 {
@@ -115,7 +118,12 @@ impl Intrinsics {
                 format!("expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (zero skew, row-major), got {k:?}"),
             ));
         }
-        Ok(Intrinsics { fx, fy, cx: k[2], cy: k[5] })
+        Ok(Intrinsics {
+            fx,
+            fy,
+            cx: k[2],
+            cy: k[5],
+        })
     }
 }
 
@@ -145,7 +153,10 @@ impl RigidPose {
         }
         let last = [t[12], t[13], t[14], t[15] - 1.0];
         if last.iter().any(|v| v.abs() > 1e-6) {
-            return Err(O2vError::invalid("T_wc", format!("expected the last row 0 0 0 1, got {:?}", &t[12..])));
+            return Err(O2vError::invalid(
+                "T_wc",
+                format!("expected the last row 0 0 0 1, got {:?}", &t[12..]),
+            ));
         }
         let r = [t[0], t[1], t[2], t[4], t[5], t[6], t[8], t[9], t[10]];
         let rd: [f64; 9] = r.map(|x| x as f64);
@@ -189,7 +200,10 @@ pub const MAX_MASKS: usize = 1 << 28;
 fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) -> Result<Vec<f32>> {
     let m = masks.confidence.len();
     if m >= MAX_MASKS {
-        return Err(O2vError::invalid("mask_confidence", format!("expected fewer than {MAX_MASKS} masks, got {m}")));
+        return Err(O2vError::invalid(
+            "mask_confidence",
+            format!("expected fewer than {MAX_MASKS} masks, got {m}"),
+        ));
     }
     if let Some(i) = masks.confidence.iter().position(|c| !(c.is_finite() && *c >= 0.0)) {
         return Err(O2vError::invalid(
@@ -200,13 +214,20 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
     if masks.features.len() != m * dim {
         return Err(O2vError::invalid(
             "mask_features",
-            format!("expected ({m}, {dim}) values ({} masks of feature_dim {dim}), got {}", m, masks.features.len()),
+            format!(
+                "expected ({m}, {dim}) values ({} masks of feature_dim {dim}), got {}",
+                m,
+                masks.features.len()
+            ),
         ));
     }
     if masks.label_maps.len() != scales * n {
         return Err(O2vError::invalid(
             "label_maps",
-            format!("expected {scales} x {n} labels (num_scales x pixels), got {}", masks.label_maps.len()),
+            format!(
+                "expected {scales} x {n} labels (num_scales x pixels), got {}",
+                masks.label_maps.len()
+            ),
         ));
     }
     let mut unit = masks.features.to_vec();
@@ -215,7 +236,9 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
             if row.iter().any(|v| !v.is_finite()) {
                 Some(format!("expected finite values, row {i} has a NaN or inf"))
             } else if !normalize_in_place(row) {
-                Some(format!("row {i} has zero norm (features must be non-zero to be normalised)"))
+                Some(format!(
+                    "row {i} has zero norm (features must be non-zero to be normalised)"
+                ))
             } else {
                 None
             }
@@ -224,7 +247,10 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
             return Err(O2vError::invalid("mask_features", msg));
         }
     }
-    let bad = masks.label_maps.par_iter().position_first(|&l| l < -1 || l as i64 >= m as i64);
+    let bad = masks
+        .label_maps
+        .par_iter()
+        .position_first(|&l| l < -1 || l as i64 >= m as i64);
     if let Some(i) = bad {
         return Err(O2vError::invalid(
             "label_maps",
@@ -366,7 +392,10 @@ impl VoxelMap {
             pixels_total: n as u64,
             ..Default::default()
         };
-        let finite: Vec<u32> = (0..n as u32).into_par_iter().filter(|&i| points[i as usize].is_finite()).collect();
+        let finite: Vec<u32> = (0..n as u32)
+            .into_par_iter()
+            .filter(|&i| points[i as usize].is_finite())
+            .collect();
         stats.rejected_invalid = (n - finite.len()) as u64;
         let pts: Vec<Vec3> = finite.par_iter().map(|&i| points[i as usize]).collect();
         self.integrate_checked(&pts, &finite, n, masks, &unit, frame_index, &mut stats);

@@ -80,12 +80,18 @@ pub fn lerf_relevancy(c: f32, negatives: &[f32]) -> f32 {
 /// Normalise the rows of a `(T, D)` buffer; errors name `name` for a wrong size, NaN/inf or a zero row.
 fn unit_rows(name: &'static str, data: &[f32], dim: usize) -> Result<Vec<f32>> {
     if dim == 0 || data.len() % dim != 0 {
-        return Err(O2vError::invalid(name, format!("expected (T, {dim}) values, got {}", data.len())));
+        return Err(O2vError::invalid(
+            name,
+            format!("expected (T, {dim}) values, got {}", data.len()),
+        ));
     }
     let mut v = data.to_vec();
     for (i, row) in v.chunks_mut(dim).enumerate() {
         if row.iter().any(|x| !x.is_finite()) {
-            return Err(O2vError::invalid(name, format!("expected finite values, row {i} has a NaN or inf")));
+            return Err(O2vError::invalid(
+                name,
+                format!("expected finite values, row {i} has a NaN or inf"),
+            ));
         }
         if !normalize_in_place(row) {
             return Err(O2vError::invalid(name, format!("row {i} has zero norm")));
@@ -110,7 +116,10 @@ impl VoxelMap {
         let s_count = self.config.num_scales;
         if let Some(s) = scale {
             if s >= s_count {
-                return Err(O2vError::invalid("scale", format!("expected 0..{s_count} or None, got {s}")));
+                return Err(O2vError::invalid(
+                    "scale",
+                    format!("expected 0..{s_count} or None, got {s}"),
+                ));
             }
         }
         let leaf_ids = self.octree.leaf_ids();
@@ -179,11 +188,14 @@ impl VoxelMap {
                 },
             );
         let mut cosine = vec![0f32; t * l * s_count];
-        cosine.par_chunks_mut((l * s_count).max(1)).enumerate().for_each(|(j, out)| {
-            for (i, o) in out.iter_mut().enumerate() {
-                *o = by_leaf[i * tt + j];
-            }
-        });
+        cosine
+            .par_chunks_mut((l * s_count).max(1))
+            .enumerate()
+            .for_each(|(j, out)| {
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o = by_leaf[i * tt + j];
+                }
+            });
         Ok(LeafScores {
             leaf_ids,
             cosine,
@@ -208,7 +220,10 @@ impl VoxelMap {
         let text = unit_rows("text_features", text, d)?;
         let neg = unit_rows("negative_features", negatives, d)?;
         if neg.is_empty() {
-            return Err(O2vError::invalid("negative_features", "expected at least one canonical negative"));
+            return Err(O2vError::invalid(
+                "negative_features",
+                "expected at least one canonical negative",
+            ));
         }
         let t = text.len() / d;
         let s_count = self.config.num_scales;

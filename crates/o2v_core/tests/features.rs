@@ -164,7 +164,10 @@ fn lazy_blocks_and_parts_round_trip() {
     let mut bad = q.to_parts();
     bad.lens.push(0);
     assert!(FeatureQueues::from_parts(&cfg, bad).is_err());
-    let f32cfg = MapConfig { feature_precision: FeaturePrecision::F32, ..cfg };
+    let f32cfg = MapConfig {
+        feature_precision: FeaturePrecision::F32,
+        ..cfg
+    };
     assert!(FeatureQueues::from_parts(&f32cfg, q.to_parts()).is_err());
 }
 

@@ -5,7 +5,9 @@ use o2v_core::fusion::{DepthFrame, MaskObservations};
 use o2v_core::{FeaturePrecision, MapConfig, O2vError, VoxelMap};
 use proptest::prelude::*;
 
-const IDENTITY: [f32; 16] = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+const IDENTITY: [f32; 16] = [
+    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+];
 
 fn map(max_depth: u8, min_pixels: u32, scales: usize) -> VoxelMap {
     VoxelMap::new(MapConfig {
@@ -152,7 +154,10 @@ fn counts_rejected_pixels() {
     };
     let s = m.integrate_frame(&frame(&depth, 4, 2, IDENTITY), &masks, 0).unwrap();
     assert_eq!(s.pixels_total, 8);
-    assert_eq!((s.rejected_invalid, s.rejected_nonpositive, s.rejected_out_of_range), (2, 2, 2));
+    assert_eq!(
+        (s.rejected_invalid, s.rejected_nonpositive, s.rejected_out_of_range),
+        (2, 2, 2)
+    );
     assert_eq!((s.pixels_used, s.rejected_unlabeled, s.votes, s.pairs), (2, 1, 1, 1));
     assert_eq!(m.queues.entries(0, 0).weights, vec![0.5]);
 }
@@ -195,13 +200,22 @@ fn rejects_bad_inputs_without_changing_the_map() {
     let mut m = map(1, 1, 1);
     let mut pose = IDENTITY;
     pose[5] = f32::NAN;
-    assert_eq!(err_name(m.integrate_frame(&frame(&depth, 4, 2, pose), &masks, 0)), "T_wc");
+    assert_eq!(
+        err_name(m.integrate_frame(&frame(&depth, 4, 2, pose), &masks, 0)),
+        "T_wc"
+    );
     let mut pose = IDENTITY;
     pose[0] = 1.01; // not orthonormal
-    assert_eq!(err_name(m.integrate_frame(&frame(&depth, 4, 2, pose), &masks, 0)), "T_wc");
+    assert_eq!(
+        err_name(m.integrate_frame(&frame(&depth, 4, 2, pose), &masks, 0)),
+        "T_wc"
+    );
     let mut pose = IDENTITY;
     pose[10] = -1.0; // reflection
-    assert_eq!(err_name(m.integrate_frame(&frame(&depth, 4, 2, pose), &masks, 0)), "T_wc");
+    assert_eq!(
+        err_name(m.integrate_frame(&frame(&depth, 4, 2, pose), &masks, 0)),
+        "T_wc"
+    );
     let mut f = frame(&depth, 4, 2, IDENTITY);
     f.intrinsics[1] = 0.5; // skew
     assert_eq!(err_name(m.integrate_frame(&f, &masks, 0)), "K");
@@ -210,15 +224,30 @@ fn rejects_bad_inputs_without_changing_the_map() {
     let f = frame(&depth[..7], 4, 2, IDENTITY);
     assert_eq!(err_name(m.integrate_frame(&f, &masks, 0)), "depth");
     let f = frame(&depth, 4, 2, IDENTITY);
-    let bad = MaskObservations { label_maps: &[1; 8], ..masks };
+    let bad = MaskObservations {
+        label_maps: &[1; 8],
+        ..masks
+    };
     assert_eq!(err_name(m.integrate_frame(&f, &bad, 0)), "label_maps");
-    let bad = MaskObservations { label_maps: &[0; 7], ..masks };
+    let bad = MaskObservations {
+        label_maps: &[0; 7],
+        ..masks
+    };
     assert_eq!(err_name(m.integrate_frame(&f, &bad, 0)), "label_maps");
-    let bad = MaskObservations { confidence: &[-1.0], ..masks };
+    let bad = MaskObservations {
+        confidence: &[-1.0],
+        ..masks
+    };
     assert_eq!(err_name(m.integrate_frame(&f, &bad, 0)), "mask_confidence");
-    let bad = MaskObservations { features: &[f32::NAN, 0.0], ..masks };
+    let bad = MaskObservations {
+        features: &[f32::NAN, 0.0],
+        ..masks
+    };
     assert_eq!(err_name(m.integrate_frame(&f, &bad, 0)), "mask_features");
-    let bad = MaskObservations { features: &[1.0], ..masks };
+    let bad = MaskObservations {
+        features: &[1.0],
+        ..masks
+    };
     assert_eq!(err_name(m.integrate_frame(&f, &bad, 0)), "mask_features");
     assert_eq!(m.octree.num_base_voxels(), 0);
     assert!(m.integrate_frame(&f, &masks, 0).is_ok());

@@ -90,7 +90,12 @@ fn stable_at_extremes() {
 
 #[test]
 fn rejects_bad_text() {
-    let map = VoxelMap::new(MapConfig { feature_dim: D, num_scales: S, ..Default::default() }).unwrap();
+    let map = VoxelMap::new(MapConfig {
+        feature_dim: D,
+        num_scales: S,
+        ..Default::default()
+    })
+    .unwrap();
     assert!(map.leaf_scores(&[0.0; D]).is_err());
     assert!(map.leaf_scores(&[1.0; D + 1]).is_err());
     assert!(map.leaf_relevance(&[1.0; D], &[]).is_err());

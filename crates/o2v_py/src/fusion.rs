@@ -56,7 +56,11 @@ impl PyVoxelMap {
         let (h, w) = (depth_a.shape()[0], depth_a.shape()[1]);
         let k_a = array::<f32>(K, "K", &[Dim::Fixed(3), Dim::Fixed(3)])?;
         let t_a = array::<f32>(T_wc, "T_wc", &[Dim::Fixed(4), Dim::Fixed(4)])?;
-        let labels_a = array::<i32>(label_maps, "label_maps", &[Dim::Fixed(scales), Dim::Fixed(h), Dim::Fixed(w)])?;
+        let labels_a = array::<i32>(
+            label_maps,
+            "label_maps",
+            &[Dim::Fixed(scales), Dim::Fixed(h), Dim::Fixed(w)],
+        )?;
         let feats_a = array::<f32>(mask_features, "mask_features", &[Dim::Any("M"), Dim::Fixed(dim)])?;
         let m = feats_a.shape()[0];
         let conf_a = array::<f32>(mask_confidence, "mask_confidence", &[Dim::Fixed(m)])?;
@@ -72,7 +76,9 @@ impl PyVoxelMap {
             features: slice(&feats_a, "mask_features")?,
             confidence: slice(&conf_a, "mask_confidence")?,
         };
-        let stats = self.with_write(py, |map| map.integrate_frame(&frame, &masks, frame_index))?.py()?;
+        let stats = self
+            .with_write(py, |map| map.integrate_frame(&frame, &masks, frame_index))?
+            .py()?;
         stats_dict(py, &stats)
     }
 
@@ -104,7 +110,9 @@ impl PyVoxelMap {
             features: slice(&feats_a, "mask_features")?,
             confidence: slice(&conf_a, "mask_confidence")?,
         };
-        let stats = self.with_write(py, |map| map.integrate_points(pts, &masks, frame_index))?.py()?;
+        let stats = self
+            .with_write(py, |map| map.integrate_points(pts, &masks, frame_index))?
+            .py()?;
         stats_dict(py, &stats)
     }
 
@@ -116,7 +124,11 @@ impl PyVoxelMap {
         &self,
         py: Python<'py>,
         scale: Option<i64>,
-    ) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArrayDyn<f32>>, Bound<'py, PyArrayDyn<bool>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray1<i64>>,
+        Bound<'py, PyArrayDyn<f32>>,
+        Bound<'py, PyArrayDyn<bool>>,
+    )> {
         let (scales, dim) = {
             let m = self.read()?;
             (m.config.num_scales, m.config.feature_dim)
@@ -124,7 +136,11 @@ impl PyVoxelMap {
         let s = match scale {
             None => None,
             Some(s) if s >= 0 && (s as usize) < scales => Some(s as usize),
-            Some(s) => return Err(PyValueError::new_err(format!("scale: expected 0..{scales} or None, got {s}"))),
+            Some(s) => {
+                return Err(PyValueError::new_err(format!(
+                    "scale: expected 0..{scales} or None, got {s}"
+                )))
+            }
         };
         let f = self.with_read(py, |map| map.fused_features(s))?.py()?;
         let l = f.leaf_ids.len();
@@ -132,7 +148,10 @@ impl PyVoxelMap {
         let (feats, obs) = if s.is_some() {
             (to_2d(py, f.features, dim).into_any(), to_1d(py, f.observed).into_any())
         } else {
-            (to_3d(py, f.features, l, scales, dim).into_any(), to_2d(py, f.observed, scales).into_any())
+            (
+                to_3d(py, f.features, l, scales, dim).into_any(),
+                to_2d(py, f.observed, scales).into_any(),
+            )
         };
         Ok((ids, feats.cast_into()?, obs.cast_into()?))
     }
@@ -145,7 +164,11 @@ impl PyVoxelMap {
         py: Python<'py>,
         node: i64,
         scale: i64,
-    ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray1<f32>>, Bound<'py, PyArray1<i64>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray2<f32>>,
+        Bound<'py, PyArray1<f32>>,
+        Bound<'py, PyArray1<i64>>,
+    )> {
         let map = self.read()?;
         let nodes = map.octree.num_nodes();
         if node < 0 || node as usize >= nodes {
@@ -158,7 +181,9 @@ impl PyVoxelMap {
         }
         let scales = map.config.num_scales;
         if scale < 0 || scale as usize >= scales {
-            return Err(PyValueError::new_err(format!("scale: expected 0..{scales}, got {scale}")));
+            return Err(PyValueError::new_err(format!(
+                "scale: expected 0..{scales}, got {scale}"
+            )));
         }
         let e = map.queues.entries(node as u32, scale as usize);
         let dim = map.config.feature_dim;

@@ -16,7 +16,11 @@ impl PyVoxelMap {
         &self,
         py: Python<'py>,
         text_features: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray3<f32>>, Bound<'py, PyArray2<bool>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray1<i64>>,
+        Bound<'py, PyArray3<f32>>,
+        Bound<'py, PyArray2<bool>>,
+    )> {
         let (scales, dim) = {
             let m = self.read()?;
             (m.config.num_scales, m.config.feature_dim)
@@ -41,10 +45,18 @@ impl PyVoxelMap {
         py: Python<'py>,
         text_features: &Bound<'py, PyAny>,
         negative_features: &Bound<'py, PyAny>,
-    ) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<i64>>)> {
+    ) -> PyResult<(
+        Bound<'py, PyArray1<i64>>,
+        Bound<'py, PyArray2<f32>>,
+        Bound<'py, PyArray2<i64>>,
+    )> {
         let dim = self.read()?.config.feature_dim;
         let text_a = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(dim)])?;
-        let neg_a = array::<f32>(negative_features, "negative_features", &[Dim::Any("Nn"), Dim::Fixed(dim)])?;
+        let neg_a = array::<f32>(
+            negative_features,
+            "negative_features",
+            &[Dim::Any("Nn"), Dim::Fixed(dim)],
+        )?;
         let text = slice(&text_a, "text_features")?;
         let neg = slice(&neg_a, "negative_features")?;
         let r = self.with_read(py, |map| map.leaf_relevance(text, neg))?.py()?;
@@ -53,7 +65,9 @@ impl PyVoxelMap {
         let shaped = "a (T, L) buffer matches its shape";
         Ok((
             to_1d(py, r.leaf_ids.into_iter().map(|i| i as i64).collect()),
-            Array2::from_shape_vec((t, l), r.relevancy).expect(shaped).into_pyarray(py),
+            Array2::from_shape_vec((t, l), r.relevancy)
+                .expect(shaped)
+                .into_pyarray(py),
             Array2::from_shape_vec((t, l), best).expect(shaped).into_pyarray(py),
         ))
     }

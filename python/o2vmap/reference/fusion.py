@@ -1,14 +1,15 @@
 """Numpy reference of frame integration: back-projection, allocation, grouping, adaptive splitting and voting.
 
 It mirrors ``VoxelMap.integrate_frame`` / ``VoxelMap.integrate_points`` of the Rust core (``fusion.rs``,
-``features.rs``) step by step, vectorised: ``np.unique`` over ``(leaf, scale, mask)`` codes replaces the per-leaf
-sorts, ``searchsorted`` over packed voxel keys replaces the hash map, and the sequential per-queue votes are applied
-one *rank* at a time (the r-th vote of every queue at once), so the only Python loops run over split levels, vote
-ranks and within-voxel mask offsets, never over pixels or voxels.
+``features.rs``) step by step, vectorised: ``np.unique`` over ``(leaf, scale, mask)`` codes replaces the
+per-leaf sorts, ``searchsorted`` over packed voxel keys replaces the hash map, and the sequential per-queue
+votes are applied one *rank* at a time (the r-th vote of every queue at once), so the only Python loops run
+over split levels, vote ranks and within-voxel mask offsets, never over pixels or voxels.
 
-Arithmetic follows the core's f32 operation order (back-projection ``(u - cx) / fx * z``, then ``R p + t`` left to
-right, keys ``floor(p / voxel_size)``), so allocated keys agree exactly. Queue rows are kept in float32: compare with a
-map built with ``feature_precision="f32"``. Packed voxel keys use 21 bits per axis (|key| < 2^20 voxels).
+Arithmetic follows the core's f32 operation order (back-projection ``(u - cx) / fx * z``, then ``R p + t``
+left to right, keys ``floor(p / voxel_size)``), so allocated keys agree exactly. Queue rows are kept in
+float32: compare with a map built with ``feature_precision="f32"``. Packed voxel keys use 21 bits per axis
+(|key| < 2^20 voxels).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ def backproject(
 
     Returns:
         ``(points (N, 3) float32 world points, pixel (N,) int64 flat pixel index v * W + u, counts)`` where
-        ``counts`` has ``rejected_invalid`` (NaN/inf), ``rejected_nonpositive`` (<= 0) and ``rejected_out_of_range``.
+        ``counts`` has ``rejected_invalid`` (NaN/inf), ``rejected_nonpositive`` (<= 0) and
+        ``rejected_out_of_range``.
     """
     h, w = depth.shape
     z = depth.astype(np.float32).ravel()
@@ -190,7 +192,7 @@ class ReferenceMap:
         self.lens[dst] = self.lens[src]
 
     def vote(self, slots: np.ndarray, feats: np.ndarray, k: np.ndarray, frame: int) -> None:
-        """Apply votes (slot ``node * S + scale``, unit feature rows, weights) in the given order per queue."""
+        """Apply votes (slots ``node * S + scale``, unit feature rows, weights), in order per queue."""
         keep = k > 0
         slots, feats, k = slots[keep], feats[keep], k[keep]
         if len(slots) == 0:
@@ -231,7 +233,7 @@ class ReferenceMap:
             self.lens[ob] = np.minimum(on + 1, q)
 
     def fused_features(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(leaf_ids (L,), features (L, S, D) unit or zero, observed (L, S))`` as ``VoxelMap.fused_features``."""
+        """``(leaf_ids (L,), features (L, S, D), observed (L, S))`` like ``VoxelMap.fused_features``."""
         leaves = self.leaf_ids()
         s, d = self.num_scales, self.feature_dim
         slots = (leaves[:, None] * s + np.arange(s)[None]).ravel()
@@ -261,7 +263,9 @@ class ReferenceMap:
         frame_index: int,
         columns: np.ndarray | None = None,
     ) -> dict[str, int]:
-        """Integrate world points with labels ``(S, C)``; ``columns[i]`` is point i's label column (default i).
+        """Integrate world points with labels ``(S, C)``; ``columns[i]`` is point i's label column.
+
+        ``columns`` defaults to ``arange(N)`` (labels ``(S, N)``, as ``VoxelMap.integrate_points``).
 
         Returns:
             The stats dict of ``VoxelMap.integrate_points``.
@@ -353,7 +357,9 @@ class ReferenceMap:
         mask_confidence: np.ndarray,
         frame_index: int,
     ) -> dict[str, int]:
-        """Back-project and integrate one frame (``label_maps`` is ``(S, H, W)``), as ``VoxelMap.integrate_frame``.
+        """Back-project and integrate one frame, like ``VoxelMap.integrate_frame``.
+
+        ``label_maps`` is ``(S, H, W)``; the other arguments are those of :meth:`integrate_points`.
 
         Returns:
             The stats dict.

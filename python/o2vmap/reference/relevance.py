@@ -1,8 +1,8 @@
-"""Numpy reference of leaf text relevance (``VoxelMap.text_scores`` / ``VoxelMap.relevance``, ``relevance.rs``).
+"""Numpy reference of leaf text relevance: ``VoxelMap.text_scores`` and ``VoxelMap.relevance``.
 
-Inputs are the fused leaf features as returned by ``VoxelMap.fused_features()`` (or computed from raw queues with
-:func:`fused_from_queues`). Unobserved (leaf, scale) pairs get cosine ``-inf``; a leaf with no observed scale gets
-relevancy 0 and best scale -1.
+See ``relevance.rs`` in the core. Inputs are the fused leaf features as returned by
+``VoxelMap.fused_features()`` (or computed from raw queues with :func:`fused_from_queues`). Unobserved (leaf,
+scale) pairs get cosine ``-inf``; a leaf with no observed scale gets relevancy 0 and best scale -1.
 """
 
 from __future__ import annotations
@@ -10,7 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def fused_from_queues(rows: np.ndarray, weights: np.ndarray, lens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def fused_from_queues(
+    rows: np.ndarray, weights: np.ndarray, lens: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Fused features ``normalise(sum_q K_q M_q)`` of queues.
 
     Args:
@@ -56,8 +58,8 @@ def relevance(
     """LERF relevancy at each leaf's best scale.
 
     ``rel = min_j exp(10 c) / (exp(10 c) + exp(10 c_j))`` with ``c`` the text cosine and ``c_j`` the cosine of
-    canonical negative ``j`` (cosines lie in [-1, 1], so the exponentials cannot overflow), maximised over observed
-    scales (lowest scale on ties).
+    canonical negative ``j`` (cosines lie in [-1, 1], so the exponentials cannot overflow), maximised over
+    observed scales (lowest scale on ties).
 
     Args:
         fused: ``(L, S, D)`` unit fused features.
