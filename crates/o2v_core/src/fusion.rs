@@ -287,7 +287,7 @@ impl VoxelMap {
     /// let depth = [1.0, 1.0, f32::NAN, 0.0];
     /// let frame = DepthFrame {
     ///     depth: &depth, width: 2, height: 2,
-    ///     intrinsics: [100.0, 0.0, 0.5, 0.0, 100.0, 0.5, 0.0, 0.0, 1.0],
+    ///     intrinsics: [100.0, 0.0, 0.0, 0.0, 100.0, 0.0, 0.0, 0.0, 1.0],
     ///     pose: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
     /// };
     /// let masks = MaskObservations { label_maps: &[0, -1, 0, 0], features: &[1.0, 0.0], confidence: &[0.5] };
