@@ -22,10 +22,11 @@
 
 use crate::error::{O2vError, Result};
 use crate::features::{dot, normalize_in_place, Vote};
-use crate::key::voxel_key;
+use crate::key::{voxel_key, KeyHasher};
 use crate::map::VoxelMap;
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
+use std::hash::BuildHasherDefault;
 
 /// Counters of one integration.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -247,10 +248,17 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
             return Err(O2vError::invalid("mask_features", msg));
         }
     }
-    let bad = masks
+    // a branch-free scan per chunk (vectorises); the position is only searched for on error
+    let ok = |l: &i32| (*l >= -1) & ((*l as i64) < m as i64);
+    let all_ok = masks
         .label_maps
-        .par_iter()
-        .position_first(|&l| l < -1 || l as i64 >= m as i64);
+        .par_chunks(1 << 15)
+        .all(|c| c.iter().fold(true, |a, l| a & ok(l)));
+    let bad = if all_ok {
+        None
+    } else {
+        masks.label_maps.iter().position(|l| !ok(l))
+    };
     if let Some(i) = bad {
         return Err(O2vError::invalid(
             "label_maps",
@@ -455,28 +463,17 @@ impl VoxelMap {
         let dim = self.config.feature_dim;
         loop {
             let octree = &self.octree;
-            let mut order: Vec<u64> = active
+            let leaves: Vec<u32> = active
                 .par_iter()
-                .map(|&i| ((octree.leaf_in_base(bases[i as usize], pts[i as usize]) as u64) << 32) | i as u64)
+                .map(|&i| octree.leaf_in_base(bases[i as usize], pts[i as usize]))
                 .collect();
-            order.par_sort_unstable();
-            let mut runs = Vec::new();
-            let mut start = 0;
-            while start < order.len() {
-                let leaf = order[start] >> 32;
-                let mut end = start + 1;
-                while end < order.len() && order[end] >> 32 == leaf {
-                    end += 1;
-                }
-                runs.push((leaf as u32, start, end));
-                start = end;
-            }
+            let (order, runs) = group_by_leaf(&leaves, &active);
             let groups: Vec<LeafGroup> = runs
                 .par_iter()
                 .map_init(Vec::new, |keys: &mut Vec<u32>, &(leaf, start, end)| {
                     keys.clear();
                     for &o in &order[start..end] {
-                        let c = pcols[(o & 0xffff_ffff) as usize] as usize;
+                        let c = pcols[o as usize] as usize;
                         for s in 0..s_count {
                             let l = labels[s * ncols + c];
                             if l >= 0 {
@@ -507,7 +504,7 @@ impl VoxelMap {
                 if g.split {
                     self.split_node(g.leaf).expect("can_split was checked");
                     stats.splits += 1;
-                    next.extend(order[g.start..g.end].iter().map(|&o| (o & 0xffff_ffff) as u32));
+                    next.extend_from_slice(&order[g.start..g.end]);
                 } else if !g.pairs.is_empty() {
                     done.push((g.leaf, g.pairs));
                 }
@@ -537,6 +534,53 @@ impl VoxelMap {
         }
         self.queues.apply_votes(&votes, unit, frame_index);
     }
+}
+
+/// Group `items` by their `leaves` (same length) with a counting sort over the distinct leaves (O(items), a hash
+/// lookup only where the leaf changes from one item to the next): returns the items reordered so that each leaf's
+/// items are contiguous (in input order), and `(leaf, start, end)` runs in ascending leaf order.
+fn group_by_leaf(leaves: &[u32], items: &[u32]) -> (Vec<u32>, Vec<(u32, usize, usize)>) {
+    let mut index: std::collections::HashMap<u64, u32, BuildHasherDefault<KeyHasher>> = Default::default();
+    let mut distinct: Vec<u32> = Vec::new();
+    let mut dense = Vec::with_capacity(leaves.len());
+    let mut prev: Option<(u32, u32)> = None;
+    for &leaf in leaves {
+        let d = match prev {
+            Some((pl, pd)) if pl == leaf => pd,
+            _ => {
+                let next = distinct.len() as u32;
+                let d = *index.entry(leaf as u64).or_insert(next);
+                if d == next {
+                    distinct.push(leaf);
+                }
+                prev = Some((leaf, d));
+                d
+            }
+        };
+        dense.push(d);
+    }
+    // dense ids in ascending leaf order -> offsets
+    let mut rank: Vec<u32> = (0..distinct.len() as u32).collect();
+    rank.sort_unstable_by_key(|&d| distinct[d as usize]);
+    let mut start_of = vec![0usize; distinct.len()];
+    let mut counts = vec![0usize; distinct.len()];
+    for &d in &dense {
+        counts[d as usize] += 1;
+    }
+    let mut runs = Vec::with_capacity(distinct.len());
+    let mut offset = 0;
+    for &d in &rank {
+        start_of[d as usize] = offset;
+        runs.push((distinct[d as usize], offset, offset + counts[d as usize]));
+        offset += counts[d as usize];
+    }
+    let mut order = vec![0u32; items.len()];
+    for (&d, &item) in dense.iter().zip(items) {
+        let slot = &mut start_of[d as usize];
+        order[*slot] = item;
+        *slot += 1;
+    }
+    (order, runs)
 }
 
 /// Whether some scale has two masks with >= `min_pixels` pixels each whose unit features have cosine < `threshold`.
