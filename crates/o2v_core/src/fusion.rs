@@ -271,6 +271,10 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
     Ok(unit)
 }
 
+/// One image row after back-projection: world points, their pixel indices and voxel keys, and the rejected
+/// counts (invalid, non-positive, out of range).
+type BackProjectedRow = (Vec<Vec3>, Vec<u32>, Vec<IVec3>, [u64; 3]);
+
 /// One leaf's grouped labels: `(scale << 28 | mask, count)` sorted by key, and whether the leaf must split.
 struct LeafGroup {
     leaf: u32,
@@ -323,11 +327,12 @@ impl VoxelMap {
         let pose = RigidPose::from_matrix(&frame.pose)?;
         let unit = check_masks(masks, w * h, self.config.num_scales, self.config.feature_dim)?;
         let (dmin, dmax) = (self.config.depth_min, self.config.depth_max);
+        let vs = self.octree.voxel_size();
         let mut stats = IntegrationStats {
             pixels_total: (w * h) as u64,
             ..Default::default()
         };
-        let rows: Vec<(Vec<Vec3>, Vec<u32>, [u64; 3])> = if w == 0 {
+        let rows: Vec<BackProjectedRow> = if w == 0 {
             Vec::new()
         } else {
             frame
@@ -337,6 +342,7 @@ impl VoxelMap {
                 .map(|(v, row)| {
                     let mut pts = Vec::with_capacity(row.len());
                     let mut cols = Vec::with_capacity(row.len());
+                    let mut keys = Vec::with_capacity(row.len());
                     let mut rej = [0u64; 3];
                     let y = (v as f32 - k.cy) / k.fy;
                     for (u, &z) in row.iter().enumerate() {
@@ -348,25 +354,33 @@ impl VoxelMap {
                             rej[2] += 1;
                         } else {
                             let x = (u as f32 - k.cx) / k.fx;
-                            pts.push(pose.apply(Vec3::new(x * z, y * z, z)));
-                            cols.push((v * w + u) as u32);
+                            let p = pose.apply(Vec3::new(x * z, y * z, z));
+                            if let Some(key) = voxel_key(p, vs) {
+                                pts.push(p);
+                                cols.push((v * w + u) as u32);
+                                keys.push(key);
+                            } else {
+                                rej[2] += 1; // beyond the grid range
+                            }
                         }
                     }
-                    (pts, cols, rej)
+                    (pts, cols, keys, rej)
                 })
                 .collect()
         };
         let n: usize = rows.iter().map(|r| r.0.len()).sum();
         let mut points = Vec::with_capacity(n);
         let mut cols = Vec::with_capacity(n);
-        for (p, c, rej) in rows {
+        let mut keys = Vec::with_capacity(n);
+        for (p, c, kk, rej) in rows {
             points.extend_from_slice(&p);
             cols.extend_from_slice(&c);
+            keys.extend_from_slice(&kk);
             stats.rejected_invalid += rej[0];
             stats.rejected_nonpositive += rej[1];
             stats.rejected_out_of_range += rej[2];
         }
-        self.integrate_checked(&points, &cols, w * h, masks, &unit, frame_index, &mut stats);
+        self.integrate_checked(&points, &cols, &keys, w * h, masks, &unit, frame_index, &mut stats);
         Ok(stats)
     }
 
@@ -400,22 +414,36 @@ impl VoxelMap {
             pixels_total: n as u64,
             ..Default::default()
         };
-        let finite: Vec<u32> = (0..n as u32)
+        let vs = self.octree.voxel_size();
+        let finite = points.par_iter().filter(|p| p.is_finite()).count();
+        stats.rejected_invalid = (n - finite) as u64;
+        let kept: Vec<(u32, IVec3)> = (0..n as u32)
             .into_par_iter()
-            .filter(|&i| points[i as usize].is_finite())
+            .filter_map(|i| {
+                let p = points[i as usize];
+                if p.is_finite() {
+                    voxel_key(p, vs).map(|k| (i, k))
+                } else {
+                    None
+                }
+            })
             .collect();
-        stats.rejected_invalid = (n - finite.len()) as u64;
-        let pts: Vec<Vec3> = finite.par_iter().map(|&i| points[i as usize]).collect();
-        self.integrate_checked(&pts, &finite, n, masks, &unit, frame_index, &mut stats);
+        stats.rejected_out_of_range = (finite - kept.len()) as u64;
+        let cols: Vec<u32> = kept.iter().map(|x| x.0).collect();
+        let keys: Vec<IVec3> = kept.iter().map(|x| x.1).collect();
+        let pts: Vec<Vec3> = cols.iter().map(|&i| points[i as usize]).collect();
+        self.integrate_checked(&pts, &cols, &keys, n, masks, &unit, frame_index, &mut stats);
         Ok(stats)
     }
 
-    /// The shared second half: `points` are finite, `cols[i]` is the label column of point `i` (of `ncols`).
+    /// The shared second half: `points` lie in the grid range, `keys[i]` is the base voxel key of `points[i]` and
+    /// `cols[i]` its label column (of `ncols`).
     #[allow(clippy::too_many_arguments)]
     fn integrate_checked(
         &mut self,
-        points: &[Vec3],
-        cols: &[u32],
+        pts: &[Vec3],
+        pcols: &[u32],
+        keys: &[IVec3],
         ncols: usize,
         masks: &MaskObservations,
         unit: &[f32],
@@ -423,18 +451,10 @@ impl VoxelMap {
         stats: &mut IntegrationStats,
     ) {
         let s_count = self.config.num_scales;
-        let vs = self.octree.voxel_size();
-        let keyed: Vec<Option<IVec3>> = points.par_iter().map(|&p| voxel_key(p, vs)).collect();
-        let mut pts = Vec::with_capacity(points.len());
-        let mut pcols = Vec::with_capacity(points.len());
-        let mut bases = Vec::with_capacity(points.len());
+        let mut bases = Vec::with_capacity(pts.len());
         let before = self.octree.num_base_voxels();
         let mut prev: Option<(IVec3, u32)> = None;
-        for (i, key) in keyed.iter().enumerate() {
-            let Some(key) = *key else {
-                stats.rejected_out_of_range += 1;
-                continue;
-            };
+        for &key in keys {
             let b = match prev {
                 Some((pk, pb)) if pk == key => pb,
                 _ => {
@@ -443,8 +463,6 @@ impl VoxelMap {
                     b
                 }
             };
-            pts.push(points[i]);
-            pcols.push(cols[i]);
             bases.push(b);
         }
         stats.voxels_allocated = (self.octree.num_base_voxels() - before) as u64;
