@@ -463,6 +463,62 @@ impl FeatureQueues {
     }
 }
 
+impl FeatureQueues {
+    /// Write the queues section (tag `QUEU`): precision (0 = f16, 1 = f32), slot table, lengths, weights, last-seen
+    /// frames and the row arena (f16 as bit patterns), so a save -> load round trip is bit for bit.
+    pub fn encode(&self, e: &mut crate::persist::Encoder) {
+        e.tag(b"QUEU");
+        match &self.rows {
+            FeatureRows::F16(v) => {
+                e.u8(0);
+                e.u16s(&v.iter().map(|x| x.to_bits()).collect::<Vec<u16>>());
+            }
+            FeatureRows::F32(v) => {
+                e.u8(1);
+                e.f32s(v);
+            }
+        }
+        e.u32s(&self.slots);
+        e.u32s(&self.lens.iter().map(|&l| l as u32).collect::<Vec<u32>>());
+        e.f32s(&self.weights);
+        e.u32s(&self.last_seen);
+    }
+
+    /// Read the queues section written by [`FeatureQueues::encode`]; checks it against `config` and the node count.
+    pub fn decode(d: &mut crate::persist::Decoder, config: &MapConfig, num_nodes: usize) -> Result<Self> {
+        d.tag(b"QUEU")?;
+        let rows = match d.u8("queue precision")? {
+            0 => FeatureRows::F16(d.u16s("queue rows")?.into_iter().map(f16::from_bits).collect()),
+            1 => FeatureRows::F32(d.f32s("queue rows")?),
+            p => return Err(O2vError::Format(format!("unknown queue precision code {p}"))),
+        };
+        let slots = d.u32s("queue slots")?;
+        let lens32 = d.u32s("queue lengths")?;
+        if lens32.iter().any(|&l| l > u8::MAX as u32) {
+            return Err(O2vError::Format("a queue length does not fit".into()));
+        }
+        let lens = lens32.into_iter().map(|l| l as u8).collect();
+        let weights = d.f32s("queue weights")?;
+        let last_seen = d.u32s("queue last-seen frames")?;
+        let limit = num_nodes * config.num_scales;
+        if slots.iter().enumerate().any(|(i, &b)| b != NO_BLOCK && i >= limit) {
+            return Err(O2vError::Format(
+                "a queue belongs to a node the octree does not hold".into(),
+            ));
+        }
+        FeatureQueues::from_parts(
+            config,
+            QueueParts {
+                slots,
+                rows,
+                weights,
+                last_seen,
+                lens,
+            },
+        )
+    }
+}
+
 /// `f / |f|`, or `None` for a zero or non-finite vector.
 pub fn normalized(f: &[f32]) -> Option<Vec<f32>> {
     let mut v = f.to_vec();

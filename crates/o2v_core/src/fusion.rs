@@ -21,8 +21,8 @@
 //! which the numpy reference mirrors exactly.
 
 use crate::error::{O2vError, Result};
-use crate::features::{dot, normalize_in_place, Vote};
-use crate::key::{voxel_key, KeyHasher};
+use crate::features::{Vote, dot, normalize_in_place};
+use crate::key::{KeyHasher, voxel_key};
 use crate::map::VoxelMap;
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
@@ -173,7 +173,9 @@ impl RigidPose {
         if err > 1e-3 || det <= 0.0 {
             return Err(O2vError::invalid(
                 "T_wc",
-                format!("expected a rigid transform (orthonormal rotation with det +1), got |R^T R - I| = {err:.3e}, det = {det:.4}"),
+                format!(
+                    "expected a rigid transform (orthonormal rotation with det +1), got |R^T R - I| = {err:.3e}, det = {det:.4}"
+                ),
             ));
         }
         Ok(RigidPose {

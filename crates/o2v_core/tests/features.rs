@@ -187,3 +187,19 @@ fn children_inherit_the_parent_queues() {
     assert_eq!(map.queues.len_of(children[0], 1), 3);
     assert_eq!(map.queues.len_of(children[1], 1), 2);
 }
+
+#[test]
+fn queues_survive_save_and_load_bit_for_bit() {
+    for precision in [FeaturePrecision::F16, FeaturePrecision::F32] {
+        let mut map = VoxelMap::new(config(4, 3, 0.8, precision)).unwrap();
+        map.octree
+            .allocate_points(&[glam::Vec3::splat(0.01), glam::Vec3::splat(1.0)]);
+        map.queues.observe(0, 1, &[0.3, 0.1, 0.0, 0.2], 2.0, 4).unwrap();
+        map.queues.observe(0, 1, &[0.3, 0.2, 0.0, 0.2], 1.0, 5).unwrap();
+        map.queues.observe(1, 0, &basis(4, 2), 1.5, 6).unwrap();
+        let bytes = map.to_bytes();
+        let back = VoxelMap::from_bytes(&bytes).unwrap();
+        assert_eq!(back.queues.to_parts(), map.queues.to_parts());
+        assert_eq!(back.to_bytes(), bytes);
+    }
+}

@@ -1,6 +1,6 @@
 //! `VoxelMap` methods for frame integration, the feature queues and fused features.
 
-use crate::arrays::{array, as_points, slice, to_1d, to_2d, to_3d, Dim};
+use crate::arrays::{Dim, array, as_points, slice, to_1d, to_2d, to_3d};
 use crate::errors::IntoPyResult;
 use crate::map::PyVoxelMap;
 use numpy::{PyArray1, PyArray2, PyArrayDyn, PyUntypedArrayMethods};
@@ -139,7 +139,7 @@ impl PyVoxelMap {
             Some(s) => {
                 return Err(PyValueError::new_err(format!(
                     "scale: expected 0..{scales} or None, got {s}"
-                )))
+                )));
             }
         };
         let f = self.with_read(py, |map| map.fused_features(s))?.py()?;

@@ -1,6 +1,6 @@
 //! `VoxelMap` methods for text relevance of the leaves.
 
-use crate::arrays::{array, slice, to_1d, to_2d, to_3d, Dim};
+use crate::arrays::{Dim, array, slice, to_1d, to_2d, to_3d};
 use crate::errors::IntoPyResult;
 use crate::map::PyVoxelMap;
 use numpy::ndarray::Array2;

@@ -10,9 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def fused_from_queues(
-    rows: np.ndarray, weights: np.ndarray, lens: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def fused_from_queues(rows: np.ndarray, weights: np.ndarray, lens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fused features ``normalise(sum_q K_q M_q)`` of queues.
 
     Args:

@@ -1,0 +1,138 @@
+"""The field: corner tables + positional encoding + decoders, queried at world points of the voxel map."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from o2vmap.field.config import FieldConfig
+from o2vmap.field.decoders import ColorDecoder, OccupancyDecoder
+from o2vmap.field.encoding import make_encoding
+from o2vmap.field.tables import CornerTables
+
+
+class NeuralField(torch.nn.Module):
+    """Occupancy and color at world points: trilinear corner features of the holding voxel + encoding -> MLPs.
+
+    Points outside allocated voxels have occupancy 0 and color 0 (and no gradient).
+
+    Attributes:
+        voxel_map: The core ``o2vmap._core.VoxelMap`` whose corner ids index the tables.
+        tables: Per-corner features.
+        encoding: Positional encoding of p.
+        occupancy: f_d.
+        color: f_c.
+    """
+
+    def __init__(self, voxel_map: object, config: FieldConfig | None = None) -> None:
+        """Build the field on ``config.device``.
+
+        Args:
+            voxel_map: An ``o2vmap._core.VoxelMap`` (anything with ``corner_lookup`` and ``num_corners``).
+            config: Field settings (defaults when None).
+        """
+        super().__init__()
+        self.config = config or FieldConfig()
+        self.voxel_map = voxel_map
+        self.device = torch.device(self.config.device)
+        self.tables = CornerTables(self.config.tables, self.device, self.config.seed)
+        self.encoding = make_encoding(self.config.encoding, self.config.seed + 17)
+        in_dim = self.config.tables.feature_dim + self.encoding.out_dim
+        with torch.random.fork_rng(devices=[]):  # seeded decoder init without touching the global RNG
+            torch.manual_seed(self.config.seed + 1)
+            self.occupancy = OccupancyDecoder(in_dim, self.config.decoder)
+            self.color = ColorDecoder(in_dim, self.config.decoder)
+        self.to(self.device)
+
+    def sync_tables(self, optimizer: torch.optim.Optimizer | None = None) -> bool:
+        """Grow the tables to the map's corner count, carrying ``optimizer``'s state; True if they grew."""
+        return self.tables.grow(int(self.voxel_map.num_corners), optimizer)
+
+    def lookup(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Core trilinear lookup of ``(P, 3)`` points: ``(corner_ids (P,8), weights (P,8), valid (P,))``."""
+        pts = np.ascontiguousarray(points.detach().to("cpu", torch.float32).numpy())
+        ids, weights, valid = self.voxel_map.corner_lookup(pts)
+        dev = self.device
+        return (
+            torch.from_numpy(ids).to(dev),
+            torch.from_numpy(weights).to(dev),
+            torch.from_numpy(valid).to(dev),
+        )
+
+    def encode(self, points: torch.Tensor) -> EncodedPoints:
+        """Look up and interpolate the corner features of ``(P, 3)`` world points and encode them.
+
+        Args:
+            points: World points on any device (moved to the field's device).
+
+        Returns:
+            The points inside allocated voxels with their features and encodings.
+        """
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points: expected shape (P, 3), got {tuple(points.shape)}")
+        points = points.to(self.device, torch.float32)
+        n = points.shape[0]
+        if n == 0:
+            z = points.new_zeros(0, self.tables.feature_dim)
+            return EncodedPoints(n, torch.zeros(0, dtype=torch.long, device=self.device), z, z, z[:, :0])
+        self.sync_tables()
+        ids, weights, valid = self.lookup(points)
+        idx = torch.nonzero(valid, as_tuple=True)[0]
+        geo, colf = self.tables.interpolate(ids[idx], weights[idx])
+        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]))
+
+    def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
+        """Occupancy ``(P,)`` in [0, 1] of encoded points (0 outside allocated voxels)."""
+        occ = enc.geometry.new_zeros(enc.num_points)
+        if enc.index.numel() == 0:
+            return occ
+        return occ.index_put((enc.index,), self.occupancy(torch.cat([enc.geometry, enc.encoding], dim=-1)))
+
+    def decode_color(self, enc: EncodedPoints, subset: torch.Tensor | None = None) -> torch.Tensor:
+        """Color ``(P, 3)`` in [0, 1] of encoded points (0 outside allocated voxels or outside ``subset``).
+
+        Args:
+            enc: Encoded points.
+            subset: Optional bool mask over the ``enc.index`` rows: decode only those (saves work where the
+                ray weight is negligible).
+        """
+        col = enc.color.new_zeros(enc.num_points, 3)
+        idx, cf, pe = enc.index, enc.color, enc.encoding
+        if subset is not None:
+            idx, cf, pe = idx[subset], cf[subset], pe[subset]
+        if idx.numel() == 0:
+            return col
+        return col.index_put((idx,), self.color(torch.cat([cf, pe], dim=-1)))
+
+    def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """Occupancy ``(P,)`` and color ``(P, 3)`` at ``(P, 3)`` world points, in one batched pass.
+
+        Args:
+            points: World points on any device (moved to the field's device).
+            need_color: When False the color decoder is skipped and zeros are returned.
+
+        Returns:
+            ``(occupancy in [0, 1], color in [0, 1])``; both 0 outside allocated voxels.
+        """
+        enc = self.encode(points)
+        occ = self.decode_occupancy(enc)
+        col = self.decode_color(enc) if need_color else occ.new_zeros(enc.num_points, 3)
+        return occ, col
+
+
+@dataclass
+class EncodedPoints:
+    """Points after the corner lookup: those inside allocated voxels with interpolated features and encodings."""
+
+    num_points: int
+    """P, the number of queried points."""
+    index: torch.Tensor
+    """``(V,)`` int64 positions (among the P) of the points inside allocated voxels."""
+    geometry: torch.Tensor
+    """``(V, feature_dim)`` interpolated phi_d."""
+    color: torch.Tensor
+    """``(V, feature_dim)`` interpolated phi_c."""
+    encoding: torch.Tensor
+    """``(V, E)`` positional encodings."""
