@@ -1,8 +1,8 @@
 //! Ray traversal against a brute-force slab test of every allocated voxel, and the sampling helpers' contracts.
 
 use glam::{IVec3, Vec3};
-use o2v_core::raycast::{RayHits, RaySampling};
 use o2v_core::Octree;
+use o2v_core::raycast::{RayHits, RaySampling};
 use proptest::prelude::*;
 
 /// Brute force: slab test of every allocated voxel's box with the same plane formula as the traversal, keep the

@@ -1,7 +1,7 @@
 //! `VoxelMap.raycast` and `VoxelMap.sample_rays`: ray traversal of the base grid and render sampling
 //! (`o2v_core::raycast`). Validation and numpy conversion only.
 
-use crate::arrays::{array, as_points, require_finite, slice, to_1d, to_2d, Dim};
+use crate::arrays::{Dim, array, as_points, require_finite, slice, to_1d, to_2d};
 use crate::errors::IntoPyResult;
 use crate::map::PyVoxelMap;
 use numpy::{PyArray1, PyArray2, PyUntypedArrayMethods};
