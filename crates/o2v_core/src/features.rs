@@ -609,7 +609,6 @@ fn vote_into(
     seen[e] = frame;
     e
 }
-}
 
 impl FeatureQueues {
     /// Write the queues section (placeholder until the queues land).
