@@ -1,0 +1,394 @@
+"""The online mapper: the one place that wires the field, perception, the semantic glue and the Rust core.
+
+Per frame (:meth:`Mapper.add_frame`): the field (if enabled) allocates voxels from depth and runs its optimisation
+steps; on every ``semantic_every``-th frame (the first included) perception segments and embeds the image and the
+masks are integrated into the core (feature queues, adaptive splitting, voting) and into the retrieval map.
+Queries (:meth:`query`, :meth:`voxel_relevance`, :meth:`render_relevance`, :meth:`segment`) work at any moment,
+also from another thread while frames are being added (a lock serialises them with integration).
+
+Perception runs synchronously in the calling thread, in frame order.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from o2vmap import _core
+from o2vmap.config import MapperConfig
+from o2vmap.datasets.frame import Frame
+from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.perception.embedder import Embedder
+from o2vmap.perception.segmenter import Segmenter
+from o2vmap.semantic.integrate import integrate_observation
+from o2vmap.semantic.perceive import perceive, uses_ground_truth
+from o2vmap.semantic.queries import InstanceHit, TextEncoder, leaf_relevance, query_instances
+from o2vmap.semantic.queries import voxel_relevance as _voxel_relevance
+from o2vmap.semantic.render import (
+    RelevanceSamples,
+    adaptive_threshold,
+    composite_relevance,
+    samples_from_depth,
+    samples_from_field,
+    samples_from_voxels,
+    segment_mask,
+)
+
+
+class Mapper:
+    """Online open-vocabulary mapper over a stream of posed RGB-D frames.
+
+    Example:
+        >>> mapper = Mapper(MapperConfig.preset("cpu"))  # doctest: +SKIP
+        >>> for frame in dataset:  # doctest: +SKIP
+        ...     mapper.add_frame(frame)
+        >>> hits = mapper.query("mug")  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        config: MapperConfig | None = None,
+        *,
+        segmenter: Segmenter | None = None,
+        embedder: Embedder | None = None,
+        classes: Mapping[int, str] | None = None,
+    ) -> None:
+        """Build the map, the field and (unless injected) the perception models.
+
+        Args:
+            config: Settings (``MapperConfig()`` when None).
+            segmenter: A segmenter to use instead of building ``config.perception.segmenter``.
+            embedder: An embedder to use instead of building ``config.perception.embedder``.
+            classes: Class name per ground-truth instance id; required by the ``oracle`` embedder (which makes
+                simulated features from ground truth).
+
+        Raises:
+            TypeError: ``config`` is not a :class:`MapperConfig`.
+        """
+        if config is None:
+            config = MapperConfig()
+        if not isinstance(config, MapperConfig):
+            raise TypeError(f"config: expected a MapperConfig, got {type(config).__name__}")
+        self.config = config
+        if config.num_threads:
+            import torch
+
+            torch.set_num_threads(int(config.num_threads))
+            _core.set_num_threads(int(config.num_threads))
+        pc = config.perception
+        if segmenter is None:
+            from o2vmap.perception import make_segmenter
+
+            segmenter = make_segmenter(pc.segmenter, **pc.segmenter_options)
+        if embedder is None:
+            from o2vmap.perception import make_embedder
+
+            embedder = make_embedder(pc.embedder, **pc.embedder_options)
+        self.segmenter = segmenter
+        self.embedder = embedder
+        self.classes = {int(k): str(v) for k, v in (classes or {}).items()}
+        if getattr(embedder, "name", "") == "oracle" and not self.classes:
+            raise ValueError("classes: the oracle embedder needs the class name of each ground-truth instance id")
+        self.map = _core.VoxelMap(feature_dim=int(embedder.dim), **config.core_kwargs())
+        self.trainer: Any = None
+        if config.field.enabled:
+            from o2vmap.field.trainer import FieldTrainer
+
+            self.trainer = FieldTrainer(self.map, config.field)
+        self.text = TextEncoder(embedder, config.query.negatives)
+        self.frames_added = 0
+        self.semantic_frames = 0
+        self.totals: dict[str, float] = {}
+        self.last_frame: Frame | None = None
+        self._lock = threading.RLock()
+
+    # ------------------------------------------------------------------ mapping
+
+    @property
+    def simulated(self) -> bool:
+        """True when the language features are simulated from ground truth (the ``oracle`` embedder)."""
+        return bool(getattr(self.embedder, "simulated", False))
+
+    def add_frame(self, frame: Frame) -> dict[str, Any]:
+        """Map one frame.
+
+        Args:
+            frame: The next posed RGB-D frame.
+
+        Returns:
+            Per-frame stats: ``frame``, ``semantic`` (whether perception ran), ``seconds`` per stage (``field``,
+            ``segment``, ``embed``, ``integrate``, ``total``), ``field_loss``, ``new_voxels``, the core's
+            integration counters (``pixels_used``, ``voxels_allocated``, ``splits``, ``votes``, ...), ``masks``,
+            ``instances_observed`` / ``_new`` / ``_merged``, and map totals ``base_voxels``, ``leaves``,
+            ``instances``.
+
+        Raises:
+            TypeError: ``frame`` is not a :class:`~o2vmap.datasets.Frame`.
+            ValueError: A ground-truth backend is used and the frame has no ``instances``.
+        """
+        if not isinstance(frame, Frame):
+            raise TypeError(f"frame: expected an o2vmap.datasets.Frame, got {type(frame).__name__}")
+        t0 = time.perf_counter()
+        index = self.frames_added
+        semantic = index % self.config.semantic_every == 0
+        if semantic and (uses_ground_truth(self.segmenter) or uses_ground_truth(self.embedder)):
+            if frame.instances is None:
+                raise ValueError("frame: the gt segmenter / oracle embedder need frame.instances (ground truth)")
+        K = frame.intrinsics.matrix()
+        stats: dict[str, Any] = {"frame": int(frame.index), "semantic": semantic}
+        seconds: dict[str, float] = {}
+        observation = None
+        if semantic:
+            observation = perceive(
+                frame.rgb,
+                self.segmenter,
+                self.embedder,
+                instances=frame.instances,
+                classes=self.classes,
+                max_side=self.config.perception.max_side,
+                min_mask_area=self.config.perception.min_mask_area,
+            )
+            seconds["segment"] = observation.seconds_segment
+            seconds["embed"] = observation.seconds_embed
+        with self._lock:
+            t1 = time.perf_counter()
+            has_depth = bool(np.any(frame.depth > self.config.field.sampling.near))
+            if self.trainer is not None and has_depth:
+                step = self.trainer.step(frame)
+                stats["field_loss"] = float(step.loss)
+                stats["new_voxels"] = int(step.new_voxels)
+            elif not semantic:
+                stats["new_voxels"] = self._allocate_from_depth(frame, K)
+            seconds["field"] = time.perf_counter() - t1
+            if observation is not None:
+                t2 = time.perf_counter()
+                core_stats, _ = integrate_observation(
+                    self.map,
+                    frame.depth,
+                    K,
+                    frame.pose,
+                    observation,
+                    frame_index=int(frame.index),
+                    point_stride=self.config.perception.instance_point_stride,
+                )
+                stats.update(core_stats)
+                seconds["integrate"] = time.perf_counter() - t2
+                self.semantic_frames += 1
+            stats["base_voxels"] = int(self.map.num_base_voxels)
+            stats["leaves"] = int(self.map.num_leaves)
+            stats["instances"] = int(self.map.num_instances)
+            self.frames_added += 1
+            self.last_frame = frame
+        seconds["total"] = time.perf_counter() - t0
+        stats["seconds"] = seconds
+        for key, value in seconds.items():
+            self.totals[key] = self.totals.get(key, 0.0) + value
+        return stats
+
+    def _allocate_from_depth(self, frame: Frame, K: np.ndarray) -> int:
+        """Allocate base voxels from a strided grid of the frame's depth (used when the field is off)."""
+        from o2vmap.semantic.integrate import backproject_masks
+
+        h, w = frame.depth.shape
+        _, points = backproject_masks(
+            np.ones((1, h, w), bool),
+            frame.depth,
+            K,
+            frame.pose,
+            self.config.field_allocate_stride,
+            self.config.core.depth_min,
+            self.config.core.depth_max,
+        )
+        return int(self.map.allocate_points(points))
+
+    @property
+    def fps(self) -> float:
+        """Mapped frames per second so far (wall time of :meth:`add_frame`, perception included)."""
+        total = self.totals.get("total", 0.0)
+        return self.frames_added / total if total > 0 else float("nan")
+
+    # ------------------------------------------------------------------ queries
+
+    def query(self, text: str, top_k: int = 5) -> list[InstanceHit]:
+        """Instances of the retrieval map that best match a text query (cosine ranking), best first."""
+        feature = self.text.encode(text)
+        with self._lock:
+            return query_instances(self.map, feature, self.text.negative_features, top_k)
+
+    def voxel_relevance(self, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-leaf relevancy: ``(leaf_ids (L,) int64, relevancy (L,) float32, centers (L, 3) float32)``.
+
+        Relevancy is LERF's (min over the negatives of the pairwise softmax), 0 for leaves never observed.
+        """
+        feature = self.text.encode(text)
+        with self._lock:
+            return _voxel_relevance(self.map, feature, self.text.negative_features)
+
+    def render_relevance(
+        self,
+        text: str,
+        pose: np.ndarray,
+        intrinsics: Intrinsics | np.ndarray,
+        size: tuple[int, int] | None = None,
+        depth: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Relevance image of a view: float32 ``(H, W)`` in ``[0, 1]``.
+
+        Samples per pixel come from ``config.query.render_source`` (``auto``: the measured ``depth`` when given,
+        else the field's rendered near-surface samples and weights when the field is enabled, else the first
+        allocated voxel along each ray); each sample takes its leaf's relevancy; pixels composite them by weight
+        (see :func:`o2vmap.semantic.render.composite_relevance`).
+
+        Args:
+            text: The query.
+            pose: ``(4, 4)`` camera-to-world (OpenCV).
+            intrinsics: :class:`~o2vmap.datasets.Intrinsics` (rescaled to ``size`` if it differs) or a ``(3, 3)``
+                matrix of a ``size`` image.
+            size: ``(W, H)``; default: the intrinsics' size (required with a matrix).
+            depth: Optional measured depth ``(H, W)`` of this view, meters.
+        """
+        relevance, _, _ = self._render(text, pose, intrinsics, size, depth)
+        return relevance
+
+    def segment(
+        self,
+        text: str,
+        pose: np.ndarray,
+        intrinsics: Intrinsics | np.ndarray,
+        size: tuple[int, int] | None = None,
+        depth: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Boolean mask ``(H, W)`` of the query in a view.
+
+        Rule (``config.query.segment_rule``): ``threshold`` keeps pixels whose rendered relevance reaches
+        ``max(segment_floor, median + segment_ratio * (max - median))`` of the relevancy over all observed leaves
+        (so a query whose best voxel is no better than the negatives segments nothing); ``instance`` keeps pixels
+        whose surface point lies in the top instance's box (grown by ``instance_box_margin``); ``both`` keeps
+        pixels meeting both. Arguments as :meth:`render_relevance`.
+        """
+        qc = self.config.query
+        relevance, samples, level = self._render(text, pose, intrinsics, size, depth)
+        if qc.segment_rule == "threshold":
+            return segment_mask(relevance, level)
+        hits = self.query(text, top_k=1)
+        box = None
+        if hits:
+            m = float(qc.instance_box_margin)
+            box = (hits[0].extent_min - m, hits[0].extent_max + m)
+        return segment_mask(relevance, level, qc.segment_rule, samples.surface, box)
+
+    def _render(
+        self,
+        text: str,
+        pose: np.ndarray,
+        intrinsics: Intrinsics | np.ndarray,
+        size: tuple[int, int] | None,
+        depth: np.ndarray | None,
+    ) -> tuple[np.ndarray, RelevanceSamples, float]:
+        feature = self.text.encode(text)
+        K, width, height = _view(intrinsics, size)
+        pose = _check_pose(pose)
+        if depth is not None:
+            depth = np.asarray(depth, dtype=np.float32)
+            if depth.shape != (height, width):
+                raise ValueError(f"depth: expected shape ({height}, {width}) of the view, got {depth.shape}")
+        source = self.config.query.render_source
+        if source == "auto":
+            source = "depth" if depth is not None else ("field" if self.trainer is not None else "voxels")
+        with self._lock:
+            if source == "depth":
+                if depth is None:
+                    raise ValueError("depth: render_source 'depth' needs a depth image")
+                samples = samples_from_depth(depth, pose, K)
+            elif source == "field":
+                if self.trainer is None:
+                    raise ValueError("render_source: 'field' needs config.field.enabled = True")
+                samples = samples_from_field(self.trainer, pose, K, width, height)
+            else:
+                samples = samples_from_voxels(self.map, pose, K, width, height, self.config.core.depth_max)
+            leaf_ids, rel, observed = leaf_relevance(self.map, feature, self.text.negative_features)
+            relevance = composite_relevance(self.map, samples, leaf_ids, rel, observed)
+        qc = self.config.query
+        level = adaptive_threshold(rel, observed, qc.segment_floor, qc.segment_ratio)
+        return relevance, samples, level
+
+    # ------------------------------------------------------------------ inspection
+
+    def instances(self) -> list[dict[str, Any]]:
+        """All instances of the retrieval map as JSON-able dicts (id, centroid, extents, points, frames)."""
+        with self._lock:
+            table = self.map.instances()
+        out = []
+        for i in range(len(table["ids"])):
+            out.append(
+                {
+                    "id": int(table["ids"][i]),
+                    "centroid": [float(x) for x in table["centroids"][i]],
+                    "extent_min": [float(x) for x in table["extent_min"][i]],
+                    "extent_max": [float(x) for x in table["extent_max"][i]],
+                    "point_count": int(table["point_counts"][i]),
+                    "observations": int(table["observations"][i]),
+                    "first_frame": int(table["first_frame"][i]),
+                    "last_frame": int(table["last_frame"][i]),
+                }
+            )
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """Run totals: frames, semantic frames, fps, seconds per stage, map sizes, whether features are simulated."""
+        return {
+            "frames": self.frames_added,
+            "semantic_frames": self.semantic_frames,
+            "fps": self.fps,
+            "seconds": dict(self.totals),
+            "base_voxels": int(self.map.num_base_voxels),
+            "leaves": int(self.map.num_leaves),
+            "instances": int(self.map.num_instances),
+            "segmenter": getattr(self.segmenter, "name", type(self.segmenter).__name__),
+            "embedder": getattr(self.embedder, "name", type(self.embedder).__name__),
+            "simulated_features": self.simulated,
+        }
+
+    def mesh(self) -> Any:
+        """Marching-cubes mesh of the field (:class:`o2vmap.field.Mesh`).
+
+        Raises:
+            RuntimeError: The field is disabled.
+        """
+        if self.trainer is None:
+            raise RuntimeError("mesh: the field is disabled (config.field.enabled = False)")
+        from o2vmap.field.mesh import extract_mesh
+
+        with self._lock:
+            return extract_mesh(self.trainer.field)
+
+
+def _view(intrinsics: Intrinsics | np.ndarray, size: tuple[int, int] | None) -> tuple[np.ndarray, int, int]:
+    """``(K, width, height)`` of a view from intrinsics and an optional ``(W, H)``."""
+    if size is not None:
+        if len(size) != 2 or int(size[0]) <= 0 or int(size[1]) <= 0:
+            raise ValueError(f"size: expected (W, H) with positive values, got {size}")
+        width, height = int(size[0]), int(size[1])
+    if isinstance(intrinsics, Intrinsics):
+        if size is None:
+            return intrinsics.matrix(), intrinsics.width, intrinsics.height
+        if (width, height) != (intrinsics.width, intrinsics.height):
+            intrinsics = intrinsics.resized(width, height)
+        return intrinsics.matrix(), width, height
+    K = np.asarray(intrinsics, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"intrinsics: expected an Intrinsics or a finite (3, 3) matrix, got shape {K.shape}")
+    if size is None:
+        raise ValueError("size: required (W, H) when intrinsics is a matrix")
+    return K, width, height
+
+
+def _check_pose(pose: np.ndarray) -> np.ndarray:
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"pose: expected a finite (4, 4) camera-to-world matrix, got shape {pose.shape}")
+    return pose
