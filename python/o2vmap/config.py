@@ -150,7 +150,9 @@ class MapperConfig:
         if not self.query.negatives:
             raise ValueError("query.negatives: expected at least one negative phrase")
         if not 0.0 <= self.perception.min_mask_area < 1.0:
-            raise ValueError(f"perception.min_mask_area: expected a share in [0, 1), got {self.perception.min_mask_area}")
+            raise ValueError(
+                f"perception.min_mask_area: expected a share in [0, 1), got {self.perception.min_mask_area}"
+            )
         if int(self.perception.instance_point_stride) < 1:
             raise ValueError(
                 f"perception.instance_point_stride: expected >= 1, got {self.perception.instance_point_stride}"

@@ -105,6 +105,7 @@ class Mapper:
         self.totals: dict[str, float] = {}
         self.last_frame: Frame | None = None
         self._lock = threading.RLock()
+        self._view_cache: tuple[tuple[Any, ...], RelevanceSamples] | None = None
 
     # ------------------------------------------------------------------ mapping
 
@@ -304,12 +305,17 @@ class Mapper:
                 if depth is None:
                     raise ValueError("depth: render_source 'depth' needs a depth image")
                 samples = samples_from_depth(depth, pose, K)
-            elif source == "field":
-                if self.trainer is None:
-                    raise ValueError("render_source: 'field' needs config.field.enabled = True")
-                samples = samples_from_field(self.trainer, pose, K, width, height)
             else:
-                samples = samples_from_voxels(self.map, pose, K, width, height, self.config.core.depth_max)
+                if source == "field" and self.trainer is None:
+                    raise ValueError("render_source: 'field' needs config.field.enabled = True")
+                key = (source, pose.tobytes(), K.tobytes(), width, height, self.frames_added)
+                if self._view_cache is not None and self._view_cache[0] == key:
+                    samples = self._view_cache[1]
+                elif source == "field":
+                    samples = samples_from_field(self.trainer, pose, K, width, height)
+                else:
+                    samples = samples_from_voxels(self.map, pose, K, width, height, self.config.core.depth_max)
+                self._view_cache = (key, samples)  # queries of one view (same map state) render once
             leaf_ids, rel, observed = leaf_relevance(self.map, feature, self.text.negative_features)
             relevance = composite_relevance(self.map, samples, leaf_ids, rel, observed)
         qc = self.config.query
