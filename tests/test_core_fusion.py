@@ -202,9 +202,7 @@ def test_f16_storage_close_to_f32_reference() -> None:
     ref = ReferenceMap(**cfg)  # type: ignore[arg-type]
     depth, K, T, lab = frame(rng)
     feats, conf = masks(rng)
-    assert vm.integrate_frame(depth, K, T, lab, feats, conf, 0) == ref.integrate_frame(
-        depth, K, T, lab, feats, conf, 0
-    )
+    assert vm.integrate_frame(depth, K, T, lab, feats, conf, 0) == ref.integrate_frame(depth, K, T, lab, feats, conf, 0)
     _, f, obs = vm.fused_features()
     _, rf, robs = ref.fused_features()
     np.testing.assert_array_equal(obs, robs)
@@ -237,9 +235,7 @@ def test_fused_features_single_scale_and_queue_errors() -> None:
 def _good(rng: np.random.Generator) -> dict[str, object]:
     depth, K, T, lab = frame(rng)
     feats, conf = masks(rng)
-    return dict(
-        depth=depth, K=K, T_wc=T, label_maps=lab, mask_features=feats, mask_confidence=conf, frame_index=0
-    )
+    return dict(depth=depth, K=K, T_wc=T, label_maps=lab, mask_features=feats, mask_confidence=conf, frame_index=0)
 
 
 def _nan_pose(a: dict) -> None:

@@ -11,9 +11,7 @@ from o2vmap.reference import raycast as ref
 F32 = np.float32
 
 
-def make_map(
-    rng: np.random.Generator, voxel_size: float, n: int, span: int = 5
-) -> tuple[VoxelMap, np.ndarray]:
+def make_map(rng: np.random.Generator, voxel_size: float, n: int, span: int = 5) -> tuple[VoxelMap, np.ndarray]:
     m = VoxelMap(voxel_size=voxel_size)
     keys = rng.integers(-span, span, size=(n, 3))
     m.allocate_points(((keys + 0.5) * voxel_size).astype(F32))

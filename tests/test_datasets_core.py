@@ -163,9 +163,7 @@ def test_o2v_malformed_folders(tmp_path: Path) -> None:
     assert frame.depth.shape == (24, 32)
     # intrinsics.json problems name the file and key
     (root / "intrinsics.json").write_text(json.dumps({"width": 32, "height": 24, "fx": 1}))
-    with pytest.raises(
-        DatasetError, match=r"intrinsics\.json: missing keys \['fy', 'cx', 'cy', 'depth_scale'\]"
-    ):
+    with pytest.raises(DatasetError, match=r"intrinsics\.json: missing keys \['fy', 'cx', 'cy', 'depth_scale'\]"):
         read_o2v(root)
     (root / "intrinsics.json").write_text('{"width": 32,\n "height": }')
     with pytest.raises(DatasetError, match=r"intrinsics\.json:2: invalid JSON"):

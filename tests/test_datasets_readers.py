@@ -16,9 +16,7 @@ W, H = 32, 24
 
 
 def _pose(i: int) -> np.ndarray:
-    return quaternion_pose(
-        np.array([0.1 * i, 0.0, 1.0]), np.array([0.0, np.sin(0.05 * i), 0.0, np.cos(0.05 * i)])
-    )
+    return quaternion_pose(np.array([0.1 * i, 0.0, 1.0]), np.array([0.0, np.sin(0.05 * i), 0.0, np.cos(0.05 * i)]))
 
 
 def _write_pair(color: Path, depth: Path, raw_depth: np.ndarray, size: tuple[int, int] = (W, H)) -> None:
@@ -164,9 +162,7 @@ def _tum(root: Path) -> Path:
     rgb_lines, depth_lines = ["# color images"], ["# depth maps"]
     for i in range(5):
         t = 100.0 + i / 30
-        _write_pair(
-            root / "rgb" / f"{t:.6f}.png", root / "depth" / f"{t + 0.004:.6f}.png", np.full((H, W), 5000)
-        )
+        _write_pair(root / "rgb" / f"{t:.6f}.png", root / "depth" / f"{t + 0.004:.6f}.png", np.full((H, W), 5000))
         rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
         depth_lines.append(f"{t + 0.004:.6f} depth/{t + 0.004:.6f}.png")
     rgb_lines.append("200.000000 rgb/late.png")  # no depth or pose near this time
@@ -213,13 +209,9 @@ def _scannet(root: Path, n: int = 4, color_size: tuple[int, int] = (W, H)) -> Pa
     fc = 20 * color_size[0] / W
     k_color = f"{fc} 0 {color_size[0] / 2} 0\n0 {fc} {color_size[1] / 2} 0\n"
     (root / "intrinsic" / "intrinsic_color.txt").write_text(k_color + "0 0 1 0\n0 0 0 1\n")
-    (root / "intrinsic" / "intrinsic_depth.txt").write_text(
-        f"20 0 {W / 2} 0\n0 20 {H / 2} 0\n0 0 1 0\n0 0 0 1\n"
-    )
+    (root / "intrinsic" / "intrinsic_depth.txt").write_text(f"20 0 {W / 2} 0\n0 20 {H / 2} 0\n0 0 1 0\n0 0 0 1\n")
     for i in range(n):
-        _write_pair(
-            root / "color" / f"{i}.jpg", root / "depth" / f"{i}.png", np.full((H, W), 2500), color_size
-        )
+        _write_pair(root / "color" / f"{i}.jpg", root / "depth" / f"{i}.png", np.full((H, W), 2500), color_size)
         if color_size != (W, H):
             cv2.imwrite(str(root / "depth" / f"{i}.png"), np.full((H, W), 2500, np.uint16))
         pose = np.full((4, 4), -np.inf) if i == 1 else _pose(i)

@@ -301,3 +301,23 @@ def test_no_voting_keeps_the_last_observation() -> None:
     mapper.add_frame(_wall_frame(1))
     _, feats, observed = mapper.map.fused_features(scale=0)
     np.testing.assert_allclose(feats[observed] @ text_vector("bear", dim), 1.0, atol=2e-3)
+
+
+def test_background_perception_gives_the_same_map() -> None:
+    maps = []
+    for background in (False, True):
+        config = _semantic_config()
+        config.perception.background = background
+        mapper = Mapper(config, segmenter=FixedSegmenter(_two_masks()), embedder=TableEmbedder(["mug", "bear"]))
+        integrated = []
+        for i in range(4):
+            integrated += mapper.add_frame(_wall_frame(i))["integrated"]
+        integrated += mapper.flush()["integrated"]
+        mapper.close()
+        assert integrated == [0, 1, 2, 3] and mapper.semantic_frames == 4
+        leaf_ids, feats, observed = mapper.map.fused_features()
+        centers = mapper.map.nodes()[0][leaf_ids]
+        order = np.lexsort(centers.T)  # voxel ids may be allocated in another order: compare by position
+        maps.append((centers[order], feats[order], observed[order]))
+    for a, b in zip(*maps, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -53,10 +53,7 @@ def test_clip_empty_and_bad_input(clip: ClipEmbedder) -> None:
 
 
 def test_clip_without_local_weights_refuses(tmp_path) -> None:
-    assert (
-        find_local_clip_weights(ClipConfig(pretrained=str(tmp_path / "missing.pt"), cache_dir=str(tmp_path)))
-        is None
-    )
+    assert find_local_clip_weights(ClipConfig(pretrained=str(tmp_path / "missing.pt"), cache_dir=str(tmp_path))) is None
     with pytest.raises(FileNotFoundError, match="no local CLIP weights"):
         ClipEmbedder(ClipConfig(pretrained="openai", cache_dir=str(tmp_path)))
 

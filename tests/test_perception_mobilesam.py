@@ -94,9 +94,7 @@ def test_helpers_match_plain_references() -> None:
     rng = np.random.default_rng(1)
     masks = rng.random((5, 9, 11)) > 0.8
     masks[2] = False
-    np.testing.assert_array_equal(
-        masks_to_boxes_torch(torch.from_numpy(masks)).numpy(), masks_to_boxes(masks)
-    )
+    np.testing.assert_array_equal(masks_to_boxes_torch(torch.from_numpy(masks)).numpy(), masks_to_boxes(masks))
     logits = torch.randn(4, 16, 16) * 3
     hi, lo = (logits > 1).flatten(1).sum(1), (logits > -1).flatten(1).sum(1)
     np.testing.assert_allclose(stability_score(logits, 0.0, 1.0).numpy(), (hi / lo).numpy(), rtol=1e-6)

@@ -17,9 +17,7 @@ def test_oracle_features_follow_ground_truth() -> None:
     masks[1, :, 12:18] = True  # part of the chair
     masks[2, :, 20:] = True  # background only
     ms = MaskSet.from_masks(masks)
-    feats, conf = emb.encode_masks(
-        np.zeros((20, 30, 3), np.uint8), ms, instances=inst, classes={1: "cup", 2: "chair"}
-    )
+    feats, conf = emb.encode_masks(np.zeros((20, 30, 3), np.uint8), ms, instances=inst, classes={1: "cup", 2: "chair"})
     assert feats.shape == (3, 384)
     np.testing.assert_allclose(np.linalg.norm(feats[:2], axis=1), 1.0, atol=1e-5)
     text = emb.encode_text(["cup", "chair"])

@@ -44,9 +44,7 @@ def reprojection_errors(a: Frame, b: Frame) -> np.ndarray:
     d = b.depth.astype(np.float64)
     taps = np.stack([d[y0, x0], d[y0, x0 + 1], d[y0 + 1, x0], d[y0 + 1, x0 + 1]])
     valid = np.all(taps > 0, axis=0)
-    looked = (
-        taps[0] * (1 - fx) * (1 - fy) + taps[1] * fx * (1 - fy) + taps[2] * (1 - fx) * fy + taps[3] * fx * fy
-    )
+    looked = taps[0] * (1 - fx) * (1 - fy) + taps[1] * fx * (1 - fy) + taps[2] * (1 - fx) * fy + taps[3] * fx * fy
     return np.abs(looked - z)[valid]
 
 

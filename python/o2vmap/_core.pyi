@@ -104,9 +104,7 @@ class VoxelMap:
         origins: npt.NDArray[np.float32],
         directions: npt.NDArray[np.float32],
         t_max: npt.NDArray[np.float32],
-    ) -> tuple[
-        npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]
-    ]:
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """Allocated base voxels crossed by each ray ``o + t d``, ``t`` in ``[0, t_max]``, in order.
 
         3D-DDA over the base grid, clipped to the bounding box of the allocated voxels; at most 65,536 grid
@@ -262,4 +260,3 @@ class VoxelMap:
     @staticmethod
     def from_bytes(data: bytes) -> VoxelMap:
         """Decode :meth:`to_bytes` output; raises :class:`O2vFormatError` when it is not a valid map."""
-

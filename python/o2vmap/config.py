@@ -89,6 +89,12 @@ class PerceptionConfig:
     """Masks covering less than this share of the image are dropped before label maps and instances."""
     instance_point_stride: int = 2
     """Every ``stride``-th pixel (in u and v) of a mask back-projects to the instance candidate's 3D points."""
+    background: bool = False
+    """Run perception in one worker thread so the field's steps do not wait for it; results are integrated in
+    frame order (the map after :meth:`~o2vmap.mapper.Mapper.flush` is the same as with synchronous perception)."""
+    max_pending: int = 1
+    """With ``background``: frames whose perception may still be running before ``add_frame`` waits for the
+    oldest (bounds the lag of semantics behind geometry)."""
 
 
 @dataclass
@@ -267,8 +273,10 @@ def _cpu_preset() -> MapperConfig:
             embedder="conse",
             embedder_options={"device": "cpu"},
             max_side=320,
+            background=True,
         ),
         semantic_every=10,
+        num_threads=1,  # on a shared 2-core machine, 2 torch threads under contention run up to 40x slower
     )
 
 

@@ -6,7 +6,10 @@ masks are integrated into the core (feature queues, adaptive splitting, voting) 
 Queries (:meth:`query`, :meth:`voxel_relevance`, :meth:`render_relevance`, :meth:`segment`) work at any moment,
 also from another thread while frames are being added (a lock serialises them with integration).
 
-Perception runs synchronously in the calling thread, in frame order.
+Perception runs in the calling thread, or with ``config.perception.background`` in one worker thread (torch and
+the core release the GIL, so on two cores segmentation overlaps the field's steps); observations are integrated
+in frame order, as soon as they are ready and at the latest when more than ``perception.max_pending`` frames wait.
+Call :meth:`flush` (or :meth:`close`) at the end of a stream before the last queries.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -106,8 +110,15 @@ class Mapper:
         self.last_frame: Frame | None = None
         self._lock = threading.RLock()
         self._view_cache: tuple[tuple[Any, ...], RelevanceSamples] | None = None
+        self._pending: list[tuple[Frame, Future[Any]]] = []
+        self._executor: ThreadPoolExecutor | None = None
 
     # ------------------------------------------------------------------ mapping
+
+    @property
+    def voxel_map(self) -> Any:
+        """The core ``o2vmap._core.VoxelMap`` (same object as :attr:`map`)."""
+        return self.map
 
     @property
     def simulated(self) -> bool:
@@ -142,19 +153,13 @@ class Mapper:
         K = frame.intrinsics.matrix()
         stats: dict[str, Any] = {"frame": int(frame.index), "semantic": semantic}
         seconds: dict[str, float] = {}
-        observation = None
         if semantic:
-            observation = perceive(
-                frame.rgb,
-                self.segmenter,
-                self.embedder,
-                instances=frame.instances,
-                classes=self.classes,
-                max_side=self.config.perception.max_side,
-                min_mask_area=self.config.perception.min_mask_area,
-            )
-            seconds["segment"] = observation.seconds_segment
-            seconds["embed"] = observation.seconds_embed
+            if self.config.perception.background:
+                if self._executor is None:
+                    self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="o2vmap-perception")
+                self._pending.append((frame, self._executor.submit(self._perceive, frame)))
+            else:
+                self._pending.append((frame, _done(self._perceive(frame))))
         with self._lock:
             t1 = time.perf_counter()
             has_depth = bool(np.any(frame.depth > self.config.field.sampling.near))
@@ -162,33 +167,86 @@ class Mapper:
                 step = self.trainer.step(frame)
                 stats["field_loss"] = float(step.loss)
                 stats["new_voxels"] = int(step.new_voxels)
-            elif not semantic:
+            elif not semantic or self.config.perception.background:
                 stats["new_voxels"] = self._allocate_from_depth(frame, K)
             seconds["field"] = time.perf_counter() - t1
-            if observation is not None:
-                t2 = time.perf_counter()
-                core_stats, _ = integrate_observation(
-                    self.map,
-                    frame.depth,
-                    K,
-                    frame.pose,
-                    observation,
-                    frame_index=int(frame.index),
-                    point_stride=self.config.perception.instance_point_stride,
-                )
-                stats.update(core_stats)
-                seconds["integrate"] = time.perf_counter() - t2
-                self.semantic_frames += 1
-            stats["base_voxels"] = int(self.map.num_base_voxels)
-            stats["leaves"] = int(self.map.num_leaves)
-            stats["instances"] = int(self.map.num_instances)
             self.frames_added += 1
             self.last_frame = frame
+        # integrate finished perception in frame order; wait when more than max_pending frames are queued
+        t2 = time.perf_counter()
+        integrated = self._integrate_ready(keep=self.config.perception.max_pending, stats=stats, seconds=seconds)
+        seconds["wait"] = time.perf_counter() - t2 - seconds.get("integrate", 0.0)
+        stats["integrated"] = integrated
+        stats["base_voxels"] = int(self.map.num_base_voxels)
+        stats["leaves"] = int(self.map.num_leaves)
+        stats["instances"] = int(self.map.num_instances)
         seconds["total"] = time.perf_counter() - t0
         stats["seconds"] = seconds
         for key, value in seconds.items():
             self.totals[key] = self.totals.get(key, 0.0) + value
         return stats
+
+    def flush(self) -> dict[str, Any]:
+        """Wait for pending background perception and integrate it (no-op when nothing is pending).
+
+        Returns:
+            The summed integration counters, ``integrated`` frame indices and ``seconds``; the wait counts in the
+            run's total time (and so in :attr:`fps`).
+        """
+        t0 = time.perf_counter()
+        stats: dict[str, Any] = {}
+        seconds: dict[str, float] = {}
+        stats["integrated"] = self._integrate_ready(keep=0, stats=stats, seconds=seconds)
+        seconds["total"] = time.perf_counter() - t0
+        seconds["wait"] = seconds["total"] - seconds.get("integrate", 0.0)
+        stats["seconds"] = seconds
+        for key, value in seconds.items():
+            self.totals[key] = self.totals.get(key, 0.0) + value
+        return stats
+
+    def close(self) -> None:
+        """Integrate pending perception and stop the background worker."""
+        self.flush()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    def _perceive(self, frame: Frame) -> Any:
+        return perceive(
+            frame.rgb,
+            self.segmenter,
+            self.embedder,
+            instances=frame.instances,
+            classes=self.classes,
+            max_side=self.config.perception.max_side,
+            min_mask_area=self.config.perception.min_mask_area,
+        )
+
+    def _integrate_ready(self, keep: int, stats: dict[str, Any], seconds: dict[str, float]) -> list[int]:
+        """Integrate pending observations in frame order: finished ones, and older ones while more than ``keep``."""
+        done: list[int] = []
+        while self._pending and (self._pending[0][1].done() or len(self._pending) > keep):
+            frame, future = self._pending.pop(0)
+            observation = future.result()
+            with self._lock:
+                t = time.perf_counter()
+                core_stats, _ = integrate_observation(
+                    self.map,
+                    frame.depth,
+                    frame.intrinsics.matrix(),
+                    frame.pose,
+                    observation,
+                    frame_index=int(frame.index),
+                    point_stride=self.config.perception.instance_point_stride,
+                )
+                seconds["integrate"] = seconds.get("integrate", 0.0) + time.perf_counter() - t
+                self.semantic_frames += 1
+            seconds["segment"] = seconds.get("segment", 0.0) + observation.seconds_segment
+            seconds["embed"] = seconds.get("embed", 0.0) + observation.seconds_embed
+            for key, value in core_stats.items():
+                stats[key] = stats.get(key, 0) + value
+            done.append(int(frame.index))
+        return done
 
     def _allocate_from_depth(self, frame: Frame, K: np.ndarray) -> int:
         """Allocate base voxels from a strided grid of the frame's depth (used when the field is off)."""
@@ -371,6 +429,13 @@ class Mapper:
 
         with self._lock:
             return extract_mesh(self.trainer.field)
+
+
+def _done(value: Any) -> Future[Any]:
+    """A finished future holding ``value`` (synchronous perception goes through the same queue)."""
+    future: Future[Any] = Future()
+    future.set_result(value)
+    return future
 
 
 def _view(intrinsics: Intrinsics | np.ndarray, size: tuple[int, int] | None) -> tuple[np.ndarray, int, int]:

@@ -36,11 +36,7 @@ class Frame:
         h, w = self.intrinsics.height, self.intrinsics.width
         if not isinstance(self.rgb, np.ndarray) or self.rgb.dtype != np.uint8 or self.rgb.shape != (h, w, 3):
             raise ValueError(f"Frame.rgb: expected uint8 ({h}, {w}, 3), got {_describe(self.rgb)}")
-        if (
-            not isinstance(self.depth, np.ndarray)
-            or self.depth.dtype != np.float32
-            or self.depth.shape != (h, w)
-        ):
+        if not isinstance(self.depth, np.ndarray) or self.depth.dtype != np.float32 or self.depth.shape != (h, w):
             raise ValueError(f"Frame.depth: expected float32 ({h}, {w}), got {_describe(self.depth)}")
         pose = np.asarray(self.pose)
         if pose.shape != (4, 4):
@@ -49,9 +45,7 @@ class Frame:
         if self.instances is not None:
             inst = np.asarray(self.instances)
             if inst.shape != (h, w) or not np.issubdtype(inst.dtype, np.integer):
-                raise ValueError(
-                    f"Frame.instances: expected an integer ({h}, {w}) array, got {_describe(inst)}"
-                )
+                raise ValueError(f"Frame.instances: expected an integer ({h}, {w}) array, got {_describe(inst)}")
             self.instances = inst.astype(np.int32, copy=False)
 
     @property

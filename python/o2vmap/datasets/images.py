@@ -57,9 +57,7 @@ def read_depth(path: Path, scale: float, invalid: Iterable[int] = ()) -> np.ndar
     """
     raw = _imread(path, cv2.IMREAD_UNCHANGED)
     if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
-        raise DatasetError(
-            f"{path}: expected a single-channel 16-bit depth image, got {raw.dtype} {raw.shape}"
-        )
+        raise DatasetError(f"{path}: expected a single-channel 16-bit depth image, got {raw.dtype} {raw.shape}")
     depth = raw.astype(np.float32) / np.float32(scale)
     bad = np.isin(raw, np.asarray(list(invalid), dtype=raw.dtype)) if invalid else None
     if bad is not None:
@@ -71,9 +69,7 @@ def read_instances(path: Path) -> np.ndarray:
     """Read a 16-bit instance-id image (0 = none) as int32 (H, W)."""
     raw = _imread(path, cv2.IMREAD_UNCHANGED)
     if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
-        raise DatasetError(
-            f"{path}: expected a single-channel 16-bit instance image, got {raw.dtype} {raw.shape}"
-        )
+        raise DatasetError(f"{path}: expected a single-channel 16-bit instance image, got {raw.dtype} {raw.shape}")
     return raw.astype(np.int32)
 
 
@@ -83,9 +79,7 @@ def image_size(path: Path) -> tuple[int, int]:
     return int(image.shape[1]), int(image.shape[0])
 
 
-def match_sizes(
-    rgb: np.ndarray, depth: np.ndarray, mode: SizeMismatch, where: str
-) -> tuple[np.ndarray, np.ndarray]:
+def match_sizes(rgb: np.ndarray, depth: np.ndarray, mode: SizeMismatch, where: str) -> tuple[np.ndarray, np.ndarray]:
     """Bring color and depth to one size according to ``mode``.
 
     Args:

@@ -181,14 +181,8 @@ def read_ground_truth(gt_dir: Path) -> GroundTruth:
         if not isinstance(queries, list):
             raise DatasetError(f"{queries_path}: expected a list of {{'text', 'classes'}} objects")
         for n, q in enumerate(queries):
-            if (
-                not isinstance(q, dict)
-                or not isinstance(q.get("text"), str)
-                or not isinstance(q.get("classes"), list)
-            ):
-                raise DatasetError(
-                    f"{queries_path}: entry {n} must be an object with 'text' and a 'classes' list"
-                )
+            if not isinstance(q, dict) or not isinstance(q.get("text"), str) or not isinstance(q.get("classes"), list):
+                raise DatasetError(f"{queries_path}: entry {n} must be an object with 'text' and a 'classes' list")
     else:
         classes = sorted({str(v["class"]) for v in objects.values()})
         queries = [{"text": c, "classes": [c]} for c in classes]
@@ -219,9 +213,7 @@ class O2VWriter:
             raise ValueError(f"depth_scale must be positive, got {depth_scale}")
         if self.root.exists() and any(self.root.iterdir()):
             if not overwrite:
-                raise FileExistsError(
-                    f"{self.root} exists and is not empty (pass overwrite=True to replace it)"
-                )
+                raise FileExistsError(f"{self.root} exists and is not empty (pass overwrite=True to replace it)")
             shutil.rmtree(self.root)
         (self.root / "rgb").mkdir(parents=True, exist_ok=True)
         (self.root / "depth").mkdir(parents=True, exist_ok=True)
@@ -249,9 +241,7 @@ class O2VWriter:
             raise RuntimeError(f"O2VWriter for {self.root} is closed")
         i = len(self._poses)
         if frame.intrinsics != self.intrinsics:
-            raise ValueError(
-                f"frame {i}: intrinsics {frame.intrinsics} differ from the writer's {self.intrinsics}"
-            )
+            raise ValueError(f"frame {i}: intrinsics {frame.intrinsics} differ from the writer's {self.intrinsics}")
         problem = pose_problem(frame.pose)
         if problem is not None:
             raise ValueError(f"frame {i}: invalid pose: {problem}")
@@ -288,9 +278,7 @@ class O2VWriter:
         lines = [" ".join(f"{v:.17g}" for v in pose.reshape(-1)) for pose in self._poses]
         (self.root / "poses.txt").write_text("".join(line + "\n" for line in lines))
         if objects is not None:
-            _write_json(
-                self.root / "gt" / "objects.json", {str(k): dict(v) for k, v in sorted(objects.items())}
-            )
+            _write_json(self.root / "gt" / "objects.json", {str(k): dict(v) for k, v in sorted(objects.items())})
         if queries is not None:
             _write_json(self.root / "gt" / "queries.json", [dict(q) for q in queries])
         self._closed = True

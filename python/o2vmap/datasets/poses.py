@@ -143,9 +143,7 @@ def quaternion_pose(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np.
     return m
 
 
-def accept_pose(
-    matrix: np.ndarray, source: str, skipped: list[Skipped], invalid_poses: InvalidPoses = "raise"
-) -> bool:
+def accept_pose(matrix: np.ndarray, source: str, skipped: list[Skipped], invalid_poses: InvalidPoses = "raise") -> bool:
     """Validate one pose read from ``source``; record or raise when it is invalid.
 
     Non-finite poses (lost tracking, e.g. ScanNet's ``-inf``) are always skipped and recorded in
@@ -170,6 +168,4 @@ def accept_pose(
     if is_lost(reason) or invalid_poses == "skip":
         skipped.append(Skipped(source, f"invalid pose: {reason}"))
         return False
-    raise DatasetError(
-        f"{source}: invalid camera-to-world pose: {reason} (pass invalid_poses='skip' to skip it)"
-    )
+    raise DatasetError(f"{source}: invalid camera-to-world pose: {reason} (pass invalid_poses='skip' to skip it)")

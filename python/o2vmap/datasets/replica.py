@@ -85,9 +85,7 @@ def read_replica(
         raise FileNotFoundError(f"Replica scene folder {root} has no results/ folder")
     notes: list[str] = []
     scale = DEPTH_SCALE
-    params = next(
-        (p for p in (root / "cam_params.json", root.parent / "cam_params.json") if p.is_file()), None
-    )
+    params = next((p for p in (root / "cam_params.json", root.parent / "cam_params.json") if p.is_file()), None)
     if params is not None:
         k_file, scale = read_cam_params(params)
         notes.append(f"intrinsics from {params}")
@@ -121,9 +119,7 @@ def read_replica(
         f" {len(without_images)} without images (not frames)"
     )
     if not records:
-        raise DatasetError(
-            f"{root}: no pose line of {traj} has both results/frameNNNNNN and depthNNNNNN images"
-        )
+        raise DatasetError(f"{root}: no pose line of {traj} has both results/frameNNNNNN and depthNNNNNN images")
     return Dataset(
         root,
         FORMAT,

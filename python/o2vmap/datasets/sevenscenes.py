@@ -89,9 +89,7 @@ def read_sevenscenes(
     if not numbered:
         sequences = sorted(p.name for p in root.glob("seq-*") if p.is_dir())
         if sequences:
-            raise DatasetError(
-                f"{root} holds sequences {sequences}: open one sequence folder, e.g. {sequences[0]}"
-            )
+            raise DatasetError(f"{root} holds sequences {sequences}: open one sequence folder, e.g. {sequences[0]}")
         raise DatasetError(f"{root}: no frame-XXXXXX.pose.txt files")
     skipped: list[Skipped] = []
     located: list[tuple[int, Path, Path, Path]] = []
@@ -120,9 +118,7 @@ def read_sevenscenes(
             intrinsics = read_camera_intrinsics(k_path, w, h)
         else:
             intrinsics = Intrinsics(w, h, 585.0, 585.0, 320.0, 240.0)
-            notes.append(
-                "no camera-intrinsics.txt: using the 7-Scenes values fx = fy = 585, cx = 320, cy = 240"
-            )
+            notes.append("no camera-intrinsics.txt: using the 7-Scenes values fx = fy = 585, cx = 320, cy = 240")
     records = []
     for index, color, depth, pose_path in located:
         pose = read_matrix_file(pose_path)

@@ -292,9 +292,7 @@ class Simulator:
                 path = Path(self._tmp.name) / "table.urdf"
                 if not path.is_file():
                     legs = "".join(
-                        TABLE_LEG.format(x=x, y=y, data=self._data)
-                        for x in (-0.65, 0.65)
-                        for y in (-0.4, 0.4)
+                        TABLE_LEG.format(x=x, y=y, data=self._data) for x in (-0.65, 0.65) for y in (-0.4, 0.4)
                     )
                     path.write_text(TABLE_URDF.format(data=self._data, legs=legs))
                 bodies: tuple[int, ...] = (
@@ -361,9 +359,7 @@ class Simulator:
         else:
             support = next((o for o in reversed(self.objects) if o.cls == spec.on), None)
             if support is None:
-                raise RuntimeError(
-                    f"scene {self.spec.name!r}: {spec.cls!r} must stand on {spec.on!r}, placed later"
-                )
+                raise RuntimeError(f"scene {self.spec.name!r}: {spec.cls!r} must stand on {spec.on!r}, placed later")
             smin, smax = np.asarray(support.aabb_min), np.asarray(support.aabb_max)
             fx0, fy0, fx1, fy1 = spec.region
             x0, x1 = smin[0] + fx0 * (smax[0] - smin[0]), smin[0] + fx1 * (smax[0] - smin[0])

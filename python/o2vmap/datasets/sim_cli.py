@@ -39,17 +39,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     scenes = "; ".join(f"{name}: {spec.description}" for name, spec in SCENES.items())
     parser.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to create (o2v format with gt/)")
-    parser.add_argument(
-        "--scene", default="tabletop", choices=sorted(SCENES), help=f"scene to render ({scenes})"
-    )
+    parser.add_argument("--scene", default="tabletop", choices=sorted(SCENES), help=f"scene to render ({scenes})")
     parser.add_argument("--frames", type=int, default=60, help="number of frames along the camera path")
     parser.add_argument("--seed", type=int, default=0, help="seed for object placement and the path's phase")
-    parser.add_argument(
-        "--size", type=parse_size, default=(320, 240), help="image size WxH (default 320x240)"
-    )
-    parser.add_argument(
-        "--overwrite", action="store_true", help="replace OUT_DIR if it exists and is not empty"
-    )
+    parser.add_argument("--size", type=parse_size, default=(320, 240), help="image size WxH (default 320x240)")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists and is not empty")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -138,9 +138,7 @@ SCENES: dict[str, SceneSpec] = {
                 _at(DUCK, on="table", region=(0.55, 0.1, 0.9, 0.4)),
                 _at(SOCCER, region=(0.9, -0.9, 1.3, -0.6)),
             ),
-            trajectory=TrajectorySpec(
-                center=(0.0, 0.0), radius=(1.6, 1.4), height=1.45, target=(0.0, 0.0, 0.65)
-            ),
+            trajectory=TrajectorySpec(center=(0.0, 0.0), radius=(1.6, 1.4), height=1.45, target=(0.0, 0.0, 0.65)),
             queries=(
                 ("mug", ("mug",)),
                 ("teddy bear", ("teddy bear",)),

@@ -59,9 +59,7 @@ def read_list(path: Path, columns: int) -> list[tuple[int, float, list[str]]]:
             continue
         parts = text.replace(",", " ").split()
         if len(parts) != columns + 1:
-            raise DatasetError(
-                f"{path}:{number}: expected a timestamp and {columns} fields, got {len(parts)} fields"
-            )
+            raise DatasetError(f"{path}:{number}: expected a timestamp and {columns} fields, got {len(parts)} fields")
         try:
             stamp = float(parts[0])
         except ValueError:
@@ -147,9 +145,7 @@ def read_tum(
         try:
             values = np.array([float(v) for v in g_fields])
         except ValueError:
-            raise DatasetError(
-                f"{gt_path}:{g_line}: cannot parse pose numbers {' '.join(g_fields)!r}"
-            ) from None
+            raise DatasetError(f"{gt_path}:{g_line}: cannot parse pose numbers {' '.join(g_fields)!r}") from None
         pose = quaternion_pose(values[:3], values[3:])
         if not accept_pose(pose, f"{gt_path}:{g_line}", skipped, invalid_poses):
             continue
@@ -161,9 +157,7 @@ def read_tum(
             continue
         records.append(FrameRecord(i, stamp, color, depth_file, pose))
     if not records:
-        raise DatasetError(
-            f"{root}: no color image could be paired with depth and a pose ({len(skipped)} skipped)"
-        )
+        raise DatasetError(f"{root}: no color image could be paired with depth and a pose ({len(skipped)} skipped)")
     return Dataset(
         root,
         FORMAT,

@@ -128,9 +128,7 @@ class SamMaskGenerator(Segmenter):
         logits_kept, iou_kept, stab_kept = [], [], []
         threshold = float(self.model.mask_threshold)
         for start in range(0, len(points), cfg.points_per_batch):
-            logits, iou = self.decode_points(
-                embeddings, points[start : start + cfg.points_per_batch], (height, width)
-            )
+            logits, iou = self.decode_points(embeddings, points[start : start + cfg.points_per_batch], (height, width))
             keep = iou >= cfg.pred_iou_thresh
             logits, iou = logits[keep], iou[keep]
             stab = stability_score(logits, threshold, cfg.stability_score_offset)
@@ -154,9 +152,7 @@ class SamMaskGenerator(Segmenter):
         logits, iou, stab = logits[keep], iou[keep], stab[keep]
         masks = []
         for start in range(0, len(logits), 16):  # upsample survivors only, a few at a time
-            up = F.interpolate(
-                logits[start : start + 16, None], (height, width), mode="bilinear", align_corners=False
-            )
+            up = F.interpolate(logits[start : start + 16, None], (height, width), mode="bilinear", align_corners=False)
             masks.append((up[:, 0] > threshold).cpu())
         full = torch.cat(masks).numpy()
         mask_set = MaskSet.from_masks(full, (iou * stab).cpu().numpy())

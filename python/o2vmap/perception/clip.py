@@ -150,9 +150,7 @@ class ClipEmbedder(Embedder):
                 _MODELS[key] = (model, open_clip.get_tokenizer(self.config.model_name))
         self.model, self.tokenizer = _MODELS[key]
         if self.random_weights:
-            logger.warning(
-                "CLIP %s built with random weights: for plumbing tests only", self.config.model_name
-            )
+            logger.warning("CLIP %s built with random weights: for plumbing tests only", self.config.model_name)
         visual = self.model.visual
         self.dim = int(visual.output_dim)
         size = visual.image_size
@@ -170,9 +168,7 @@ class ClipEmbedder(Embedder):
             x = torch.from_numpy(crops[start : start + self.config.batch_size]).to(self.device)
             x = x.permute(0, 3, 1, 2).float().div_(255.0)
             if x.shape[-1] != self.image_size:
-                x = F.interpolate(
-                    x, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False
-                )
+                x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False)
             x = ((x - self._mean) / self._std).to(self.dtype)
             out.append(F.normalize(self.model.encode_image(x).float(), dim=-1).cpu())
         if not out:

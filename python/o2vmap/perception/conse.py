@@ -73,9 +73,7 @@ class ConseEmbedder(Embedder):
         """
         self.config = config or ConseConfig()
         if self.config.crop_size != INPUT_SIZE:
-            raise ValueError(
-                f"crop_size must be {INPUT_SIZE} for EfficientNet-Lite0, got {self.config.crop_size}"
-            )
+            raise ValueError(f"crop_size must be {INPUT_SIZE} for EfficientNet-Lite0, got {self.config.crop_size}")
         if not 1 <= self.config.top_t <= 1000:
             raise ValueError(f"top_t must be in [1, 1000], got {self.config.top_t}")
         self.device, self.dtype = resolve_device(self.config)
@@ -104,9 +102,7 @@ class ConseEmbedder(Embedder):
         """ConSE combination of the top-T classes, unit-norm float32 ``(B, 384)``."""
         probs_t = torch.from_numpy(np.asarray(probs, dtype=np.float32))
         top_p, top_i = probs_t.topk(self.config.top_t, dim=-1)
-        emb = (top_p[..., None] * self.class_embeddings[top_i]).sum(1) / top_p.sum(-1, keepdim=True).clamp(
-            min=1e-12
-        )
+        emb = (top_p[..., None] * self.class_embeddings[top_i]).sum(1) / top_p.sum(-1, keepdim=True).clamp(min=1e-12)
         return normalise_rows(emb.numpy())
 
     def encode_masks(self, rgb: np.ndarray, mask_set: MaskSet) -> tuple[np.ndarray, np.ndarray]:

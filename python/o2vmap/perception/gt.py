@@ -59,9 +59,7 @@ class GroundTruthSegmenter(Segmenter):
         """
         rgb = check_rgb(rgb)
         if instances is None:
-            raise ValueError(
-                "the gt segmenter needs the ground-truth instance map: segment(rgb, instances=...)"
-            )
+            raise ValueError("the gt segmenter needs the ground-truth instance map: segment(rgb, instances=...)")
         instances = check_instance_map(instances, rgb.shape[:2])
         ids = np.unique(instances)
         ids = ids[ids > 0]

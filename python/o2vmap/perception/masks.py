@@ -61,11 +61,7 @@ class MaskSet:
         if not isinstance(self.masks, np.ndarray) or self.masks.dtype != np.bool_ or self.masks.ndim != 3:
             raise TypeError(f"masks must be a bool numpy array (M, H, W), got {_describe(self.masks)}")
         count = self.masks.shape[0]
-        if (
-            not isinstance(self.scores, np.ndarray)
-            or self.scores.dtype != np.float32
-            or self.scores.shape != (count,)
-        ):
+        if not isinstance(self.scores, np.ndarray) or self.scores.dtype != np.float32 or self.scores.shape != (count,):
             raise TypeError(f"scores must be float32 ({count},), got {_describe(self.scores)}")
         if not isinstance(self.boxes, np.ndarray) or self.boxes.shape != (count, 4):
             raise TypeError(f"boxes must be a numpy array ({count}, 4), got {_describe(self.boxes)}")

@@ -53,9 +53,7 @@ class SentenceEncoder:
             raise FileNotFoundError(f"sentence_model folder not found: {self.model_dir}")
         self.device = torch.device(device)
         self.tokenizer = AutoTokenizer.from_pretrained(str(self.model_dir), local_files_only=True)
-        self.model = (
-            AutoModel.from_pretrained(str(self.model_dir), local_files_only=True).eval().to(self.device)
-        )
+        self.model = AutoModel.from_pretrained(str(self.model_dir), local_files_only=True).eval().to(self.device)
         self._memo: dict[str, np.ndarray] = {}
 
     @torch.inference_mode()

@@ -84,9 +84,7 @@ class PatchMerging(nn.Module):
 class ConvLayer(nn.Module):
     """First stage: MBConv blocks then patch merging."""
 
-    def __init__(
-        self, dim: int, input_resolution: tuple[int, int], depth: int, out_dim: int, expand: float
-    ) -> None:
+    def __init__(self, dim: int, input_resolution: tuple[int, int], depth: int, out_dim: int, expand: float) -> None:
         super().__init__()
         self.blocks = nn.ModuleList([MBConv(dim, dim, expand) for _ in range(depth)])
         self.downsample = PatchMerging(input_resolution, dim=dim, out_dim=out_dim)
@@ -205,9 +203,7 @@ class BasicLayer(nn.Module):
         self.blocks = nn.ModuleList(
             [TinyViTBlock(dim, input_resolution, num_heads, window_size, mlp_ratio) for _ in range(depth)]
         )
-        self.downsample = (
-            PatchMerging(input_resolution, dim=dim, out_dim=out_dim) if out_dim is not None else None
-        )
+        self.downsample = PatchMerging(input_resolution, dim=dim, out_dim=out_dim) if out_dim is not None else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Apply the stage."""

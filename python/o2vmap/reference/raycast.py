@@ -129,9 +129,7 @@ def raycast_dda(
     directions: npt.NDArray[np.float32],
     t_max: npt.NDArray[np.float32],
     max_steps: int = MAX_STEPS_PER_RAY,
-) -> tuple[
-    npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32], int
-]:
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32], int]:
     """Crossed voxels of every ray by 3D-DDA inside the bounding box of the allocated voxels (as the core).
 
     Args:
@@ -239,9 +237,7 @@ def raycast_dda(
     if not out:
         return empty[:4] + (steps,)
     ray, order, vid, tn, tf = (np.concatenate(x) for x in zip(*out, strict=True))
-    offsets, vid, tn, tf = _csr(
-        ray.astype(np.int64), order, r, vid.astype(np.int64), tn.astype(F32), tf.astype(F32)
-    )
+    offsets, vid, tn, tf = _csr(ray.astype(np.int64), order, r, vid.astype(np.int64), tn.astype(F32), tf.astype(F32))
     return offsets, vid, tn, tf, steps
 
 

@@ -128,9 +128,7 @@ class RetrievalReference:
         """Number of instances."""
         return self._n
 
-    def scores(
-        self, feature: npt.NDArray[np.float32], centroid: npt.NDArray[np.float32]
-    ) -> npt.NDArray[np.float64]:
+    def scores(self, feature: npt.NDArray[np.float32], centroid: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
         """Merge score ``cos / max(dist, eps)`` (1/m) of every instance against a unit feature."""
         cos = self.features.astype(np.float64) @ feature.astype(np.float64)
         dist = np.linalg.norm(self.centroids.astype(np.float64) - centroid.astype(np.float64), axis=1)

@@ -1,0 +1,232 @@
+"""``o2vmap demo --out DIR``: build the ``tabletop`` sim scene, map it online, answer its queries, write a report.
+
+Steps: render the scene into ``DIR/scene`` (an o2v folder with ground truth), map every frame with the ``cpu``
+preset (MobileSAM 8x8 + ConSE unless overridden), then for each of the scene's queries: the top instances, the
+pooled 2D IoU over every ``--eval-every``-th frame (prediction: :meth:`Mapper.segment` at the frame's pose with
+its measured depth; target: the union of the ground-truth instances of the query's classes; IoU = sum of
+intersections / sum of unions, the definition of :mod:`o2vmap.eval.metrics2d`), and a relevance PNG rendered
+from the neural field at the last frame's pose. Writes ``DIR/report.json``, ``DIR/relevance/*.png`` and
+``DIR/mesh.ply``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the demo's options."""
+    parser.add_argument("--out", required=True, type=Path, help="output folder (created; reused if present)")
+    parser.add_argument("--frames", type=int, default=40, help="frames of the camera path (default 40)")
+    parser.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed (placement, path phase)")
+    parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
+    parser.add_argument("--segmenter", default=None, help="override the preset's segmenter (e.g. gt)")
+    parser.add_argument("--embedder", default=None, help="override the preset's embedder (e.g. oracle)")
+    parser.add_argument("--semantic-every", type=int, default=None, help="override the preset's semantic_every")
+    parser.add_argument("--eval-every", type=int, default=5, help="evaluate the IoU on every N-th frame")
+    parser.add_argument("--render-size", default="160x120", help="size WxH of the relevance PNGs")
+    parser.add_argument("--no-field", action="store_true", help="semantic-only map (no field, no mesh)")
+
+
+def parse_size(text: str, name: str = "size") -> tuple[int, int]:
+    """``"WxH"`` -> ``(W, H)``.
+
+    Raises:
+        ValueError: Not two positive integers joined by ``x``.
+    """
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
+    if not match or int(match.group(1)) < 8 or int(match.group(2)) < 8:
+        raise ValueError(f"{name}: expected WxH with both >= 8 (e.g. 320x240), got {text!r}")
+    return int(match.group(1)), int(match.group(2))
+
+
+def _pooled_iou(pred: np.ndarray, target: np.ndarray) -> tuple[int, int]:
+    try:
+        from o2vmap.eval.metrics2d import intersection_union
+    except ImportError:  # the eval package is optional here
+        return int((pred & target).sum()), int((pred | target).sum())
+    inter, union = intersection_union(pred, target)
+    return int(inter), int(union)
+
+
+def _colorize(relevance: np.ndarray, rgb: np.ndarray | None) -> np.ndarray:
+    import cv2
+
+    heat = cv2.applyColorMap(np.clip(relevance * 255.0, 0, 255).astype(np.uint8), cv2.COLORMAP_JET)
+    if rgb is None:
+        return heat
+    base = cv2.resize(np.ascontiguousarray(rgb[..., ::-1]), (heat.shape[1], heat.shape[0]))
+    return cv2.addWeighted(base, 0.4, heat, 0.6, 0.0)
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_") or "query"
+
+
+def run_demo(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the demo and return the report (also written to ``args.out/report.json``)."""
+    import cv2
+
+    from o2vmap.config import MapperConfig
+    from o2vmap.datasets import load
+    from o2vmap.datasets.sim import make_scene
+    from o2vmap.field.mesh import write_ply
+    from o2vmap.mapper import Mapper
+
+    width, height = parse_size(args.size)
+    rw, rh = parse_size(args.render_size, "render-size")
+    if args.frames < 1:
+        raise ValueError(f"frames: expected >= 1, got {args.frames}")
+    if args.eval_every < 1:
+        raise ValueError(f"eval-every: expected >= 1, got {args.eval_every}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    scene_dir = make_scene(out / "scene", "tabletop", args.frames, args.seed, width, height, overwrite=True)
+    seconds_scene = time.perf_counter() - start
+    dataset = load(scene_dir)
+    gt = dataset.ground_truth
+    objects = {int(i): o for i, o in gt.objects.items()}
+    classes = {i: str(o["class"]) for i, o in objects.items()}
+
+    config = MapperConfig.preset(args.preset)
+    if args.segmenter:
+        config.perception.segmenter, config.perception.segmenter_options = args.segmenter, {}
+    if args.embedder:
+        config.perception.embedder, config.perception.embedder_options = args.embedder, {}
+    if args.semantic_every:
+        config.semantic_every = int(args.semantic_every)
+    config.field.enabled = not args.no_field
+    t0 = time.perf_counter()
+    mapper = Mapper(config, classes=classes)
+    seconds_models = time.perf_counter() - t0
+
+    per_frame = []
+    eval_frames = []
+    for i, frame in enumerate(dataset):
+        stats = mapper.add_frame(frame)
+        per_frame.append(
+            {k: stats[k] for k in ("frame", "semantic", "masks", "splits", "votes", "instances") if k in stats}
+            | {"seconds": {k: round(v, 4) for k, v in stats["seconds"].items()}}
+        )
+        if i % args.eval_every == 0 or i == len(dataset) - 1:
+            eval_frames.append(frame)
+    mapper.flush()  # background perception: integrate the last frames (the wait counts in the fps)
+    summary = mapper.summary()
+
+    queries = gt.queries or [{"text": c, "classes": [c]} for c in sorted(set(classes.values()))]
+    (out / "relevance").mkdir(exist_ok=True)
+    last = eval_frames[-1]
+    intr = last.intrinsics.resized(rw, rh)
+    per_query: dict[str, Any] = {}
+    t1 = time.perf_counter()
+    for q in queries:
+        text, qclasses = str(q["text"]), [str(c) for c in q["classes"]]
+        ids = np.array([i for i, c in classes.items() if c in qclasses], dtype=np.int64)
+        inter = union = 0
+        for frame in eval_frames:
+            pred = mapper.segment(text, frame.pose, frame.intrinsics, depth=frame.depth)
+            target = np.isin(frame.instances, ids) if frame.instances is not None else np.zeros_like(pred)
+            a, b = _pooled_iou(pred, target)
+            inter, union = inter + a, union + b
+        relevance = mapper.render_relevance(text, last.pose, intr, size=(rw, rh))
+        png = out / "relevance" / f"{_slug(text)}.png"
+        cv2.imwrite(str(png), _colorize(relevance, last.rgb))
+        true_centers = [
+            ((np.asarray(objects[i]["aabb_min"]) + np.asarray(objects[i]["aabb_max"])) / 2).tolist()
+            for i in ids
+            if "aabb_min" in objects[i]
+        ]
+        per_query[text] = {
+            "classes": qclasses,
+            "iou": None if union == 0 else inter / union,
+            "hits": [h.to_json() for h in mapper.query(text, top_k=3)],
+            "true_aabb_centers": true_centers,
+            "relevance_png": str(png.relative_to(out)),
+        }
+    seconds_queries = time.perf_counter() - t1
+
+    mesh_info: dict[str, Any] = {"written": False}
+    if mapper.trainer is not None:
+        t2 = time.perf_counter()
+        mesh = mapper.mesh()
+        write_ply(out / "mesh.ply", mesh)
+        mesh_info = {
+            "written": True,
+            "path": "mesh.ply",
+            "vertices": int(mesh.vertices.shape[0]),
+            "faces": int(mesh.faces.shape[0]),
+            "seconds": time.perf_counter() - t2,
+        }
+
+    defined = [v["iou"] for v in per_query.values() if v["iou"] is not None]
+    report = {
+        "scene": {"name": "tabletop", "frames": args.frames, "size": [width, height], "seed": args.seed},
+        "preset": args.preset,
+        "segmenter": summary["segmenter"],
+        "embedder": summary["embedder"],
+        "simulated_features": summary["simulated_features"],
+        "note": _note(summary),
+        "fps": summary["fps"],
+        "mapping": summary,
+        "per_query_iou": {k: v["iou"] for k, v in per_query.items()},
+        "mean_iou": float(np.mean(defined)) if defined else None,
+        "iou_frames": [int(f.index) for f in eval_frames],
+        "queries": per_query,
+        "instances": mapper.instances(),
+        "mesh": mesh_info,
+        "seconds": {
+            "scene": seconds_scene,
+            "models": seconds_models,
+            "mapping": summary["seconds"].get("total", 0.0),
+            "queries": seconds_queries,
+            "total": time.perf_counter() - start,
+        },
+        "per_frame": per_frame,
+        "config": config.to_dict(),
+    }
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(report, indent=2, default=_json_default))
+    tmp.replace(out / "report.json")
+    return report
+
+
+def _note(summary: dict[str, Any]) -> str:
+    if summary["simulated_features"]:
+        return "Language features are SIMULATED from ground truth (oracle embedder); not a perception result."
+    if summary["embedder"] == "conse":
+        return "Language features are ConSE (ImageNet classifier projected into MiniLM sentence space), not CLIP."
+    return ""
+
+
+def _json_default(value: object) -> object:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """CLI entry: run the demo, print a short table."""
+    report = run_demo(args)
+    print(
+        f"o2vmap demo: {report['mapping']['frames']} frames at {report['fps']:.2f} fps "
+        f"({report['segmenter']} + {report['embedder']}); {len(report['instances'])} instances"
+    )
+    for text, iou in report["per_query_iou"].items():
+        print(f"  {text:<20} IoU {'n/a' if iou is None else f'{iou:.3f}'}")
+    if report["note"]:
+        print(f"  note: {report['note']}")
+    print(f"  report: {Path(args.out) / 'report.json'} ({report['seconds']['total']:.1f} s)")
+    return 0
