@@ -109,9 +109,102 @@ def raycast_case(rng: np.random.Generator, n_rays: int = 100_000) -> Case:
     return Case("raycast", lambda: m.raycast(origins, directions, t_max), reference, check, extra)
 
 
+def _frame_640(rng: np.random.Generator, n_masks: int = 50, dim: int = 512) -> dict[str, np.ndarray]:
+    """A 640x480 frame of a wall-and-objects scene, 3 nested mask scales (30 fine, 15 mid, 5 coarse masks)."""
+    h, w = 480, 640
+    v, u = np.mgrid[0:h, 0:w]
+    depth = (2.5 + 0.4 * np.sin(u / 90.0) + 0.3 * (v / h)).astype(np.float32)
+    blob = (u - 320) ** 2 + (v - 260) ** 2 < 120**2
+    depth[blob] -= 0.8
+    depth[rng.random((h, w)) < 0.05] = 0.0  # missing measurements
+    fine = (v * 5 // h) * 6 + (u * 6 // w)
+    mid = 30 + (v * 3 // h) * 5 + (u * 5 // w)
+    coarse = 45 + (u * 5 // w)
+    labels = np.stack([fine, mid, coarse]).astype(np.int32)
+    labels[:, rng.random((h, w)) < 0.03] = -1
+    feats = rng.normal(size=(n_masks, dim)).astype(np.float32)
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True)
+    K = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]], dtype=np.float32)
+    pose = np.eye(4, dtype=np.float32)
+    pose[:3, 3] = [0.3, -0.2, 0.1]
+    conf = rng.uniform(0.5, 1.0, n_masks).astype(np.float32)
+    return {"depth": depth, "K": K, "T_wc": pose, "label_maps": labels, "mask_features": feats, "mask_confidence": conf}
+
+
+def integrate_frame_case(rng: np.random.Generator) -> Case:
+    """One 640x480 frame (50 masks, D=512, 3 scales) integrated into a fresh map, splitting enabled."""
+    from o2vmap import _core
+    from o2vmap.reference.fusion import ReferenceMap
+
+    frame = _frame_640(rng)
+    cfg = {"voxel_size": 0.16, "max_depth": 1, "feature_dim": 512, "num_scales": 3}
+    state: dict[str, Any] = {}
+
+    def rust() -> Any:
+        m = _core.VoxelMap(feature_precision="f32", **cfg)
+        stats = m.integrate_frame(frame_index=0, **frame)
+        state["rust"] = m
+        return stats
+
+    def reference() -> Any:
+        r = ReferenceMap(**cfg)  # type: ignore[arg-type]
+        stats = r.integrate_frame(frame_index=0, **frame)
+        state["ref"] = r
+        return stats
+
+    def check(a: Any, b: Any) -> None:
+        if a != b:
+            raise AssertionError(f"integrate_frame stats differ: rust {a} vs reference {b}")
+        ids, feats, obs = state["rust"].fused_features()
+        rids, rfeats, robs = state["ref"].fused_features()
+        np.testing.assert_array_equal(ids, rids)
+        np.testing.assert_array_equal(obs, robs)
+        np.testing.assert_allclose(feats[obs], rfeats[robs], atol=1e-4)
+
+    def extra(ms: float, out: Any) -> dict[str, float]:
+        return {
+            "ns_per_pixel": round(ms * 1e6 / frame["depth"].size, 1),
+            "splits": out["splits"],
+            "votes": out["votes"],
+        }
+
+    return Case("integrate_frame", rust, reference, check, extra)
+
+
+def relevance_case(rng: np.random.Generator, n_voxels: int = 200_000, dim: int = 512) -> Case:
+    """LERF relevancy of 4 text features over ``n_voxels`` observed leaves (reference: numpy on fused features)."""
+    from o2vmap import _core
+    from o2vmap.reference.relevance import relevance
+
+    side = int(np.ceil(n_voxels ** (1 / 3)))
+    g = np.stack(np.meshgrid(*(np.arange(side),) * 3, indexing="ij"), -1).reshape(-1, 3)[:n_voxels]
+    points = ((g + 0.5) * 0.16).astype(np.float32)
+    m = _core.VoxelMap(voxel_size=0.16, feature_dim=dim, queue_capacity=1, max_depth=0)
+    n_masks = 64
+    feats = rng.normal(size=(n_masks, dim)).astype(np.float32)
+    labels = np.full((3, n_voxels), -1, dtype=np.int32)
+    labels[0] = rng.integers(0, n_masks, n_voxels)
+    m.integrate_points(points, labels, feats, np.ones(n_masks, np.float32), 0)
+    _, fused, observed = m.fused_features(0)
+    text = rng.normal(size=(4, dim)).astype(np.float32)
+    negatives = rng.normal(size=(4, dim)).astype(np.float32)
+
+    def check(a: Any, b: Any) -> None:
+        np.testing.assert_allclose(a[1], b[0], atol=2e-3)
+
+    return Case(
+        "relevance",
+        lambda: m.relevance(text, negatives),
+        lambda: relevance(fused[:, None, :], observed[:, None], text, negatives),
+        check,
+    )
+
+
 CASES: dict[str, Callable[[np.random.Generator], Case]] = {
+    "integrate_frame": integrate_frame_case,
     "raycast": raycast_case,
     "corner_lookup": corner_lookup_case,
+    "relevance": relevance_case,
 }
 
 
