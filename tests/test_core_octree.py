@@ -132,3 +132,20 @@ def test_config_round_trips_and_threads() -> None:
     assert _core.num_threads() >= 1
     with pytest.raises(ValueError, match="n:"):
         _core.set_num_threads(10_000)
+
+
+def _child_lookup(points: np.ndarray) -> int:
+    m = _core.VoxelMap()
+    m.allocate_points(points)
+    _ids, _w, valid = m.corner_lookup(points)
+    return int(valid.sum())
+
+
+def test_core_works_in_a_forked_child_after_the_parent_used_the_pool() -> None:
+    import multiprocessing as mp
+
+    pts = np.random.default_rng(3).normal(size=(20_000, 3)).astype(np.float32)
+    assert _child_lookup(pts) == len(pts)  # parent starts its thread pool
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        assert pool.apply_async(_child_lookup, (pts,)).get(timeout=60) == len(pts)
