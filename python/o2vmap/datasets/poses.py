@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
-from o2vmap.datasets.base import Skipped
+from o2vmap.datasets.base import FrameRecord, Skipped
 from o2vmap.datasets.errors import DatasetError
 
 InvalidPoses = Literal["raise", "skip"]
@@ -169,3 +170,36 @@ def accept_pose(matrix: np.ndarray, source: str, skipped: list[Skipped], invalid
         skipped.append(Skipped(source, f"invalid pose: {reason}"))
         return False
     raise DatasetError(f"{source}: invalid camera-to-world pose: {reason} (pass invalid_poses='skip' to skip it)")
+
+
+def records_from_pose_files(
+    root: Path,
+    located: Iterable[tuple[int, Path, Path, Path]],
+    fps: float,
+    skipped: list[Skipped],
+    invalid_poses: InvalidPoses = "raise",
+) -> list[FrameRecord]:
+    """Read and validate one pose file per frame (ScanNet ``pose/N.txt``, 7-Scenes ``frame-N.pose.txt``).
+
+    Args:
+        root: The dataset folder, named in the error when no frame is kept.
+        located: ``(index, color, depth, pose file)`` per frame, in order.
+        fps: Frame rate for timestamps (``index / fps``).
+        skipped: Where frames with a skipped pose are recorded.
+        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses (see :func:`accept_pose`).
+
+    Returns:
+        The frames with a valid pose.
+
+    Raises:
+        FileNotFoundError: A pose file is missing.
+        DatasetError: A pose file is malformed or not rigid (names the file and line), or no frame has a valid pose.
+    """
+    records = []
+    for index, color, depth, pose_path in located:
+        pose = read_matrix_file(pose_path)
+        if accept_pose(pose, str(pose_path), skipped, invalid_poses):
+            records.append(FrameRecord(index, index / fps, color, depth, pose))
+    if not records:
+        raise DatasetError(f"{root}: no frame with a valid pose ({len(skipped)} skipped)")
+    return records

@@ -11,11 +11,11 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from o2vmap.datasets.base import Dataset, FrameRecord, Skipped
+from o2vmap.datasets.base import Dataset, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch, image_size
 from o2vmap.datasets.intrinsics import Intrinsics
-from o2vmap.datasets.poses import InvalidPoses, accept_pose, read_matrix_file
+from o2vmap.datasets.poses import InvalidPoses, read_matrix_file, records_from_pose_files
 
 FORMAT = "scannet"
 DEPTH_SCALE = 1000.0
@@ -98,13 +98,7 @@ def read_scannet(
         size = color_size if use_color else depth_size
         k_path = root / "intrinsic" / name
         intrinsics = Intrinsics.from_matrix(read_matrix_file(k_path), *size)
-    records = []
-    for index, color, depth, pose_path in located:
-        pose = read_matrix_file(pose_path)
-        if accept_pose(pose, str(pose_path), skipped, invalid_poses):
-            records.append(FrameRecord(index, index / fps, color, depth, pose))
-    if not records:
-        raise DatasetError(f"{root}: no frame with a valid pose ({len(skipped)} skipped)")
+    records = records_from_pose_files(root, located, fps, skipped, invalid_poses)
     return Dataset(
         root,
         FORMAT,

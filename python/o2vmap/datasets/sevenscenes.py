@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from o2vmap.datasets.base import Dataset, FrameRecord, Skipped
+from o2vmap.datasets.base import Dataset, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch, image_size
 from o2vmap.datasets.intrinsics import Intrinsics
-from o2vmap.datasets.poses import InvalidPoses, accept_pose, read_matrix_file
+from o2vmap.datasets.poses import InvalidPoses, records_from_pose_files
 
 FORMAT = "sevenscenes"
 DEPTH_SCALE = 1000.0
@@ -119,13 +119,7 @@ def read_sevenscenes(
         else:
             intrinsics = Intrinsics(w, h, 585.0, 585.0, 320.0, 240.0)
             notes.append("no camera-intrinsics.txt: using the 7-Scenes values fx = fy = 585, cx = 320, cy = 240")
-    records = []
-    for index, color, depth, pose_path in located:
-        pose = read_matrix_file(pose_path)
-        if accept_pose(pose, str(pose_path), skipped, invalid_poses):
-            records.append(FrameRecord(index, index / fps, color, depth, pose))
-    if not records:
-        raise DatasetError(f"{root}: no frame with a valid pose ({len(skipped)} skipped)")
+    records = records_from_pose_files(root, located, fps, skipped, invalid_poses)
     return Dataset(
         root,
         FORMAT,
