@@ -18,6 +18,7 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "perception"), "o2vmap.bench.perception", "Benchmark segmenters and embedders on this machine."),
     (("bench", "field"), "o2vmap.bench.field", "Benchmark the neural field on 7-Scenes against a TSDF peer."),
     (("sim", "make"), "o2vmap.datasets.sim_cli", "Render a built-in simulated scene into an o2v scene folder."),
+    (("eval",), "o2vmap.eval.cli", "Evaluate full/2d/no-voting/no-split on a scene with ground truth."),
 ]
 
 

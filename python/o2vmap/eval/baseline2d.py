@@ -1,0 +1,141 @@
+"""The ``2d`` baseline (OVSeg-like, per frame, no 3D map) and the pixel decision rule shared by every method.
+
+The baseline sees only the current frame's masks and their embeddings. Its relevance image for a query is built
+exactly like the per-pixel input of the 3D map: the frame's label maps (:func:`o2vmap.perception.to_label_maps`,
+top-3 masks per pixel by score, the O2V scales) pick, per pixel and scale, one mask; the pixel's relevance to a
+query is the maximum over scales of that mask's LERF relevancy (pixels no mask covers get 0). So the 2D and 3D
+methods differ only in where the per-pixel relevance comes from (this frame's masks vs. the fused map).
+
+Decision rule (:func:`decide`), applied to the relevance images of every method alike:
+
+- ``argmax`` (default, closed set of the scene's queries): a pixel belongs to the query with the highest
+  relevance when that relevance is above ``threshold`` (0.5 = no better than the closest canonical negative);
+  otherwise to none. Each pixel goes to at most one query, so a predicted mask is the union of the pixels (for
+  the 2D baseline: of the masks' pixels) whose best query it is.
+- ``threshold``: each query on its own, pixels with relevance above ``threshold``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from o2vmap.perception import DEFAULT_NEGATIVES, MaskSet, to_label_maps
+from o2vmap.perception.embedder import Embedder
+
+RULES: tuple[str, ...] = ("argmax", "threshold")
+"""Names of the decision rules of :func:`decide`."""
+
+DEFAULT_THRESHOLD = 0.5
+"""Relevance a pixel must exceed to be predicted (LERF relevancy: 0.5 = tie with the closest negative)."""
+
+
+def pixel_relevance(label_maps: np.ndarray, mask_relevancy: np.ndarray) -> np.ndarray:
+    """Per-pixel relevance from label maps and per-mask relevancy.
+
+    Args:
+        label_maps: int ``(S, H, W)`` mask id per pixel and scale, -1 = none.
+        mask_relevancy: float ``(M, Q)`` relevancy of each mask to each query.
+
+    Returns:
+        float32 ``(Q, H, W)``: max over scales of the relevancy of the pixel's mask; 0 where no mask.
+
+    Raises:
+        ValueError: If a label refers to a mask that ``mask_relevancy`` does not have.
+    """
+    labels = np.asarray(label_maps)
+    rel = np.asarray(mask_relevancy, dtype=np.float32)
+    if labels.ndim != 3:
+        raise ValueError(f"label_maps must be (S, H, W), got {labels.shape}")
+    if rel.ndim != 2:
+        raise ValueError(f"mask_relevancy must be (M, Q), got {rel.shape}")
+    if labels.size and labels.max() >= rel.shape[0]:
+        raise ValueError(f"label_maps refer to mask {labels.max()} but mask_relevancy has {rel.shape[0]} rows")
+    padded = np.concatenate([np.zeros((1, rel.shape[1]), dtype=np.float32), rel], axis=0)  # row 0 = no mask
+    per_scale = padded[labels + 1]  # (S, H, W, Q)
+    return np.ascontiguousarray(per_scale.max(axis=0).transpose(2, 0, 1))
+
+
+def decide(relevance: np.ndarray, rule: str = "argmax", threshold: float = DEFAULT_THRESHOLD) -> np.ndarray:
+    """Predicted masks of every query from relevance images (see the module docstring).
+
+    Args:
+        relevance: float ``(Q, H, W)``.
+        rule: ``"argmax"`` or ``"threshold"``.
+        threshold: Relevance a pixel must exceed.
+
+    Returns:
+        bool ``(Q, H, W)``.
+
+    Raises:
+        ValueError: On an unknown rule or a relevance that is not 3-D.
+    """
+    rel = np.asarray(relevance)
+    if rel.ndim != 3:
+        raise ValueError(f"relevance must be (Q, H, W), got {rel.shape}")
+    if rule == "threshold":
+        return rel > threshold
+    if rule != "argmax":
+        raise ValueError(f"rule must be one of {', '.join(RULES)}, got {rule!r}")
+    if rel.shape[0] == 0:
+        return np.zeros(rel.shape, dtype=bool)
+    best = np.argmax(rel, axis=0)
+    top = np.take_along_axis(rel, best[None], axis=0)[0]
+    return (np.arange(rel.shape[0])[:, None, None] == best[None]) & (top > threshold)[None]
+
+
+class Baseline2D:
+    """Per-frame open-vocabulary segmentation from one frame's masks and mask features (no map)."""
+
+    name = "2d"
+
+    def __init__(
+        self,
+        embedder: Embedder,
+        texts: Sequence[str],
+        *,
+        negatives: Sequence[str] = DEFAULT_NEGATIVES,
+        num_scales: int = 3,
+        min_area: int | None = None,
+    ) -> None:
+        """Encode the queries once.
+
+        Args:
+            embedder: The embedder that made the mask features (its text side encodes the queries).
+            texts: Query texts.
+            negatives: Canonical negatives of the relevancy.
+            num_scales: Number of label maps (O2V scales).
+            min_area: Smallest mask area kept in the label maps; the perception default when None.
+        """
+        from o2vmap.perception.relevancy import relevancy
+
+        self._relevancy = relevancy
+        self.texts = list(texts)
+        self.text_features = embedder.encode_text(self.texts)
+        self.negative_features = embedder.encode_text(list(negatives))
+        self.num_scales = num_scales
+        self.min_area = min_area
+
+    def relevance(self, mask_set: MaskSet, features: np.ndarray) -> np.ndarray:
+        """Relevance images of the queries for one frame.
+
+        Args:
+            mask_set: The frame's masks.
+            features: float ``(M, D)`` mask features.
+
+        Returns:
+            float32 ``(Q, H, W)``.
+        """
+        kwargs = {} if self.min_area is None else {"min_area": self.min_area}
+        labels = to_label_maps(mask_set, self.num_scales, **kwargs)
+        if len(mask_set) == 0:
+            return np.zeros((len(self.texts), *mask_set.image_shape), dtype=np.float32)
+        rel = self._relevancy(features, self.text_features, self.negative_features)
+        return pixel_relevance(labels, rel)
+
+    def predict(
+        self, mask_set: MaskSet, features: np.ndarray, rule: str = "argmax", threshold: float = DEFAULT_THRESHOLD
+    ) -> np.ndarray:
+        """Predicted masks of the queries for one frame: :func:`decide` on :meth:`relevance`."""
+        return decide(self.relevance(mask_set, features), rule, threshold)

@@ -1,0 +1,322 @@
+"""Run several methods on the same frames with the same perception outputs and score them.
+
+Methods: ``full`` (the O2V mapper), ``no-voting`` (last observation wins), ``no-split`` (never split), each a
+:class:`~o2vmap.mapper.Mapper` with that ``ablation``, and ``2d`` (:class:`~o2vmap.eval.baseline2d.Baseline2D`,
+per frame, no map). One :class:`~o2vmap.eval.cache.PerceptionCache` segments and encodes each frame once; every
+method sees identical masks and features.
+
+Protocol: every frame of the selected range is mapped (the mapper runs perception on its own schedule,
+``semantic_every``); after the last frame, each method's relevance image of every query is rendered at every
+``eval_every``-th frame of the range (the map is evaluated when complete; the 3D methods render with the frame's
+measured depth), the 2D baseline segments and encodes those frames itself, the same decision rule
+(:func:`~o2vmap.eval.baseline2d.decide`) turns relevance into masks, and :class:`~o2vmap.eval.metrics2d.QueryIoU`
+scores them. The 3D scores (:mod:`o2vmap.eval.metrics3d`) use each map's own leaves, with ground-truth votes from
+every mapped frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from o2vmap.datasets import Frame, load
+from o2vmap.eval.baseline2d import DEFAULT_THRESHOLD, RULES, Baseline2D, decide
+from o2vmap.eval.cache import CachedEmbedder, CachedSegmenter, PerceptionCache
+from o2vmap.eval.metrics2d import Query, QueryIoU, query_targets, scene_queries
+from o2vmap.eval.metrics3d import PROMPT_TEMPLATE, VoxelVotes, backproject, evaluate_voxels
+
+logger = logging.getLogger(__name__)
+
+METHODS: tuple[str, ...] = ("full", "2d", "no-voting", "no-split")
+"""Method names: ``2d`` is the per-frame baseline, the others are Mapper ablations."""
+
+
+@dataclass
+class EvalConfig:
+    """Settings of one evaluation run."""
+
+    embedder: str = "oracle"
+    """Embedder backend (:func:`o2vmap.perception.make_embedder` name)."""
+    segmenter: str = "gt"
+    """Segmenter backend (:func:`o2vmap.perception.make_segmenter` name)."""
+    methods: tuple[str, ...] = METHODS
+    """Methods to run, from :data:`METHODS`."""
+    frames: slice = field(default_factory=lambda: slice(None))
+    """Positions of the scene's frames that are mapped (``A:B:S``)."""
+    eval_every: int = 1
+    """Evaluate every ``eval_every``-th mapped frame (the first always)."""
+    preset: str = "cpu"
+    """``MapperConfig.preset`` name of the 3D methods."""
+    semantic_every: int | None = None
+    """Run perception in the mapper every n-th frame; the preset's value when None."""
+    field_enabled: bool = False
+    """Train the neural field while mapping (off: relevance is rendered with the measured depth, much faster)."""
+    rule: str = "argmax"
+    """Pixel decision rule (:data:`o2vmap.eval.baseline2d.RULES`)."""
+    threshold: float = DEFAULT_THRESHOLD
+    """Relevance threshold of the decision rule."""
+    with_3d: bool = True
+    """Compute the voxel metrics of the 3D methods."""
+    stride_3d: int = 2
+    """Pixel stride of the ground-truth voxel votes."""
+    segmenter_config: dict[str, Any] = field(default_factory=dict)
+    """Extra config of the segmenter backend."""
+    embedder_config: dict[str, Any] = field(default_factory=dict)
+    """Extra config of the embedder backend."""
+
+    def __post_init__(self) -> None:
+        """Check the settings (ValueError naming the field)."""
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise ValueError(f"methods must be a non-empty subset of {', '.join(METHODS)}, got {list(self.methods)}")
+        if self.eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
+        if self.rule not in RULES:
+            raise ValueError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
+        if self.stride_3d < 1:
+            raise ValueError(f"stride_3d must be >= 1, got {self.stride_3d}")
+        if self.semantic_every is not None and self.semantic_every < 1:
+            raise ValueError(f"semantic_every must be >= 1, got {self.semantic_every}")
+
+
+def parse_frames(text: str) -> slice:
+    """Parse ``A:B:S`` (any part may be empty; ``A:B`` and ``A`` accepted) into a slice.
+
+    Raises:
+        ValueError: If a part is not an integer or the step is 0.
+    """
+    parts = text.split(":")
+    if len(parts) > 3:
+        raise ValueError(f"frames must be A:B:S, got {text!r}")
+    try:
+        values = [int(p) if p.strip() else None for p in parts]
+    except ValueError:
+        raise ValueError(f"frames must be A:B:S with integers, got {text!r}") from None
+    if len(values) == 1:
+        values = [values[0], None if values[0] is None else values[0] + 1]
+    if len(values) == 3 and values[2] == 0:
+        raise ValueError(f"frames step must not be 0, got {text!r}")
+    return slice(*values)
+
+
+def _frames_text(frames: slice) -> str:
+    def part(v: int | None) -> str:
+        return "" if v is None else str(v)
+
+    return f"{part(frames.start)}:{part(frames.stop)}:{part(frames.step)}"
+
+
+class _Scene:
+    """The loaded frames, queries and ground truth of a scene."""
+
+    def __init__(self, scene_dir: Path | str, frames: slice) -> None:
+        dataset = load(scene_dir)
+        gt = dataset.ground_truth
+        if gt is None or not gt.objects:
+            raise ValueError(f"scene_dir {scene_dir}: no ground truth (gt/objects.json) to evaluate against")
+        self.root = Path(scene_dir)
+        self.frames: list[Frame] = list(dataset[frames])
+        if not self.frames:
+            raise ValueError(f"frames {_frames_text(frames)} selects no frame of {len(dataset)} in {scene_dir}")
+        if any(f.instances is None for f in self.frames):
+            raise ValueError(f"scene_dir {scene_dir}: some selected frames have no gt/instances image")
+        self.objects = {int(k): v for k, v in gt.objects.items()}
+        self.classes = {k: str(v["class"]) for k, v in self.objects.items()}
+        self.queries: list[Query] = scene_queries(gt.queries, self.objects)
+        self.class_names = sorted(set(self.classes.values()))
+        self.texts = [q.text for q in self.queries]
+
+
+def run_eval(
+    scene_dir: Path | str,
+    config: EvalConfig,
+    *,
+    segmenter: Any = None,
+    embedder: Any = None,
+    mapper_factory: Callable[..., Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate the configured methods on one scene.
+
+    Args:
+        scene_dir: An o2v scene folder with ``gt/``.
+        config: The run's settings.
+        segmenter: A ready segmenter (built from ``config.segmenter`` when None).
+        embedder: A ready embedder (built from ``config.embedder`` when None).
+        mapper_factory: ``(method, segmenter, embedder) -> mapper``; :func:`make_mapper` when None.
+        progress: Called with a line of text at each stage.
+
+    Returns:
+        The report: ``{"methods": {name: {"mean_iou", "per_query", "miou3d", ...}}, "embedder", "segmenter",
+        "frames", "seconds", ...}``.
+    """
+    from o2vmap.perception import make_embedder, make_segmenter
+
+    say = progress or (lambda line: logger.info(line))
+    start = time.perf_counter()
+    scene = _Scene(scene_dir, config.frames)
+    segmenter = segmenter or make_segmenter(config.segmenter, **config.segmenter_config)
+    embedder = embedder or make_embedder(config.embedder, **config.embedder_config)
+    cache = PerceptionCache(segmenter, embedder, scene.classes)
+    cache.register(scene.frames)
+    eval_frames = scene.frames[:: config.eval_every]
+    targets = [query_targets(f.instances, scene.objects, scene.queries) for f in eval_frames]
+    factory = mapper_factory or (lambda method, seg, emb: make_mapper(method, config, seg, emb))
+    results: dict[str, Any] = {}
+    for method in config.methods:
+        method_start = time.perf_counter()
+        score = QueryIoU(scene.texts)
+        if method == "2d":
+            say(f"{method}: segmenting {len(eval_frames)} frames")
+            baseline = Baseline2D(CachedEmbedder(cache), scene.texts)
+            for frame, target in zip(eval_frames, targets, strict=True):
+                masks = cache.masks(frame)
+                features, _ = cache.features(frame)
+                score.add(baseline.predict(masks, features, config.rule, config.threshold), target)
+            entry: dict[str, Any] = score.summary()
+            entry["miou3d"] = None
+        else:
+            say(f"{method}: mapping {len(scene.frames)} frames")
+            mapper = factory(method, CachedSegmenter(cache), CachedEmbedder(cache))
+            map_start = time.perf_counter()
+            for frame in scene.frames:
+                mapper.add_frame(frame)
+            _finish(mapper)
+            map_seconds = time.perf_counter() - map_start
+            say(f"{method}: rendering {len(scene.texts)} queries at {len(eval_frames)} frames")
+            for frame, target in zip(eval_frames, targets, strict=True):
+                relevance = render_queries(mapper, scene.texts, frame)
+                score.add(decide(relevance, config.rule, config.threshold), target)
+            entry = score.summary()
+            entry["map_seconds"] = map_seconds
+            entry["miou3d"] = None
+            if config.with_3d:
+                scores3d = voxel_scores(mapper, scene, scene.frames, config.stride_3d)
+                entry["miou3d"] = scores3d["miou"]
+                entry["macc3d"] = scores3d["macc"]
+                entry["fwiou3d"] = scores3d["fwiou"]
+                entry["scores3d"] = scores3d
+        entry["seconds"] = time.perf_counter() - method_start
+        results[method] = entry
+        say(f"{method}: mean IoU {_fmt(entry['mean_iou'])}, 3D mIoU {_fmt(entry['miou3d'])}")
+    return {
+        "scene": str(scene.root),
+        "methods": results,
+        "embedder": embedder.name,
+        "embedder_simulated": bool(getattr(embedder, "simulated", False)),
+        "segmenter": segmenter.name,
+        "frames": _frames_text(config.frames),
+        "mapped_frames": len(scene.frames),
+        "evaluated_frames": len(eval_frames),
+        "size": [scene.frames[0].width, scene.frames[0].height],
+        "queries": [{"text": q.text, "classes": list(q.classes)} for q in scene.queries],
+        "class_names": scene.class_names,
+        "protocol": {
+            "iou": "pooled over evaluated frames: sum intersections / sum unions per query (o2vmap.eval.metrics2d)",
+            "rule": config.rule,
+            "threshold": config.threshold,
+            "eval_every": config.eval_every,
+            "preset": config.preset,
+            "semantic_every": config.semantic_every,
+            "field_enabled": config.field_enabled,
+            "prompt_template_3d": PROMPT_TEMPLATE,
+            "stride_3d": config.stride_3d,
+            "evaluated_after_mapping": True,
+        },
+        "perception_seconds": cache.seconds,
+        "perception_frames": cache.calls,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def make_mapper(method: str, config: EvalConfig, segmenter: Any, embedder: Any) -> Any:
+    """A Mapper for one of the 3D methods, from the configured preset.
+
+    Args:
+        method: ``full``, ``no-voting`` or ``no-split`` (the config's ``ablation``).
+        config: The run's settings.
+        segmenter: Segmenter handed to the mapper.
+        embedder: Embedder handed to the mapper.
+
+    Returns:
+        The mapper.
+    """
+    from o2vmap.mapper import Mapper, MapperConfig
+
+    mapper_config = MapperConfig.preset(config.preset)
+    changes: dict[str, Any] = {"ablation": method}
+    if config.semantic_every is not None:
+        changes["semantic_every"] = config.semantic_every
+    mapper_config = dataclasses.replace(mapper_config, **changes)
+    if hasattr(mapper_config, "field"):
+        mapper_config.field = dataclasses.replace(mapper_config.field, enabled=config.field_enabled)
+    return Mapper(mapper_config, segmenter=segmenter, embedder=embedder)
+
+
+def _finish(mapper: Any) -> None:
+    """Wait for pending perception work, when the mapper runs it in the background."""
+    for name in ("flush", "wait", "finish"):
+        method = getattr(mapper, name, None)
+        if callable(method):
+            method()
+            return
+
+
+def render_queries(mapper: Any, texts: Sequence[str], frame: Frame) -> np.ndarray:
+    """Relevance images ``(Q, H, W)`` of the queries from a mapper at a frame's pose, with its measured depth."""
+    size = (frame.width, frame.height)
+    images = [
+        np.asarray(mapper.render_relevance(t, frame.pose, frame.intrinsics, size=size, depth=frame.depth))
+        for t in texts
+    ]
+    out = np.stack(images).astype(np.float32) if images else np.zeros((0, frame.height, frame.width), np.float32)
+    return np.nan_to_num(out, nan=0.0)
+
+
+def leaf_lookup(mapper: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """The function mapping world points to the mapper's leaf voxel ids (-1 outside).
+
+    Raises:
+        RuntimeError: If the mapper exposes no voxel map with ``leaf_of_points``.
+    """
+    for name in ("voxel_map", "map", "core", "_map", "_voxel_map"):
+        candidate = getattr(mapper, name, None)
+        if candidate is not None and callable(getattr(candidate, "leaf_of_points", None)):
+            return candidate.leaf_of_points
+    if callable(getattr(mapper, "leaf_of_points", None)):
+        return mapper.leaf_of_points
+    raise RuntimeError("the mapper exposes no voxel map with leaf_of_points (needed for the 3D metrics)")
+
+
+def voxel_scores(mapper: Any, scene: _Scene, frames: Sequence[Frame], stride: int) -> dict[str, Any]:
+    """3D metrics of a mapper's leaves (:func:`o2vmap.eval.metrics3d.evaluate_voxels`)."""
+    lookup = leaf_lookup(mapper)
+    index_of = {name: i for i, name in enumerate(scene.class_names)}
+    top = max(scene.classes) + 1
+    lut = np.full(top, -1, dtype=np.int64)
+    for inst, name in scene.classes.items():
+        if inst > 0:
+            lut[inst] = index_of[name]
+    votes = VoxelVotes(len(scene.class_names))
+    for frame in frames:
+        points, pixels = backproject(frame.depth, frame.intrinsics.matrix(), frame.pose, stride)
+        inst = frame.instances.reshape(-1)[pixels].astype(np.int64)
+        labels = np.where((inst > 0) & (inst < top), lut[np.clip(inst, 0, top - 1)], -1)
+        votes.add(lookup(np.ascontiguousarray(points)), labels)
+
+    def relevance_of(text: str) -> tuple[np.ndarray, np.ndarray]:
+        leaf_ids, relevancy, _ = mapper.voxel_relevance(text)
+        return np.asarray(leaf_ids), np.asarray(relevancy).reshape(-1)
+
+    return evaluate_voxels(votes, relevance_of, scene.class_names)
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
