@@ -62,6 +62,8 @@ class EvalConfig:
     """Pixel decision rule (:data:`o2vmap.eval.baseline2d.RULES`)."""
     threshold: float = DEFAULT_THRESHOLD
     """Relevance threshold of the decision rule."""
+    min_area: int | None = None
+    """Smallest mask area of the 2D baseline's label maps; None: 100 px scaled from 640x480 to the image."""
     with_3d: bool = True
     """Compute the voxel metrics of the 3D methods."""
     stride_3d: int = 2
@@ -175,7 +177,7 @@ def run_eval(
         score = QueryIoU(scene.texts)
         if method == "2d":
             say(f"{method}: segmenting {len(eval_frames)} frames")
-            baseline = Baseline2D(CachedEmbedder(cache), scene.texts)
+            baseline = Baseline2D(CachedEmbedder(cache), scene.texts, min_area=config.min_area)
             for frame, target in zip(eval_frames, targets, strict=True):
                 masks = cache.masks(frame)
                 features, _ = cache.features(frame)

@@ -1,0 +1,113 @@
+"""The evaluation runner on a tiny simulated scene (gt segmenter + SIMULATED oracle features): JSON schema."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("pybullet")
+
+from o2vmap.eval.report import format_table, write_report  # noqa: E402
+from o2vmap.eval.runner import EvalConfig, parse_frames, run_eval  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from o2vmap.datasets.sim import make_scene
+
+    return make_scene(tmp_path_factory.mktemp("sim") / "tabletop", "tabletop", frames=6, width=64, height=48)
+
+
+class _StandInMapper:
+    """Not the O2V mapper: a map of the allocated voxels with constant relevance, to test the runner's plumbing."""
+
+    def __init__(self, segmenter: Any, embedder: Any) -> None:
+        from o2vmap import _core
+
+        self.voxel_map = _core.VoxelMap(voxel_size=0.16, feature_dim=8)
+        self.segmenter, self.embedder, self.frames = segmenter, embedder, 0
+
+    def add_frame(self, frame: Any) -> dict[str, int]:
+        from o2vmap.eval.metrics3d import backproject
+
+        masks = self.segmenter.segment(frame.rgb)
+        self.embedder.encode_masks(frame.rgb, masks)
+        points, _ = backproject(frame.depth, frame.intrinsics.matrix(), frame.pose)
+        self.voxel_map.allocate_points(points)
+        self.frames += 1
+        return {"frame": self.frames}
+
+    def render_relevance(self, text: str, pose: Any, intrinsics: Any, size: Any = None, depth: Any = None) -> Any:
+        return np.full((size[1], size[0]), 0.6 if text == "table" else 0.4, np.float32)
+
+    def voxel_relevance(self, text: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        leaves = self.voxel_map.leaf_ids()
+        return leaves, np.full(leaves.size, 0.6 if text == "table" else 0.4, np.float32), np.zeros((leaves.size, 3))
+
+
+def test_parse_frames() -> None:
+    assert parse_frames("0:20:2") == slice(0, 20, 2)
+    assert parse_frames("::3") == slice(None, None, 3)
+    assert parse_frames("5") == slice(5, 6)
+    with pytest.raises(ValueError, match="step"):
+        parse_frames("0:4:0")
+    with pytest.raises(ValueError, match="integers"):
+        parse_frames("a:b")
+
+
+def test_config_rejects_unknown_method() -> None:
+    with pytest.raises(ValueError, match="methods"):
+        EvalConfig(methods=("full", "bogus"))
+
+
+def test_runner_schema_with_stand_in_mapper(scene: Path, tmp_path: Path) -> None:
+    pytest.importorskip("o2vmap._core")
+    made: list[_StandInMapper] = []
+
+    def factory(method: str, segmenter: Any, embedder: Any) -> _StandInMapper:
+        made.append(_StandInMapper(segmenter, embedder))
+        return made[-1]
+
+    config = EvalConfig(embedder="oracle", segmenter="gt", methods=("full", "2d", "no-split"), frames=slice(0, 6, 2))
+    report = run_eval(scene, config, mapper_factory=factory)
+    assert set(report["methods"]) == {"full", "2d", "no-split"}
+    assert report["embedder"] == "oracle" and report["embedder_simulated"] is True
+    assert report["segmenter"] == "gt" and report["frames"] == "0:6:2" and report["mapped_frames"] == 3
+    assert report["perception_frames"] == 3  # each frame segmented once, shared by all methods
+    texts = [q["text"] for q in report["queries"]]
+    for entry in report["methods"].values():
+        assert set(entry["per_query"]) == set(texts)
+        assert entry["mean_iou"] is None or 0.0 <= entry["mean_iou"] <= 1.0
+    # the 2d baseline on ground-truth masks with simulated features is near perfect
+    assert report["methods"]["2d"]["mean_iou"] > 0.9
+    assert report["methods"]["2d"]["miou3d"] is None
+    # stand-in: every pixel is "table", every voxel is "table"
+    full = report["methods"]["full"]
+    assert 0.0 < full["per_query"]["table"] < 1.0 and full["per_query"]["mug"] in (0.0, None)
+    assert full["scores3d"]["per_class"]["table"]["acc"] == pytest.approx(1.0)
+    assert full["miou3d"] is not None and full["scores3d"]["template"] == "{}"
+    path = write_report(report, tmp_path / "r.json")
+    loaded = json.loads(path.read_text())
+    assert loaded["methods"]["full"]["per_query"].keys() == full["per_query"].keys()
+    assert "seconds" in loaded and "mean_iou" in loaded["methods"]["2d"]
+    table = format_table(report)
+    assert "2d" in table and "SIMULATED" in table
+
+
+def test_runner_with_real_mapper(scene: Path) -> None:
+    pytest.importorskip("o2vmap.mapper")
+    config = EvalConfig(
+        embedder="oracle", segmenter="gt", methods=("full", "2d", "no-voting", "no-split"), semantic_every=1
+    )
+    report = run_eval(scene, config)
+    for name in ("full", "no-voting", "no-split", "2d"):
+        entry = report["methods"][name]
+        assert entry["mean_iou"] is not None and 0.0 <= entry["mean_iou"] <= 1.0
+    assert report["methods"]["full"]["miou3d"] is not None
