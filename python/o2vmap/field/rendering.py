@@ -52,6 +52,7 @@ def render_samples(
     t: torch.Tensor,
     valid: torch.Tensor,
     need_color: bool = True,
+    color_min_weight: float = 0.0,
 ) -> RayRender:
     """Render rays from given samples, one batched field pass over all valid samples.
 
@@ -62,6 +63,8 @@ def render_samples(
         t: ``(R, S)`` samples, ascending among valid ones.
         valid: ``(R, S)`` which samples count (others get occupancy 0).
         need_color: Whether to run the color decoder.
+        color_min_weight: Decode color only at samples whose (detached) weight exceeds this; the others count
+            as color 0 (their share of I is below ``color_min_weight`` each). 0 = every valid sample.
 
     Returns:
         The rendered depth, color, accumulation and weights.
@@ -79,10 +82,18 @@ def render_samples(
         )
     idx = torch.nonzero(valid.reshape(-1), as_tuple=True)[0]
     pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3)[idx]
-    occ_v, col_v = field(pts, need_color=need_color)
+    enc = field.encode(pts)
+    occ_v = field.decode_occupancy(enc)
     occ = t.new_zeros(r * s).index_put((idx,), occ_v).reshape(r, s)
-    col = t.new_zeros(r * s, 3).index_put((idx,), col_v).reshape(r, s, 3)
     w = ray_weights(occ)
+    col_v = t.new_zeros(idx.numel(), 3)
+    if need_color:
+        subset = None
+        if color_min_weight > 0:
+            w_valid = w.detach().reshape(-1)[idx]
+            subset = w_valid[enc.index] > color_min_weight
+        col_v = field.decode_color(enc, subset)
+    col = t.new_zeros(r * s, 3).index_put((idx,), col_v).reshape(r, s, 3)
     return RayRender(
         depth=(w * t).sum(dim=1),
         color=(w[..., None] * col).sum(dim=1),
@@ -137,21 +148,35 @@ def render_rays(
     t, valid = sample_rays(field.voxel_map, origins, directions, t_max, None, rc.n_coarse, 0, seed=seed)
     o_t = torch.from_numpy(origins)
     d_t = torch.from_numpy(directions)
-    out = render_samples(field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=rc.n_fine == 0)
-    if rc.n_fine == 0:
+    out = render_samples(field, o_t, d_t, torch.from_numpy(t), torch.from_numpy(valid), need_color=not rc.two_pass)
+    if not rc.two_pass:
         return out
     coarse = out.depth / out.accumulation.clamp_min(1e-6)
-    coarse = torch.where(out.accumulation > 0.5, coarse, torch.zeros_like(coarse)).cpu().numpy()
-    t2, v2 = sample_rays(
-        field.voxel_map, origins, directions, t_max, coarse, 0, rc.n_fine, rc.fine_band, seed=seed + 1
+    hit = (out.accumulation > 0.5).cpu().numpy()
+    coarse = np.where(hit, coarse.cpu().numpy(), 0.0).astype(np.float32)
+    # final pass: the training distribution (stratified + near-surface) around the coarse depth, so
+    # occupancies
+    # are integrated as they were fitted
+    t_end = np.where(hit, coarse + sc.truncation, sc.far).astype(np.float32)
+    t_all, v_all = sample_rays(
+        field.voxel_map,
+        origins,
+        directions,
+        t_end,
+        coarse,
+        sc.n_stratified,
+        sc.n_surface,
+        sc.surface_band,
+        seed=seed + 1,
     )
-    t_all = np.concatenate([t, t2], axis=1)
-    v_all = np.concatenate([valid, v2], axis=1)
-    key = np.where(v_all, t_all, np.inf)
-    order = np.argsort(key, axis=1, kind="stable")
-    t_all = np.take_along_axis(t_all, order, axis=1)
-    v_all = np.take_along_axis(v_all, order, axis=1)
-    return render_samples(field, o_t, d_t, torch.from_numpy(t_all), torch.from_numpy(v_all))
+    return render_samples(
+        field,
+        o_t,
+        d_t,
+        torch.from_numpy(t_all),
+        torch.from_numpy(v_all),
+        color_min_weight=sc.color_min_weight,
+    )
 
 
 @torch.no_grad()
