@@ -23,13 +23,9 @@ import numpy as np
 
 from o2vmap.perception import DEFAULT_NEGATIVES, MaskSet, to_label_maps
 from o2vmap.perception.embedder import Embedder
-from o2vmap.perception.masks import DEFAULT_MIN_AREA
 
 RULES: tuple[str, ...] = ("argmax", "threshold")
 """Names of the decision rules of :func:`decide`."""
-
-REFERENCE_PIXELS = 640 * 480
-"""Image size at which the perception default ``min_area`` applies unscaled."""
 
 DEFAULT_THRESHOLD = 0.5
 """Relevance a pixel must exceed to be predicted (LERF relevancy: 0.5 = tie with the closest negative)."""
@@ -89,11 +85,6 @@ def decide(relevance: np.ndarray, rule: str = "argmax", threshold: float = DEFAU
     return (np.arange(rel.shape[0])[:, None, None] == best[None]) & (top > threshold)[None]
 
 
-def scaled_min_area(height: int, width: int) -> int:
-    """The perception default smallest mask area (100 px at 640x480) scaled to an image size, at least 1."""
-    return max(1, round(DEFAULT_MIN_AREA * height * width / REFERENCE_PIXELS))
-
-
 class Baseline2D:
     """Per-frame open-vocabulary segmentation from one frame's masks and mask features (no map)."""
 
@@ -106,7 +97,7 @@ class Baseline2D:
         *,
         negatives: Sequence[str] = DEFAULT_NEGATIVES,
         num_scales: int = 3,
-        min_area: int | None = None,
+        min_area: int = 0,
     ) -> None:
         """Encode the queries once.
 
@@ -115,7 +106,8 @@ class Baseline2D:
             texts: Query texts.
             negatives: Canonical negatives of the relevancy.
             num_scales: Number of label maps (O2V scales).
-            min_area: Smallest mask area kept in the label maps; when None, :func:`scaled_min_area` of the image.
+            min_area: Smallest mask area (pixels) kept in the label maps; 0 like the mapper, whose masks come
+                already filtered by ``perception.min_mask_area`` (the runner's cache applies that filter).
         """
         from o2vmap.perception.relevancy import relevancy
 
@@ -136,8 +128,7 @@ class Baseline2D:
         Returns:
             float32 ``(Q, H, W)``.
         """
-        min_area = scaled_min_area(*mask_set.image_shape) if self.min_area is None else self.min_area
-        labels = to_label_maps(mask_set, self.num_scales, min_area=min_area)
+        labels = to_label_maps(mask_set, self.num_scales, min_area=self.min_area)
         if len(mask_set) == 0:
             return np.zeros((len(self.texts), *mask_set.image_shape), dtype=np.float32)
         rel = self._relevancy(features, self.text_features, self.negative_features)

@@ -1,11 +1,12 @@
 """Perception computed once per frame and shared by every evaluated method.
 
-:class:`PerceptionCache` runs the real segmenter and embedder at most once per frame (keyed by the frame's
-index) and keeps the masks and mask features. :class:`CachedSegmenter` and :class:`CachedEmbedder` are the
-:class:`~o2vmap.perception.Segmenter` / :class:`~o2vmap.perception.Embedder` handed to each Mapper: they find the
-frame an image belongs to by a hash of its pixels, so every method sees the identical masks and features no
-matter in which order or thread it asks. They also supply what the ground-truth backends need (``gt``
-segmenter: the instance map; ``oracle`` embedder: instance map and classes) from the registered frame.
+:class:`PerceptionCache` runs the mapper's own perception step (:func:`o2vmap.semantic.perceive.perceive`:
+segmentation, optionally on a copy downscaled to ``max_side``, masks under ``min_mask_area`` of the image
+dropped, then embedding) at most once per frame, keyed by the frame's index, and keeps the final masks and
+features. :class:`CachedSegmenter` and :class:`CachedEmbedder` are the segmenter / embedder handed to each
+Mapper (built with ``max_side=0, min_mask_area=0`` so it uses the cached masks as they are): they find the frame
+an image belongs to by a hash of its pixels, so every method sees identical masks and features whatever the
+order or thread it asks in. The 2D baseline reads the same cache.
 """
 
 from __future__ import annotations
@@ -22,46 +23,52 @@ from o2vmap.perception import Embedder, MaskSet, Segmenter
 
 
 def image_key(rgb: np.ndarray) -> bytes:
-    """A content hash of an image (shape and pixels)."""
+    """A content hash of an image (shape, dtype and pixels)."""
     digest = hashlib.blake2b(digest_size=16)
     digest.update(repr((rgb.shape, str(rgb.dtype))).encode())
     digest.update(np.ascontiguousarray(rgb).data)
     return digest.digest()
 
 
-def _masks_key(mask_set: MaskSet) -> bytes:
-    digest = hashlib.blake2b(digest_size=16)
-    digest.update(repr(mask_set.masks.shape).encode())
-    digest.update(np.packbits(mask_set.masks).data)
-    return digest.digest()
-
-
 class PerceptionCache:
-    """Masks and mask features per frame, computed on first use.
+    """Final masks and mask features per frame, computed on first use.
 
     Attributes:
         segmenter: The real segmenter.
         embedder: The real embedder.
+        max_side: Segment a copy downscaled to this longer side (0: full size).
+        min_mask_area: Masks under this share of the image are dropped.
         seconds: Time spent in the real segmenter and embedder.
-        calls: Number of frames segmented.
+        calls: Number of frames perceived.
     """
 
-    def __init__(self, segmenter: Segmenter, embedder: Embedder, classes: Mapping[int, str]) -> None:
+    def __init__(
+        self,
+        segmenter: Segmenter,
+        embedder: Embedder,
+        classes: Mapping[int, str],
+        *,
+        max_side: int = 0,
+        min_mask_area: float = 0.0,
+    ) -> None:
         """Wrap the real backends.
 
         Args:
             segmenter: The segmenter.
             embedder: The embedder.
             classes: Ground-truth instance id -> class name (for the ``oracle`` embedder).
+            max_side: See the attribute.
+            min_mask_area: See the attribute.
         """
         self.segmenter = segmenter
         self.embedder = embedder
         self.classes = dict(classes)
+        self.max_side = int(max_side)
+        self.min_mask_area = float(min_mask_area)
         self.seconds = 0.0
         self.calls = 0
         self._frames: dict[bytes, Frame] = {}
-        self._masks: dict[int, MaskSet] = {}
-        self._features: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray]] = {}
+        self._results: dict[int, tuple[MaskSet, np.ndarray, np.ndarray]] = {}
         self._text: dict[str, np.ndarray] = {}
         self._lock = threading.RLock()
 
@@ -74,37 +81,53 @@ class PerceptionCache:
         """The registered frame whose image this is.
 
         Raises:
-            KeyError: If the image belongs to no registered frame.
+            KeyError: If the image belongs to no registered frame (e.g. a resized copy).
         """
         frame = self._frames.get(image_key(rgb))
         if frame is None:
             raise KeyError(f"image of shape {rgb.shape} belongs to no frame registered with the perception cache")
         return frame
 
-    def masks(self, frame: Frame) -> MaskSet:
-        """The masks of a frame (segmented on first use)."""
+    def perceive(self, frame: Frame) -> tuple[MaskSet, np.ndarray, np.ndarray]:
+        """``(masks, features, confidence)`` of a frame (computed on first use)."""
         with self._lock:
-            if frame.index not in self._masks:
+            if frame.index not in self._results:
+                from o2vmap.semantic.perceive import perceive
+
                 start = time.perf_counter()
-                kwargs = {"instances": frame.instances} if self.segmenter.name == "gt" else {}
-                self._masks[frame.index] = self.segmenter.segment(frame.rgb, **kwargs)
+                obs = perceive(
+                    frame.rgb,
+                    self.segmenter,
+                    self.embedder,
+                    instances=frame.instances,
+                    classes=self.classes,
+                    max_side=self.max_side,
+                    min_mask_area=self.min_mask_area,
+                )
                 self.seconds += time.perf_counter() - start
                 self.calls += 1
-            return self._masks[frame.index]
+                self._results[frame.index] = (obs.masks, obs.features, obs.confidence)
+            return self._results[frame.index]
+
+    def masks(self, frame: Frame) -> MaskSet:
+        """The final masks of a frame."""
+        return self.perceive(frame)[0]
 
     def features(self, frame: Frame, mask_set: MaskSet | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Features and confidences of a frame's masks (its cached masks when ``mask_set`` is None)."""
-        masks = self.masks(frame) if mask_set is None else mask_set
-        key = (frame.index, b"" if masks is self._masks.get(frame.index) else _masks_key(masks))
-        with self._lock:
-            if key not in self._features:
-                start = time.perf_counter()
-                kwargs: dict[str, object] = {}
-                if self.embedder.name == "oracle":
-                    kwargs = {"instances": frame.instances, "classes": self.classes}
-                self._features[key] = self.embedder.encode_masks(frame.rgb, masks, **kwargs)  # type: ignore[call-arg]
-                self.seconds += time.perf_counter() - start
-            return self._features[key]
+        """Features and confidences of a frame's cached masks.
+
+        Raises:
+            ValueError: If ``mask_set`` is given and is not the cached mask set of the frame.
+        """
+        masks, features, confidence = self.perceive(frame)
+        if mask_set is not None and mask_set is not masks:
+            same = mask_set.masks.shape == masks.masks.shape and np.array_equal(mask_set.masks, masks.masks)
+            if not same:
+                raise ValueError(
+                    "mask_set: not the cached masks of this frame (build the Mapper with max_side=0 and "
+                    "min_mask_area=0 so it uses the cached masks as they are)"
+                )
+        return features, confidence
 
     def text(self, texts: Sequence[str]) -> np.ndarray:
         """Text features (computed once per string)."""
@@ -113,12 +136,13 @@ class PerceptionCache:
             if missing:
                 for t, row in zip(missing, self.embedder.encode_text(missing), strict=True):
                     self._text[t] = row
-            dim = self.embedder.dim
-            return np.stack([self._text[t] for t in texts]) if texts else np.zeros((0, dim), dtype=np.float32)
+            if not texts:
+                return np.zeros((0, self.embedder.dim), dtype=np.float32)
+            return np.stack([self._text[t] for t in texts])
 
 
 class CachedSegmenter(Segmenter):
-    """A segmenter that answers from a :class:`PerceptionCache`."""
+    """A segmenter that answers from a :class:`PerceptionCache` (same ``name`` as the real one)."""
 
     def __init__(self, cache: PerceptionCache) -> None:
         """Wrap a cache."""
@@ -131,7 +155,7 @@ class CachedSegmenter(Segmenter):
 
 
 class CachedEmbedder(Embedder):
-    """An embedder that answers from a :class:`PerceptionCache`."""
+    """An embedder that answers from a :class:`PerceptionCache` (same ``name``, ``dim``, ``simulated``)."""
 
     def __init__(self, cache: PerceptionCache) -> None:
         """Wrap a cache."""
@@ -143,7 +167,7 @@ class CachedEmbedder(Embedder):
     def encode_masks(
         self, rgb: np.ndarray, mask_set: MaskSet, *args: object, **kwargs: object
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Cached features of ``mask_set`` on the registered frame showing ``rgb`` (extra arguments ignored)."""
+        """Cached features of the registered frame showing ``rgb`` (``mask_set`` must be its cached masks)."""
         return self.cache.features(self.cache.frame_of(rgb), mask_set)
 
     def encode_text(self, texts: Sequence[str]) -> np.ndarray:

@@ -16,7 +16,6 @@ every mapped frame.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -62,8 +61,6 @@ class EvalConfig:
     """Pixel decision rule (:data:`o2vmap.eval.baseline2d.RULES`)."""
     threshold: float = DEFAULT_THRESHOLD
     """Relevance threshold of the decision rule."""
-    min_area: int | None = None
-    """Smallest mask area of the 2D baseline's label maps; None: 100 px scaled from 640x480 to the image."""
     with_3d: bool = True
     """Compute the voxel metrics of the 3D methods."""
     stride_3d: int = 2
@@ -166,18 +163,25 @@ def run_eval(
     scene = _Scene(scene_dir, config.frames)
     segmenter = segmenter or make_segmenter(config.segmenter, **config.segmenter_config)
     embedder = embedder or make_embedder(config.embedder, **config.embedder_config)
-    cache = PerceptionCache(segmenter, embedder, scene.classes)
+    perception = mapper_config(config).perception
+    cache = PerceptionCache(
+        segmenter,
+        embedder,
+        scene.classes,
+        max_side=perception.max_side,
+        min_mask_area=perception.min_mask_area,
+    )
     cache.register(scene.frames)
     eval_frames = scene.frames[:: config.eval_every]
     targets = [query_targets(f.instances, scene.objects, scene.queries) for f in eval_frames]
-    factory = mapper_factory or (lambda method, seg, emb: make_mapper(method, config, seg, emb))
+    factory = mapper_factory or (lambda method, seg, emb: make_mapper(method, config, seg, emb, scene.classes))
     results: dict[str, Any] = {}
     for method in config.methods:
         method_start = time.perf_counter()
         score = QueryIoU(scene.texts)
         if method == "2d":
             say(f"{method}: segmenting {len(eval_frames)} frames")
-            baseline = Baseline2D(CachedEmbedder(cache), scene.texts, min_area=config.min_area)
+            baseline = Baseline2D(CachedEmbedder(cache), scene.texts)
             for frame, target in zip(eval_frames, targets, strict=True):
                 masks = cache.masks(frame)
                 features, _ = cache.features(frame)
@@ -238,28 +242,50 @@ def run_eval(
     }
 
 
-def make_mapper(method: str, config: EvalConfig, segmenter: Any, embedder: Any) -> Any:
-    """A Mapper for one of the 3D methods, from the configured preset.
+def mapper_config(config: EvalConfig, method: str = "full") -> Any:
+    """The ``MapperConfig`` of a 3D method: the preset with the run's ``semantic_every`` and field setting.
 
     Args:
-        method: ``full``, ``no-voting`` or ``no-split`` (the config's ``ablation``).
         config: The run's settings.
-        segmenter: Segmenter handed to the mapper.
-        embedder: Embedder handed to the mapper.
+        method: ``full``, ``no-voting`` or ``no-split`` (the config's ``ablation``).
+
+    Returns:
+        The mapper config.
+    """
+    from o2vmap.config import MapperConfig
+
+    changes: dict[str, Any] = {"ablation": method}
+    if config.semantic_every is not None:
+        changes["semantic_every"] = config.semantic_every
+    out = MapperConfig.preset(config.preset, **changes)
+    out.field.enabled = config.field_enabled
+    return out
+
+
+def make_mapper(
+    method: str, config: EvalConfig, segmenter: Any, embedder: Any, classes: dict[int, str] | None = None
+) -> Any:
+    """A Mapper for one of the 3D methods that takes the cached perception as it is.
+
+    The preset's downscale (``perception.max_side``) and small-mask filter (``perception.min_mask_area``) are
+    applied once by the runner's :class:`~o2vmap.eval.cache.PerceptionCache`, so the mapper gets both set to 0.
+
+    Args:
+        method: ``full``, ``no-voting`` or ``no-split``.
+        config: The run's settings.
+        segmenter: Segmenter handed to the mapper (a :class:`~o2vmap.eval.cache.CachedSegmenter`).
+        embedder: Embedder handed to the mapper (a :class:`~o2vmap.eval.cache.CachedEmbedder`).
+        classes: Ground-truth class per instance id (the ``oracle`` embedder needs them).
 
     Returns:
         The mapper.
     """
-    from o2vmap.mapper import Mapper, MapperConfig
+    from o2vmap.mapper import Mapper
 
-    mapper_config = MapperConfig.preset(config.preset)
-    changes: dict[str, Any] = {"ablation": method}
-    if config.semantic_every is not None:
-        changes["semantic_every"] = config.semantic_every
-    mapper_config = dataclasses.replace(mapper_config, **changes)
-    if hasattr(mapper_config, "field"):
-        mapper_config.field = dataclasses.replace(mapper_config.field, enabled=config.field_enabled)
-    return Mapper(mapper_config, segmenter=segmenter, embedder=embedder)
+    cfg = mapper_config(config, method)
+    cfg.perception.max_side = 0
+    cfg.perception.min_mask_area = 0.0
+    return Mapper(cfg, segmenter=segmenter, embedder=embedder, classes=classes)
 
 
 def _finish(mapper: Any) -> None:
