@@ -111,7 +111,13 @@ def main() -> int:
                 semantic_every=args.semantic_every,
                 eval_every=args.eval_every,
             )
-            report = run_eval(folder, config, segmenter=segmenter, embedder=embedder)
+            report = run_eval(
+                folder,
+                config,
+                segmenter=segmenter,
+                embedder=embedder,
+                progress=lambda line, s=scene, n=name: print(f"[{s} {n}] {line}", file=sys.stderr, flush=True),
+            )
             print(format_table(report), file=sys.stderr)
             reports[name] = report
         results[scene] = {

@@ -111,3 +111,40 @@ def test_runner_with_real_mapper(scene: Path) -> None:
         entry = report["methods"][name]
         assert entry["mean_iou"] is not None and 0.0 <= entry["mean_iou"] <= 1.0
     assert report["methods"]["full"]["miou3d"] is not None
+
+
+def test_cli_eval_writes_report(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from o2vmap.cli import main
+
+    out = tmp_path / "report.json"
+    code = main(
+        [
+            "eval",
+            str(scene),
+            "--embedder",
+            "oracle",
+            "--segmenter",
+            "gt",
+            "--methods",
+            "2d",
+            "--frames",
+            "0:4:2",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert set(report) >= {"methods", "embedder", "segmenter", "frames", "seconds"}
+    assert report["frames"] == "0:4:2" and set(report["methods"]) == {"2d"}
+    assert set(report["methods"]["2d"]) >= {"mean_iou", "per_query", "miou3d"}
+    assert "mIoU2d" in capsys.readouterr().out
+
+
+def test_cli_eval_bad_methods_and_missing_gt(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from o2vmap.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["eval", str(tmp_path), "--methods", "full,bogus"])
+    assert "--methods" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path / "nowhere"), "--methods", "2d"]) == 1

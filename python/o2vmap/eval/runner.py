@@ -163,7 +163,8 @@ def run_eval(
     scene = _Scene(scene_dir, config.frames)
     segmenter = segmenter or make_segmenter(config.segmenter, **config.segmenter_config)
     embedder = embedder or make_embedder(config.embedder, **config.embedder_config)
-    perception = mapper_config(config).perception
+    base_config = mapper_config(config)
+    perception = base_config.perception
     cache = PerceptionCache(
         segmenter,
         embedder,
@@ -230,12 +231,13 @@ def run_eval(
             "threshold": config.threshold,
             "eval_every": config.eval_every,
             "preset": config.preset,
-            "semantic_every": config.semantic_every,
+            "semantic_every": base_config.semantic_every,
             "field_enabled": config.field_enabled,
             "prompt_template_3d": PROMPT_TEMPLATE,
             "stride_3d": config.stride_3d,
             "evaluated_after_mapping": True,
         },
+        "mapper_config": base_config.to_dict() if any(m != "2d" for m in config.methods) else None,
         "perception_seconds": cache.seconds,
         "perception_frames": cache.calls,
         "seconds": time.perf_counter() - start,
