@@ -148,3 +148,12 @@ def test_cli_eval_bad_methods_and_missing_gt(tmp_path: Path, capsys: pytest.Capt
         main(["eval", str(tmp_path), "--methods", "full,bogus"])
     assert "--methods" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "nowhere"), "--methods", "2d"]) == 1
+
+
+def test_runner_segment_rule_with_real_mapper(scene: Path) -> None:
+    pytest.importorskip("o2vmap.mapper")
+    config = EvalConfig(methods=("full", "2d"), semantic_every=2, rule="segment", with_3d=False, eval_every=2)
+    report = run_eval(scene, config)
+    assert report["protocol"]["rule"] == "segment" and report["evaluated_frames"] == 3
+    assert report["methods"]["full"]["miou3d"] is None
+    assert 0.0 <= report["methods"]["full"]["mean_iou"] <= 1.0

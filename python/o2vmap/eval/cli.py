@@ -49,7 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
     parser.add_argument("--semantic-every", type=int, default=None, help="perception every n-th frame (preset's)")
     parser.add_argument("--field", action="store_true", help="train the neural field too (slower)")
-    parser.add_argument("--rule", default="argmax", choices=RULES, help="pixel decision rule (default argmax)")
+    parser.add_argument(
+        "--rule",
+        default="argmax",
+        choices=(*RULES, "segment"),
+        help="pixel decision rule for every method (default argmax over the scene's queries); segment: the "
+        "mapper's own Mapper.segment for the 3D methods and threshold for 2d",
+    )
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help="relevance threshold (0.5)")
     parser.add_argument("--no-3d", action="store_true", help="skip the voxel metrics")
     parser.add_argument("--points-per-side", type=int, default=None, help="MobileSAM point grid side")

@@ -58,7 +58,9 @@ class EvalConfig:
     field_enabled: bool = False
     """Train the neural field while mapping (off: relevance is rendered with the measured depth, much faster)."""
     rule: str = "argmax"
-    """Pixel decision rule (:data:`o2vmap.eval.baseline2d.RULES`)."""
+    """Pixel decision rule: :data:`o2vmap.eval.baseline2d.RULES` applied to every method's relevance images, or
+    ``segment``: the 3D methods answer with ``Mapper.segment`` (the mapper's own rule) and ``2d`` with
+    ``threshold``."""
     threshold: float = DEFAULT_THRESHOLD
     """Relevance threshold of the decision rule."""
     with_3d: bool = True
@@ -77,8 +79,8 @@ class EvalConfig:
             raise ValueError(f"methods must be a non-empty subset of {', '.join(METHODS)}, got {list(self.methods)}")
         if self.eval_every < 1:
             raise ValueError(f"eval_every must be >= 1, got {self.eval_every}")
-        if self.rule not in RULES:
-            raise ValueError(f"rule must be one of {', '.join(RULES)}, got {self.rule!r}")
+        if self.rule not in (*RULES, "segment"):
+            raise ValueError(f"rule must be one of {', '.join((*RULES, 'segment'))}, got {self.rule!r}")
         if self.stride_3d < 1:
             raise ValueError(f"stride_3d must be >= 1, got {self.stride_3d}")
         if self.semantic_every is not None and self.semantic_every < 1:
@@ -186,7 +188,8 @@ def run_eval(
             for frame, target in zip(eval_frames, targets, strict=True):
                 masks = cache.masks(frame)
                 features, _ = cache.features(frame)
-                score.add(baseline.predict(masks, features, config.rule, config.threshold), target)
+                rule = "threshold" if config.rule == "segment" else config.rule
+                score.add(baseline.predict(masks, features, rule, config.threshold), target)
             entry: dict[str, Any] = score.summary()
             entry["miou3d"] = None
         else:
@@ -199,8 +202,11 @@ def run_eval(
             map_seconds = time.perf_counter() - map_start
             say(f"{method}: rendering {len(scene.texts)} queries at {len(eval_frames)} frames")
             for frame, target in zip(eval_frames, targets, strict=True):
-                relevance = render_queries(mapper, scene.texts, frame)
-                score.add(decide(relevance, config.rule, config.threshold), target)
+                if config.rule == "segment":
+                    score.add(segment_queries(mapper, scene.texts, frame), target)
+                else:
+                    relevance = render_queries(mapper, scene.texts, frame)
+                    score.add(decide(relevance, config.rule, config.threshold), target)
             entry = score.summary()
             entry["map_seconds"] = map_seconds
             entry["miou3d"] = None
@@ -308,6 +314,16 @@ def render_queries(mapper: Any, texts: Sequence[str], frame: Frame) -> np.ndarra
     ]
     out = np.stack(images).astype(np.float32) if images else np.zeros((0, frame.height, frame.width), np.float32)
     return np.nan_to_num(out, nan=0.0)
+
+
+def segment_queries(mapper: Any, texts: Sequence[str], frame: Frame) -> np.ndarray:
+    """Masks ``(Q, H, W)`` of the queries from the mapper's own ``segment`` rule, with the frame's depth."""
+    size = (frame.width, frame.height)
+    masks = [
+        np.asarray(mapper.segment(t, frame.pose, frame.intrinsics, size=size, depth=frame.depth), dtype=bool)
+        for t in texts
+    ]
+    return np.stack(masks) if masks else np.zeros((0, frame.height, frame.width), dtype=bool)
 
 
 def leaf_lookup(mapper: Any) -> Callable[[np.ndarray], np.ndarray]:
