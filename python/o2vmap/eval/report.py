@@ -26,6 +26,9 @@ def format_table(report: dict[str, Any]) -> str:
         f"scene {report.get('scene', '?')}: embedder {report['embedder']}{simulated}, segmenter "
         f"{report['segmenter']}, frames {report['frames']} ({report.get('mapped_frames', '?')} mapped, "
         f"{report.get('evaluated_frames', '?')} evaluated), {report['seconds']:.1f} s",
+        f"perception (shared by all methods, counted in the first method that needs a frame): "
+        f"{report.get('perception_seconds', float('nan')):.1f} s on {report.get('perception_frames', '?')} frames; "
+        f"rule {report.get('protocol', {}).get('rule', '?')}",
     ]
     header = ["method", "mIoU2d", "mIoU3d", "mAcc3d", "fwIoU3d", "sec"] + [_short(t) for t in texts]
     rows = [header]
