@@ -62,6 +62,15 @@ def test_parse_frames() -> None:
         parse_frames("a:b")
 
 
+def test_backend_options_follow_the_preset() -> None:
+    from o2vmap.eval.runner import backend_options
+
+    preset = {"points_per_side": 8}
+    assert backend_options("mobilesam", {}, "mobilesam", preset) == preset
+    assert backend_options("gt", {}, "mobilesam", preset) == {}
+    assert backend_options("mobilesam", {"points_per_side": 4}, "mobilesam", preset) == {"points_per_side": 4}
+
+
 def test_config_rejects_unknown_method() -> None:
     with pytest.raises(ValueError, match="methods"):
         EvalConfig(methods=("full", "bogus"))

@@ -68,9 +68,9 @@ class EvalConfig:
     stride_3d: int = 2
     """Pixel stride of the ground-truth voxel votes."""
     segmenter_config: dict[str, Any] = field(default_factory=dict)
-    """Extra config of the segmenter backend."""
+    """Config of the segmenter backend; empty: the preset's options when the preset uses the same backend."""
     embedder_config: dict[str, Any] = field(default_factory=dict)
-    """Extra config of the embedder backend."""
+    """Config of the embedder backend; empty: the preset's options when the preset uses the same backend."""
 
     def __post_init__(self) -> None:
         """Check the settings (ValueError naming the field)."""
@@ -163,10 +163,16 @@ def run_eval(
     say = progress or (lambda line: logger.info(line))
     start = time.perf_counter()
     scene = _Scene(scene_dir, config.frames)
-    segmenter = segmenter or make_segmenter(config.segmenter, **config.segmenter_config)
-    embedder = embedder or make_embedder(config.embedder, **config.embedder_config)
     base_config = mapper_config(config)
     perception = base_config.perception
+    seg_options = backend_options(
+        config.segmenter, config.segmenter_config, perception.segmenter, perception.segmenter_options
+    )
+    emb_options = backend_options(
+        config.embedder, config.embedder_config, perception.embedder, perception.embedder_options
+    )
+    segmenter = segmenter or make_segmenter(config.segmenter, **seg_options)
+    embedder = embedder or make_embedder(config.embedder, **emb_options)
     cache = PerceptionCache(
         segmenter,
         embedder,
@@ -243,11 +249,25 @@ def run_eval(
             "stride_3d": config.stride_3d,
             "evaluated_after_mapping": True,
         },
+        "segmenter_options": seg_options,
+        "embedder_options": emb_options,
         "mapper_config": base_config.to_dict() if any(m != "2d" for m in config.methods) else None,
         "perception_seconds": cache.seconds,
         "perception_frames": cache.calls,
         "seconds": time.perf_counter() - start,
     }
+
+
+def backend_options(
+    name: str, given: dict[str, Any], preset_name: str, preset_options: dict[str, Any]
+) -> dict[str, Any]:
+    """Config of a perception backend: the given options, else the preset's when it names the same backend.
+
+    So ``--segmenter mobilesam`` with the ``cpu`` preset uses the preset's 8x8 point grid.
+    """
+    if given:
+        return dict(given)
+    return dict(preset_options) if name == preset_name else {}
 
 
 def mapper_config(config: EvalConfig, method: str = "full") -> Any:
