@@ -60,10 +60,31 @@ impl FeatureRows {
         self.len() == 0
     }
 
-    fn resize(&mut self, n: usize) {
+    /// Make at least `n` values available (zeros), growing geometrically. The f32 arena grows into a freshly
+    /// zero-allocated buffer (untouched pages stay unmapped until a row is written), so opening a block costs no
+    /// memset; values past the blocks in use are zero.
+    fn grow(&mut self, n: usize) {
         match self {
-            FeatureRows::F16(v) => v.resize(n, f16::ZERO),
-            FeatureRows::F32(v) => v.resize(n, 0.0),
+            FeatureRows::F16(v) => {
+                if v.len() < n {
+                    v.resize(n.max(v.len() * 2), f16::ZERO)
+                }
+            }
+            FeatureRows::F32(v) => {
+                if v.len() < n {
+                    let mut w = vec![0f32; n.max(v.len() * 2)];
+                    w[..v.len()].copy_from_slice(v);
+                    *v = w;
+                }
+            }
+        }
+    }
+
+    /// A copy of the first `n` values.
+    fn prefix(&self, n: usize) -> FeatureRows {
+        match self {
+            FeatureRows::F16(v) => FeatureRows::F16(v[..n].to_vec()),
+            FeatureRows::F32(v) => FeatureRows::F32(v[..n].to_vec()),
         }
     }
 
@@ -237,7 +258,7 @@ impl FeatureQueues {
     pub fn to_parts(&self) -> QueueParts {
         QueueParts {
             slots: self.slots.clone(),
-            rows: self.rows.clone(),
+            rows: self.rows.prefix(self.rows_in_use()),
             weights: self.weights.clone(),
             last_seen: self.last_seen.clone(),
             lens: self.lens.clone(),
@@ -271,10 +292,16 @@ impl FeatureQueues {
     /// Bytes held by the arena, weights, frames, lengths and slot table.
     pub fn memory_bytes(&self) -> usize {
         let row_bytes = match &self.rows {
-            FeatureRows::F16(v) => v.len() * 2,
-            FeatureRows::F32(v) => v.len() * 4,
+            FeatureRows::F16(_) => self.rows_in_use() * 2,
+            FeatureRows::F32(_) => self.rows_in_use() * 4,
         };
         row_bytes + self.weights.len() * 4 + self.last_seen.len() * 4 + self.lens.len() + self.slots.len() * 4
+    }
+
+    /// Values of the row arena that belong to allocated blocks (the arena may hold zeros past them).
+    #[inline]
+    fn rows_in_use(&self) -> usize {
+        self.lens.len() * self.capacity * self.dim
     }
 
     /// The block id of (`node`, `scale`), if it was ever observed.
@@ -303,7 +330,7 @@ impl FeatureQueues {
             self.lens.push(0);
             self.weights.resize((b + 1) * self.capacity, 0.0);
             self.last_seen.resize((b + 1) * self.capacity, 0);
-            self.rows.resize((b + 1) * self.capacity * self.dim);
+            self.rows.grow((b + 1) * self.capacity * self.dim);
             self.slots[i] = b as u32;
         }
         self.slots[i]
@@ -468,14 +495,15 @@ impl FeatureQueues {
     /// frames and the row arena (f16 as bit patterns), so a save -> load round trip is bit for bit.
     pub fn encode(&self, e: &mut crate::persist::Encoder) {
         e.tag(b"QUEU");
+        let n = self.rows_in_use();
         match &self.rows {
             FeatureRows::F16(v) => {
                 e.u8(0);
-                e.u16s(&v.iter().map(|x| x.to_bits()).collect::<Vec<u16>>());
+                e.u16s(&v[..n].iter().map(|x| x.to_bits()).collect::<Vec<u16>>());
             }
             FeatureRows::F32(v) => {
                 e.u8(1);
-                e.f32s(v);
+                e.f32s(&v[..n]);
             }
         }
         e.u32s(&self.slots);

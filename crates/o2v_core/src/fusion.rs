@@ -481,6 +481,7 @@ impl VoxelMap {
         let min_pixels = self.config.split_min_pixels;
         let threshold = self.config.split_threshold;
         let dim = self.config.feature_dim;
+        let n_masks = masks.confidence.len();
         loop {
             let octree = &self.octree;
             let leaves: Vec<u32> = active
@@ -490,25 +491,8 @@ impl VoxelMap {
             let (order, runs) = group_by_leaf(&leaves, &active);
             let groups: Vec<LeafGroup> = runs
                 .par_iter()
-                .map_init(Vec::new, |keys: &mut Vec<u32>, &(leaf, start, end)| {
-                    keys.clear();
-                    for &o in &order[start..end] {
-                        let c = pcols[o as usize] as usize;
-                        for s in 0..s_count {
-                            let l = labels[s * ncols + c];
-                            if l >= 0 {
-                                keys.push(((s as u32) << MASK_BITS) | l as u32);
-                            }
-                        }
-                    }
-                    keys.sort_unstable();
-                    let mut pairs: Vec<(u32, u32)> = Vec::new();
-                    for &k in keys.iter() {
-                        match pairs.last_mut() {
-                            Some((pk, c)) if *pk == k => *c += 1,
-                            _ => pairs.push((k, 1)),
-                        }
-                    }
+                .map_init(LabelCounter::default, |lc: &mut LabelCounter, &(leaf, start, end)| {
+                    let pairs = lc.count(&order[start..end], pcols, labels, ncols, s_count, n_masks);
                     let split = octree.can_split(leaf) && disagree(&pairs, unit, dim, min_pixels, threshold);
                     LeafGroup {
                         leaf,
@@ -553,6 +537,81 @@ impl VoxelMap {
             }
         }
         self.queues.apply_votes(&votes, unit, frame_index);
+    }
+}
+
+/// Largest `S x M` label table counted densely per leaf (larger ones are sorted).
+const DENSE_LABELS: usize = 1 << 16;
+
+/// Per-worker scratch for counting the `(scale, mask)` labels of one leaf's points.
+#[derive(Default)]
+struct LabelCounter {
+    /// Dense counts indexed by `scale * M + mask` (all zero between calls).
+    counts: Vec<u32>,
+    /// Dense indices (or, for large tables, packed keys) seen in this call.
+    touched: Vec<u32>,
+}
+
+impl LabelCounter {
+    /// `(scale << 28 | mask, count)` of the labels of the points `items` (columns `pcols[item]`), ascending by key.
+    fn count(
+        &mut self,
+        items: &[u32],
+        pcols: &[u32],
+        labels: &[i32],
+        ncols: usize,
+        s_count: usize,
+        n_masks: usize,
+    ) -> Vec<(u32, u32)> {
+        let table = s_count * n_masks;
+        self.touched.clear();
+        if table <= DENSE_LABELS {
+            if self.counts.len() < table {
+                self.counts.resize(table, 0);
+            }
+            for &o in items {
+                let c = pcols[o as usize] as usize;
+                for s in 0..s_count {
+                    let l = labels[s * ncols + c];
+                    if l >= 0 {
+                        let i = s * n_masks + l as usize;
+                        let n = &mut self.counts[i];
+                        if *n == 0 {
+                            self.touched.push(i as u32);
+                        }
+                        *n += 1;
+                    }
+                }
+            }
+            self.touched.sort_unstable();
+            self.touched
+                .iter()
+                .map(|&i| {
+                    let i = i as usize;
+                    let n = std::mem::take(&mut self.counts[i]);
+                    ((((i / n_masks) as u32) << MASK_BITS) | (i % n_masks) as u32, n)
+                })
+                .collect()
+        } else {
+            for &o in items {
+                let c = pcols[o as usize] as usize;
+                for s in 0..s_count {
+                    let l = labels[s * ncols + c];
+                    if l >= 0 {
+                        self.touched.push(((s as u32) << MASK_BITS) | l as u32);
+                    }
+                }
+            }
+            self.touched.sort_unstable();
+            let mut pairs: Vec<(u32, u32)> = Vec::new();
+            for &k in self.touched.iter() {
+                match pairs.last_mut() {
+                    Some((pk, c)) if *pk == k => *c += 1,
+                    _ => pairs.push((k, 1)),
+                }
+            }
+            pairs
+        }
     }
 }
 

@@ -18,12 +18,28 @@ pub const MAX_GRID_COORD: f32 = 1.0e7;
 /// ```
 #[inline]
 pub fn voxel_key(point: Vec3, voxel_size: f32) -> Option<IVec3> {
-    let g = (point / voxel_size).floor();
-    if g.is_finite() && g.abs().max_element() < MAX_GRID_COORD {
-        Some(g.as_ivec3())
+    let q = point / voxel_size;
+    // |floor(q)| < MAX_GRID_COORD  <=>  -(MAX_GRID_COORD - 1) <= q < MAX_GRID_COORD (false for NaN and inf)
+    let lo = 1.0 - MAX_GRID_COORD;
+    let ok = |x: f32| (x >= lo) & (x < MAX_GRID_COORD);
+    if ok(q.x) & ok(q.y) & ok(q.z) {
+        Some(IVec3::new(floor_i32(q.x), floor_i32(q.y), floor_i32(q.z)))
     } else {
         None
     }
+}
+
+/// `x.floor() as i32` without a libm call, for `|x| < 2^31` (truncate, then correct negative non-integers);
+/// exact, since every integer of that range that truncation returns is representable near `x`.
+///
+/// ```
+/// use o2v_core::key::floor_i32;
+/// assert_eq!((floor_i32(-0.5), floor_i32(-1.0), floor_i32(2.9), floor_i32(-0.0)), (-1, -1, 2, 0));
+/// ```
+#[inline(always)]
+pub fn floor_i32(x: f32) -> i32 {
+    let i = x as i32;
+    i - ((i as f32) > x) as i32
 }
 
 /// The world position of the minimum corner of the voxel `key` in a grid of cell side `cell_size`.

@@ -9,7 +9,7 @@
 //!   on leaf nodes; a node that has split is no longer a leaf but keeps its id.
 
 use crate::error::{O2vError, Result};
-use crate::key::{KeyMap, corner_offset, key_origin, voxel_key};
+use crate::key::{KeyMap, corner_offset, floor_i32, key_origin, voxel_key};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 
@@ -265,7 +265,8 @@ impl Octree {
                 return node;
             }
             let child_size = self.voxel_size / (1u32 << (n.depth + 1)) as f32;
-            let g = (point / child_size).floor().as_ivec3();
+            let q = point / child_size;
+            let g = IVec3::new(floor_i32(q.x), floor_i32(q.y), floor_i32(q.z));
             // clamp into the 2x2x2 block of this node's children (guards points on the far boundary by rounding)
             let rel = (g - n.coord * 2).clamp(IVec3::ZERO, IVec3::ONE);
             let idx = (rel.x | (rel.y << 1) | (rel.z << 2)) as u32;

@@ -15,9 +15,9 @@
 //! then z) first; the zero-length cells in between are not reported.
 //!
 //! **Cost.** Each ray is first clipped to the bounding box of the allocated voxels (computed per call, `O(voxels)`), so
-//! empty space outside the map costs nothing; inside it, every grid cell on the ray is one *step*: a bit test in a
-//! per-call occupancy bitmap of the box (when the box has at most 2^27 cells; a hash lookup otherwise), plus a hash
-//! lookup for allocated cells.
+//! empty space outside the map costs nothing; inside it, every grid cell on the ray is one *step*: one load from a
+//! per-call dense table of voxel ids of the box (when the box has at most 2^22 cells), else a bit test in a per-call
+//! occupancy bitmap (at most 2^27 cells; a hash lookup otherwise) plus a hash lookup for allocated cells.
 //! At most [`MAX_STEPS_PER_RAY`] steps are taken per ray (65,536 cells: about 10 km at 16 cm along one axis); a longer
 //! ray is cut there and counted in [`RayHits::truncated_rays`].
 
@@ -265,7 +265,16 @@ struct Grid<'a> {
     stride: [i64; 3],
     /// One bit per bounding-box cell, set where a voxel is allocated (empty cells then skip the hash lookup).
     occupied: Option<Vec<u64>>,
+    /// For boxes of at most [`MAX_DENSE_CELLS`] cells: the base voxel id of every cell ([`NO_ID`] where none), so a
+    /// step is one load and no hash lookup.
+    dense: Option<Vec<u32>>,
 }
+
+/// Largest bounding box (in grid cells) for which a call builds a dense cell -> voxel id table (16 MiB).
+const MAX_DENSE_CELLS: u64 = 1 << 22;
+
+/// Marker for "no voxel" in the dense table.
+const NO_ID: u32 = u32::MAX;
 
 impl<'a> Grid<'a> {
     fn new(octree: &'a Octree) -> Option<Self> {
@@ -273,7 +282,18 @@ impl<'a> Grid<'a> {
         let ext = (hi - lo).as_i64vec3() + glam::I64Vec3::ONE;
         let stride = [ext.y * ext.z, ext.z, 1];
         let cells = (ext.x as u64).saturating_mul(ext.y as u64).saturating_mul(ext.z as u64);
-        let occupied = (cells <= MAX_BITMAP_CELLS).then(|| {
+        let cell_of = |k: IVec3| {
+            let r = (k - lo).as_i64vec3();
+            (r.x * stride[0] + r.y * stride[1] + r.z) as usize
+        };
+        let dense = (cells <= MAX_DENSE_CELLS).then(|| {
+            let mut ids = vec![NO_ID; cells as usize];
+            for (i, b) in octree.bases().iter().enumerate() {
+                ids[cell_of(b.key)] = i as u32;
+            }
+            ids
+        });
+        let occupied = (dense.is_none() && cells <= MAX_BITMAP_CELLS).then(|| {
             let mut bits = vec![0u64; cells.div_ceil(64) as usize];
             for b in octree.bases() {
                 let r = (b.key - lo).as_i64vec3();
@@ -289,12 +309,17 @@ impl<'a> Grid<'a> {
             hi,
             stride,
             occupied,
+            dense,
         })
     }
 
     /// The base voxel id at `key` (inside the bounding box), whose bounding-box cell index is `cell`.
     #[inline(always)]
     fn lookup(&self, key: [i32; 3], cell: i64) -> Option<u32> {
+        if let Some(ids) = &self.dense {
+            let id = ids[cell as usize];
+            return (id != NO_ID).then_some(id);
+        }
         if let Some(bits) = &self.occupied {
             let i = cell as usize;
             if bits[i >> 6] & (1 << (i & 63)) == 0 {
@@ -333,42 +358,55 @@ impl<'a> Grid<'a> {
             (entry[i], exit[i]) = ax[i].cell(key[i], s);
         }
         let mut cell: i64 = (0..3).map(|i| (key[i] - lo[i]) as i64 * self.stride[i]).sum();
+        // per-axis state in scalars (no indexed stores, so no store-forwarding stalls): key, entry, exit
+        let [mut k0, mut k1, mut k2] = key;
+        let [mut n0, mut n1, mut n2] = entry;
+        let [mut x0, mut x1, mut x2] = exit;
+        let [a0, a1, a2] = ax;
         // per-axis step constants: key step, cell-index step, and which plane of the next cell is its exit
-        let dir = ax.map(|x| x.dir);
-        let cell_step = [0, 1, 2].map(|i| dir[i] as i64 * self.stride[i]);
-        let exit_plane = dir.map(|d| (d > 0) as i32);
+        let [d0, d1, d2] = ax.map(|x| x.dir);
+        let [c0, c1, c2] = [0, 1, 2].map(|i| ax[i].dir as i64 * self.stride[i]);
+        let [p0, p1, p2] = ax.map(|x| (x.dir > 0) as i32);
         let mut steps = 0u64;
         loop {
             if steps as usize >= MAX_STEPS_PER_RAY {
                 return (steps, true);
             }
             steps += 1;
-            if let Some(id) = self.lookup(key, cell) {
-                let t_near = entry[0].max(entry[1]).max(entry[2]).max(0.0);
-                let t_far = exit[0].min(exit[1]).min(exit[2]).min(t_max);
+            if let Some(id) = self.lookup([k0, k1, k2], cell) {
+                let t_near = n0.max(n1).max(n2).max(0.0);
+                let t_far = x0.min(x1).min(x2).min(t_max);
                 if t_near < t_far {
                     emit(id, t_near, t_far);
                 }
             }
-            // step the axis that is left first (ties: x, then y, then z)
-            let mut a = 0;
-            if exit[1] < exit[a] {
-                a = 1;
+            // step the axis that is left first (ties: x, then y, then z); the new cell is entered through the plane
+            // the old one was left by (same value, bit for bit)
+            if x0 <= x1 && x0 <= x2 {
+                k0 += d0;
+                if x0 >= t1 || k0 < lo[0] || k0 > hi[0] {
+                    return (steps, false);
+                }
+                cell += c0;
+                n0 = x0;
+                x0 = a0.t_at(k0 + p0, s);
+            } else if x1 <= x2 {
+                k1 += d1;
+                if x1 >= t1 || k1 < lo[1] || k1 > hi[1] {
+                    return (steps, false);
+                }
+                cell += c1;
+                n1 = x1;
+                x1 = a1.t_at(k1 + p1, s);
+            } else {
+                k2 += d2;
+                if x2 >= t1 || k2 < lo[2] || k2 > hi[2] {
+                    return (steps, false);
+                }
+                cell += c2;
+                n2 = x2;
+                x2 = a2.t_at(k2 + p2, s);
             }
-            if exit[2] < exit[a] {
-                a = 2;
-            }
-            if exit[a] >= t1 {
-                return (steps, false);
-            }
-            key[a] += dir[a];
-            if key[a] < lo[a] || key[a] > hi[a] {
-                return (steps, false);
-            }
-            cell += cell_step[a];
-            // the new cell is entered through the plane the old one was left by (same value, bit for bit)
-            entry[a] = exit[a];
-            exit[a] = ax[a].t_at(key[a] + exit_plane[a], s);
         }
     }
 }
