@@ -20,6 +20,10 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("sim", "make"), "o2vmap.datasets.sim_cli", "Render a built-in simulated scene into an o2v scene folder."),
     (("eval",), "o2vmap.eval.cli", "Evaluate full/2d/no-voting/no-split on a scene with ground truth."),
     (("demo",), "o2vmap.demo", "Map the tabletop sim scene online, answer its queries, write a report."),
+    (("map",), "o2vmap.commands.map", "Map an RGB-D dataset online into a run folder (resumable)."),
+    (("query",), "o2vmap.commands.query", "List the instances of a run that best match a text query."),
+    (("render",), "o2vmap.commands.render", "Render color, depth or a query's relevance from a run at a pose."),
+    (("export",), "o2vmap.commands.export", "Export a run's mesh, leaf voxel points or instances (PLY / JSON)."),
 ]
 
 

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -429,6 +430,25 @@ class Mapper:
 
         with self._lock:
             return extract_mesh(self.trainer.field)
+
+    # ------------------------------------------------------------------ persistence
+
+    def save(self, run_dir: str | Path, run: dict[str, Any] | None = None) -> Any:
+        """Save into a run folder atomically (see :mod:`o2vmap.io.run_folder`); returns its :class:`RunInfo`."""
+        from o2vmap.io.run_folder import save_mapper
+
+        return save_mapper(self, run_dir, run=run)
+
+    @classmethod
+    def load(cls, run_dir: str | Path, **models: Any) -> Mapper:
+        """Load a mapper from a run folder (``models``: ``segmenter`` / ``embedder`` / ``classes`` to inject).
+
+        Raises:
+            o2vmap.io.run_folder.RunFolderError: Missing, corrupt or other-version run files.
+        """
+        from o2vmap.io.run_folder import load_mapper
+
+        return load_mapper(run_dir, **models)[0]
 
 
 def _done(value: Any) -> Future[Any]:

@@ -1,0 +1,113 @@
+"""``o2vmap export RUN_DIR (--mesh OUT.ply | --points OUT.ply) [--query TEXT] [--instances OUT.json]``.
+
+- ``--mesh``: the neural field's marching-cubes mesh with vertex colors; with ``--query`` the colors come from
+  the relevance of each vertex's leaf voxel (JET colormap) and a float ``relevance`` property is added.
+- ``--points``: one point per leaf voxel center with ``instance`` (int, -1 = none: the instance whose box holds the
+  center and whose feature is closest to the leaf's), ``observed`` (uchar) and, with ``--query``, ``relevance`` (float)
+  and its colormap as colors.
+- ``--instances``: the instance list (id, centroid, extent, points, frames; with ``--query`` a ``score`` and
+  ``relevancy`` each, best first).
+
+All files are binary little-endian PLY / JSON written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from o2vmap.commands.common import load_run_for_queries
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``o2vmap export``."""
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="run folder written by 'o2vmap map'")
+    parser.add_argument("--mesh", type=Path, default=None, metavar="OUT.ply", help="write the field's mesh")
+    parser.add_argument("--points", type=Path, default=None, metavar="OUT.ply", help="write leaf voxel centers")
+    parser.add_argument("--query", default=None, metavar="TEXT", help="color / score everything by this text")
+    parser.add_argument("--instances", type=Path, default=None, metavar="OUT.json", help="write the instance list")
+
+
+def leaf_instances(mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Instance id of each leaf (-1: none): among instances whose box holds the center, the closest feature."""
+    table = mapper.map.instances()
+    out = np.full(leaf_ids.shape[0], -1, np.int32)
+    if len(table["ids"]) == 0 or leaf_ids.size == 0:
+        return out
+    ids, feats, observed = mapper.map.fused_features()
+    row = {int(i): r for r, i in enumerate(ids)}
+    leaf_feat = feats[[row[int(i)] for i in leaf_ids]].sum(axis=1)
+    leaf_feat /= np.maximum(np.linalg.norm(leaf_feat, axis=1, keepdims=True), 1e-12)
+    half = 0.5 * float(mapper.map.voxel_size)
+    lo, hi = table["extent_min"] - half, table["extent_max"] + half
+    inside = np.all((centers[:, None, :] >= lo[None]) & (centers[:, None, :] <= hi[None]), axis=2)  # (L, I)
+    cos = leaf_feat @ np.asarray(table["features"], np.float32).T
+    cos = np.where(inside, cos, -np.inf)
+    best = np.argmax(cos, axis=1)
+    hit = inside[np.arange(len(best)), best]
+    out[hit] = np.asarray(table["ids"])[best[hit]]
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the requested exports; returns the exit code."""
+    from o2vmap.io.atomic import atomic_write_json
+    from o2vmap.io.ply import colormap, write_ply
+
+    if args.mesh is None and args.points is None and args.instances is None:
+        raise ValueError("export: pass at least one of --mesh, --points, --instances")
+    for name in ("mesh", "points"):
+        path = getattr(args, name)
+        if path is not None and path.suffix.lower() != ".ply":
+            raise ValueError(f"--{name}: expected a .ply file, got {path}")
+    mapper, _ = load_run_for_queries(args.run_dir)
+    relevance = None
+    if args.query is not None:
+        leaf_ids, rel, centers = mapper.voxel_relevance(args.query)
+        relevance = (leaf_ids, rel)
+    if args.mesh is not None:
+        mesh = mapper.mesh()
+        props: dict[str, Any] = {"rgb": mesh.colors}
+        if relevance is not None:
+            leaf = mapper.map.leaf_of_points(np.ascontiguousarray(mesh.vertices, np.float32))
+            vertex_rel = _lookup(relevance, leaf)
+            props = {"rgb": colormap(vertex_rel), "relevance": vertex_rel}
+        write_ply(args.mesh, mesh.vertices, props, faces=mesh.faces, comment="o2vmap field mesh")
+        print(f"wrote {args.mesh} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
+    if args.points is not None:
+        leaf_ids = np.asarray(mapper.map.leaf_ids(), np.int64)
+        centers = mapper.map.nodes()[0][leaf_ids] if leaf_ids.size else np.zeros((0, 3), np.float32)
+        _, _, observed = mapper.map.fused_features()
+        props = {"instance": leaf_instances(mapper, leaf_ids, centers), "observed": observed.any(axis=1)}
+        if relevance is not None:
+            point_rel = _lookup(relevance, leaf_ids)
+            props |= {"rgb": colormap(point_rel), "relevance": point_rel}
+        write_ply(args.points, centers, props, comment="o2vmap leaf voxel centers")
+        print(f"wrote {args.points} ({len(leaf_ids)} points)")
+    if args.instances is not None:
+        items = mapper.instances()
+        if args.query is not None:
+            hits = {h.id: h for h in mapper.query(args.query, top_k=max(1, len(items)))}
+            for item in items:
+                hit = hits.get(item["id"])
+                item["score"] = None if hit is None else float(hit.score)
+                item["relevancy"] = None if hit is None else float(hit.relevancy)
+            items.sort(key=lambda it: -np.inf if it["score"] is None else -it["score"])
+        atomic_write_json(args.instances, {"query": args.query, "instances": items})
+        print(f"wrote {args.instances} ({len(items)} instances)")
+    return 0
+
+
+def _lookup(relevance: tuple[np.ndarray, np.ndarray], leaves: np.ndarray) -> np.ndarray:
+    """Relevance of given leaf ids (0 for -1 / unknown leaves)."""
+    leaf_ids, rel = relevance
+    out = np.zeros(leaves.shape[0], np.float32)
+    if leaf_ids.size == 0:
+        return out
+    pos = np.clip(np.searchsorted(leaf_ids, leaves), 0, leaf_ids.size - 1)
+    ok = (leaves >= 0) & (leaf_ids[pos] == leaves)
+    out[ok] = rel[pos[ok]]
+    return out
