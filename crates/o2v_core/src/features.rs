@@ -296,7 +296,9 @@ impl FeatureQueues {
         let i = node as usize * self.num_scales + scale;
         if i >= self.slots.len() {
             let n = (node as usize + 1) * self.num_scales;
-            self.slots.resize(n.max(self.slots.len() * 3 / 2), NO_BLOCK);
+            // grow by 3/2 in whole nodes: the slot table stays a multiple of S (persistence checks it)
+            let grown = (self.slots.len() * 3 / 2).div_ceil(self.num_scales) * self.num_scales;
+            self.slots.resize(n.max(grown), NO_BLOCK);
         }
         if self.slots[i] == NO_BLOCK {
             let b = self.lens.len();

@@ -203,3 +203,29 @@ fn queues_survive_save_and_load_bit_for_bit() {
         assert_eq!(back.to_bytes(), bytes);
     }
 }
+
+#[test]
+fn slot_table_stays_whole_nodes_and_round_trips() {
+    // regression: growing the slot table by 3/2 left a length that is not a multiple of num_scales (3), so
+    // from_parts rejected the saved map ("queue arena sizes do not match the block count")
+    let cfg = MapConfig {
+        feature_dim: 4,
+        num_scales: 3,
+        queue_capacity: 2,
+        ..Default::default()
+    };
+    let mut q = FeatureQueues::new(&cfg);
+    let f = [1.0, 0.0, 0.0, 0.0];
+    for node in (0u32..12).chain([30, 31, 70]) {
+        q.observe(node, 2, &f, 1.0, 0).unwrap();
+        let parts = q.to_parts();
+        assert_eq!(
+            parts.slots.len() % 3,
+            0,
+            "slot table of {} entries after node {node}",
+            parts.slots.len()
+        );
+        let back = FeatureQueues::from_parts(&cfg, parts.clone()).unwrap();
+        assert_eq!(back.to_parts(), parts);
+    }
+}
