@@ -129,9 +129,7 @@ def test_export_mesh_points_instances(run_dir: Path, tmp_path: Path, scene: Path
     header, offset = read_ply_header(points)
     count = int(next(line for line in header if line.startswith("element vertex")).split()[-1])
     assert "property int instance" in header and "property uchar red" in header
-    dtype = np.dtype(
-        [("p", "<f4", 3), ("instance", "<i4"), ("observed", "u1"), ("rgb", "u1", 3), ("relevance", "<f4")]
-    )
+    dtype = np.dtype([("p", "<f4", 3), ("instance", "<i4"), ("observed", "u1"), ("rgb", "u1", 3), ("relevance", "<f4")])
     body = np.frombuffer(points.read_bytes()[offset:], dtype=dtype)
     assert body.shape == (count,) and (body["instance"] >= 0).any() and body["relevance"].max() > 0.5
     listed = json.loads(inst.read_text())
@@ -165,7 +163,9 @@ def test_resume_continues_without_repeating(
     assert json.loads((out / "instances.json").read_text()) == full
 
 
-def test_crash_during_save_keeps_the_previous_run(run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_crash_during_save_keeps_the_previous_run(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from o2vmap.io import run_folder
     from o2vmap.mapper import Mapper
 

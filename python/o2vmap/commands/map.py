@@ -116,15 +116,23 @@ def run(args: argparse.Namespace) -> int:
     selection = parse_frames(frames_text)
     dataset = load(args.dataset, format=fmt)
     frames = dataset[selection]
-    classes = {int(i): str(o.get("class", "")) for i, o in dataset.ground_truth.objects.items()} if getattr(
-        dataset, "ground_truth", None
-    ) else {}
+    classes = (
+        {int(i): str(o.get("class", "")) for i, o in dataset.ground_truth.objects.items()}
+        if getattr(dataset, "ground_truth", None)
+        else {}
+    )
     intr = dataset.intrinsics
     run_info = {
         "dataset": {"path": str(Path(args.dataset).resolve()), "format": dataset.format, "frames": frames_text},
         "classes": {str(k): v for k, v in classes.items()},
-        "intrinsics": {"width": intr.width, "height": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx,
-                       "cy": intr.cy},
+        "intrinsics": {
+            "width": intr.width,
+            "height": intr.height,
+            "fx": intr.fx,
+            "fy": intr.fy,
+            "cx": intr.cx,
+            "cy": intr.cy,
+        },
         "position": 0,
         "total": len(frames),
     }

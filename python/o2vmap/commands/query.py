@@ -12,7 +12,7 @@ from o2vmap.commands.common import load_run_for_queries
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``o2vmap query``."""
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="run folder written by 'o2vmap map'")
-    parser.add_argument("text", help="the query, e.g. \"teddy bear\"")
+    parser.add_argument("text", help='the query, e.g. "teddy bear"')
     parser.add_argument("--top-k", type=int, default=5, metavar="K", help="instances to list (default 5)")
     parser.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
 
