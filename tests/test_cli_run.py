@@ -248,3 +248,19 @@ def test_bad_arguments_exit_nonzero(
     with pytest.raises(SystemExit) as exc:  # argparse: --frame or --pose is required
         cli.main(["render", str(run_dir), "--out", str(tmp_path / "a.png")])
     assert exc.value.code == 2
+
+
+def test_config_file_and_overrides(tmp_path: Path) -> None:
+    from o2vmap.io.config_file import build_config
+
+    toml = tmp_path / "c.toml"
+    toml.write_text('semantic_every = 3\n[field.optim]\niters_per_frame = 5\n[perception]\nsegmenter = "gt"\n')
+    config = build_config("cpu", toml, ["field.optim.iters_per_frame=7", "query.segment_rule=both"])
+    assert config.semantic_every == 3 and config.perception.segmenter == "gt"
+    assert config.field.optim.iters_per_frame == 7 and config.query.segment_rule == "both"
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"field": {"optim": {"itres_per_frame": 1}}}')
+    with pytest.raises(ValueError, match="field.optim.itres_per_frame"):
+        build_config(None, bad)
+    with pytest.raises(ValueError, match="ablation"):
+        build_config(None, None, ["ablation=nope"])
