@@ -109,6 +109,10 @@ class OptimConfig:
     """Learning rate of the corner feature tables."""
     lr_decoders: float = 0.005
     """Learning rate of the decoders (and of the encoding, if learnable)."""
+    row_adam: bool = True
+    """True: the tables are optimised by :class:`o2vmap.field.rows.RowAdam` on the rows each step touches
+    (lazy Adam, cost independent of the map size); False: plain ``torch.optim.Adam`` over the whole tables
+    (every row's moments decay and it keeps moving on momentum each step)."""
     lambda_color: float = 0.2
     """lambda_c: weight of the color term of the loss."""
     keyframe_every: int = 5

@@ -42,7 +42,7 @@ class MLPDecoder(torch.nn.Module):
         for i, layer in enumerate(self.layers):
             if i in self.skips:
                 h = torch.cat([h, x], dim=-1)
-            h = torch.relu(layer(h))
+            h = torch.relu_(layer(h))
         return self.output(h)
 
 

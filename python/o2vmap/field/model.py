@@ -10,7 +10,7 @@ import torch
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.decoders import ColorDecoder, OccupancyDecoder
 from o2vmap.field.encoding import make_encoding
-from o2vmap.field.tables import CornerTables
+from o2vmap.field.tables import CornerTables, TableRows
 
 
 class NeuralField(torch.nn.Module):
@@ -61,11 +61,14 @@ class NeuralField(torch.nn.Module):
             torch.from_numpy(valid).to(dev),
         )
 
-    def encode(self, points: torch.Tensor) -> EncodedPoints:
+    def encode(self, points: torch.Tensor, track_rows: bool = False) -> EncodedPoints:
         """Look up and interpolate the corner features of ``(P, 3)`` world points and encode them.
 
         Args:
             points: World points on any device (moved to the field's device).
+            track_rows: Interpolate from a gathered copy of the touched table rows (``EncodedPoints.rows``)
+                instead of the tables, so that an optimiser can update just those rows
+                (:class:`o2vmap.field.rows.RowAdam`); the tables then get no gradient.
 
         Returns:
             The points inside allocated voxels with their features and encodings.
@@ -80,8 +83,14 @@ class NeuralField(torch.nn.Module):
         self.sync_tables()
         ids, weights, valid = self.lookup(points)
         idx = torch.nonzero(valid, as_tuple=True)[0]
-        geo, colf = self.tables.interpolate(ids[idx], weights[idx])
-        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]))
+        ids, weights = ids[idx], weights[idx]
+        rows = None
+        if track_rows:
+            rows = self.tables.gather(ids)
+            geo, colf = self.tables.interpolate_rows(rows, weights)
+        else:
+            geo, colf = self.tables.interpolate(ids, weights)
+        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]), rows)
 
     def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
         """Occupancy ``(P,)`` in [0, 1] of encoded points (0 outside allocated voxels)."""
@@ -136,3 +145,5 @@ class EncodedPoints:
     """``(V, feature_dim)`` interpolated phi_c."""
     encoding: torch.Tensor
     """``(V, E)`` positional encodings."""
+    rows: TableRows | None = None
+    """The gathered table rows the features came from (``encode(..., track_rows=True)``), else None."""

@@ -11,6 +11,7 @@ import torch
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.model import NeuralField
 from o2vmap.field.sampling import check_intrinsics, pixel_rays, sample_rays
+from o2vmap.field.tables import TableRows
 
 
 def ray_weights(occupancy: torch.Tensor) -> torch.Tensor:
@@ -43,6 +44,8 @@ class RayRender:
     """``(R, S)`` the weights w_i."""
     t: torch.Tensor
     """``(R, S)`` sample positions along the rays."""
+    rows: TableRows | None = None
+    """The gathered table rows (``render_samples(..., track_rows=True)``), else None."""
 
 
 def render_samples(
@@ -53,6 +56,7 @@ def render_samples(
     valid: torch.Tensor,
     need_color: bool = True,
     color_min_weight: float = 0.0,
+    track_rows: bool = False,
 ) -> RayRender:
     """Render rays from given samples, one batched field pass over all valid samples.
 
@@ -65,6 +69,8 @@ def render_samples(
         need_color: Whether to run the color decoder.
         color_min_weight: Decode color only at samples whose (detached) weight exceeds this; the others count
             as color 0 (their share of I is below ``color_min_weight`` each). 0 = every valid sample.
+        track_rows: Differentiate through a gathered copy of the touched table rows (``RayRender.rows``)
+            instead of the tables (see :meth:`NeuralField.encode`).
 
     Returns:
         The rendered depth, color, accumulation and weights.
@@ -82,7 +88,7 @@ def render_samples(
         )
     idx = torch.nonzero(valid.reshape(-1), as_tuple=True)[0]
     pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3)[idx]
-    enc = field.encode(pts)
+    enc = field.encode(pts, track_rows=track_rows)
     occ_v = field.decode_occupancy(enc)
     occ = t.new_zeros(r * s).index_put((idx,), occ_v).reshape(r, s)
     w = ray_weights(occ)
@@ -100,6 +106,7 @@ def render_samples(
         accumulation=w.sum(dim=1),
         weights=w,
         t=t,
+        rows=enc.rows,
     )
 
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from o2vmap.field.config import TableConfig
+from o2vmap.field.rows import touched_rows, weighted_row_sum
 
 _ROW_SEED_STRIDE = 1_000_003
 
@@ -114,10 +117,59 @@ class CornerTables(torch.nn.Module):
                 f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity}  (call grow first)"
             )
         w = weights.to(self.geometry.dtype)
-        # one embedding_bag over both tables: weighted sum of 8 rows without materialising (P, 8, C)
-        both = torch.cat([self.geometry, self.color], dim=1)
-        out = torch.nn.functional.embedding_bag(ids, both, per_sample_weights=w, mode="sum")
+        # weighted sums of 8 rows without materialising (P, 8, C); the backward scatters (no sort)
+        return weighted_row_sum(self.geometry, ids, w), weighted_row_sum(self.color, ids, w)
+
+    def gather(self, corner_ids: torch.Tensor) -> TableRows:
+        """Copy the rows that ``corner_ids`` touch into a small leaf tensor, for a row-subset optimiser step.
+
+        Args:
+            corner_ids: ``(P, 8)`` int64 corner ids (all valid).
+
+        Returns:
+            The touched rows, the ids renumbered into them and a ``(U, 2 feature_dim)`` leaf
+            ``[phi_d | phi_c]`` that requires grad.
+        """
+        ids = corner_ids.clamp_min(0)
+        if ids.numel() and int(ids.max()) >= self.capacity:
+            raise ValueError(
+                f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity}  (call grow first)"
+            )
+        rows, local = touched_rows(ids, self.capacity)
+        leaf = torch.cat([self.geometry.detach()[rows], self.color.detach()[rows]], dim=1).requires_grad_(True)
+        return TableRows(rows, local, leaf)
+
+    def interpolate_rows(self, table_rows: TableRows, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like :meth:`interpolate`, from gathered rows (gradients land in ``table_rows.values``).
+
+        Args:
+            table_rows: From :meth:`gather` on the same corner ids.
+            weights: ``(P, 8)`` trilinear weights.
+
+        Returns:
+            ``(phi_d (P, feature_dim), phi_c (P, feature_dim))``.
+        """
+        out = weighted_row_sum(table_rows.values, table_rows.local, weights.to(table_rows.values.dtype))
         return out[:, : self.feature_dim], out[:, self.feature_dim :]
+
+
+@dataclass
+class TableRows:
+    """Rows of the tables gathered for one optimisation step."""
+
+    rows: torch.Tensor
+    """``(U,)`` ascending int64 row ids."""
+    local: torch.Tensor
+    """``(P, 8)`` the points' corner ids renumbered into ``rows``."""
+    values: torch.Tensor
+    """``(U, 2 feature_dim)`` leaf copy ``[phi_d | phi_c]`` of those rows (requires grad)."""
+
+    def grads(self, feature_dim: int) -> list[torch.Tensor]:
+        """``[d phi_d, d phi_c]`` of the rows after backward (zeros when nothing reached them)."""
+        g = self.values.grad
+        if g is None:
+            g = torch.zeros_like(self.values)
+        return [g[:, :feature_dim], g[:, feature_dim:]]
 
 
 def _move_param_state(optimizer: torch.optim.Optimizer, old: torch.Tensor, new: torch.Tensor) -> None:

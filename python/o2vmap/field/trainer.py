@@ -13,6 +13,7 @@ from o2vmap.field.config import FieldConfig
 from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
 from o2vmap.field.rendering import ImageRender, render, render_samples
+from o2vmap.field.rows import RowAdam
 from o2vmap.field.sampling import check_intrinsics, check_pose, pixel_rays, sample_rays
 
 
@@ -96,15 +97,19 @@ class FieldTrainer:
         self.voxel_map = voxel_map
         self.field = NeuralField(voxel_map, self.config)
         oc = self.config.optim
-        self.optimizer = torch.optim.Adam(
-            [
-                {"params": list(self.field.tables.parameters()), "lr": oc.lr_tables},
-                {
-                    "params": [p for n, p in self.field.named_parameters() if not n.startswith("tables.")],
-                    "lr": oc.lr_decoders,
-                },
-            ]
-        )
+        decoder_params = [p for n, p in self.field.named_parameters() if not n.startswith("tables.")]
+        self.table_optimizer: RowAdam | None = None
+        if oc.row_adam:
+            # tables: Adam on the rows each step touches; decoders: torch Adam
+            self.table_optimizer = RowAdam(oc.lr_tables)
+            self.optimizer = torch.optim.Adam(decoder_params, lr=oc.lr_decoders)
+        else:
+            self.optimizer = torch.optim.Adam(
+                [
+                    {"params": list(self.field.tables.parameters()), "lr": oc.lr_tables},
+                    {"params": decoder_params, "lr": oc.lr_decoders},
+                ]
+            )
         self.keyframes: list[_Keyframe] = []
         self.frames_seen = 0
         self.total_iterations = 0
@@ -140,7 +145,7 @@ class FieldTrainer:
         oc = self.config.optim
         index = self.frames_seen
         new_vox = self._allocate(kf)
-        self.field.sync_tables(self.optimizer)
+        self.field.sync_tables(None if self.table_optimizer is not None else self.optimizer)
         is_key = index % max(1, oc.keyframe_every) == 0
         if iterations is None:
             iterations = oc.first_frame_iters if index == 0 else oc.iters_per_frame
@@ -251,6 +256,7 @@ class FieldTrainer:
             torch.from_numpy(t),
             torch.from_numpy(valid),
             color_min_weight=sc.color_min_weight,
+            track_rows=self.table_optimizer is not None,
         )
         dev = self.field.device
         loss, parts = mapping_loss(
@@ -263,4 +269,9 @@ class FieldTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.table_optimizer is not None and out.rows is not None:
+            tables = self.field.tables
+            self.table_optimizer.step(
+                [tables.geometry, tables.color], out.rows.rows, out.rows.grads(tables.feature_dim)
+            )
         return parts

@@ -91,3 +91,8 @@ def ray_weights_reference(occupancy: torch.Tensor) -> torch.Tensor:
             out[r, i] = occupancy[r, i] * trans
             trans = trans * (1.0 - occupancy[r, i])
     return out
+
+
+def interpolate_reference(table: torch.Tensor, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``out[p] = sum_k weights[p, k] * table[ids[p, k]]`` by plain gathering (autograd through indexing)."""
+    return (table[ids] * weights[..., None].to(table.dtype)).sum(dim=1)

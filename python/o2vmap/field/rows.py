@@ -1,0 +1,180 @@
+"""Fast paths of the corner tables: trilinear row sums with a scatter backward, and Adam on touched rows only.
+
+An optimisation step touches only the corners of the voxels its samples fall in (a few thousand of the map's
+rows), so the trainer gathers those rows into a small leaf tensor, differentiates through it, and updates
+just those rows with :class:`RowAdam` (each row its own Adam, stepped only when touched). Plain references:
+``torch.nn.functional.embedding_bag`` for :func:`weighted_row_sum` and ``torch.optim.Adam`` on the same rows
+for :class:`RowAdam` (see ``tests/test_field_rows.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def _group_by_row(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions of ``ids`` (flattened) sorted by id (stable), and each row's start offset in that order."""
+    flat = ids.reshape(-1)
+    if flat.device.type == "cpu" and num_rows <= 65536:
+        # numpy's stable sort of 16-bit keys is a radix sort: ~5x faster than torch.argsort here
+        order = torch.from_numpy(np.argsort(flat.numpy().astype(np.uint16), kind="stable"))
+    else:
+        order = torch.argsort(flat, stable=True)
+    counts = torch.bincount(flat, minlength=num_rows)
+    offsets = torch.zeros(num_rows, dtype=torch.long, device=flat.device)
+    offsets[1:] = torch.cumsum(counts, 0)[:-1]
+    return order, offsets
+
+
+class _WeightedRowSum(torch.autograd.Function):
+    """``out[p] = sum_k weights[p, k] * table[ids[p, k]]``.
+
+    Forward and backward are both ``embedding_bag`` sums: the backward groups the (point, corner) pairs by
+    row (a radix sort of the ids) and sums ``weights * grad`` of each row's points, which is several times
+    cheaper than ``embedding_bag``'s own backward (a comparison sort plus dense accumulation) or
+    ``index_add_``.
+    """
+
+    @staticmethod
+    def forward(ctx: object, table: torch.Tensor, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Weighted sum of ``ids.shape[1]`` rows per output row."""
+        ctx.save_for_backward(ids, weights)
+        ctx.num_rows = table.shape[0]
+        return torch.nn.functional.embedding_bag(ids, table, per_sample_weights=weights, mode="sum")
+
+    @staticmethod
+    def backward(ctx: object, grad: torch.Tensor) -> tuple[torch.Tensor | None, None, None]:
+        """Gradient of the table only (ids and weights get none)."""
+        if not ctx.needs_input_grad[0]:
+            return None, None, None
+        ids, weights = ctx.saved_tensors
+        order, offsets = _group_by_row(ids, ctx.num_rows)
+        out = torch.nn.functional.embedding_bag(
+            order // ids.shape[1],
+            grad.contiguous(),
+            offsets=offsets,
+            per_sample_weights=weights.reshape(-1)[order],
+            mode="sum",
+        )
+        return out, None, None
+
+
+def weighted_row_sum(table: torch.Tensor, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Trilinear-style weighted sums of table rows, differentiable in ``table``.
+
+    Args:
+        table: ``(N, C)`` rows.
+        ids: ``(P, K)`` int64 row ids in ``[0, N)``.
+        weights: ``(P, K)`` weights (same dtype as ``table``; not differentiated).
+
+    Returns:
+        ``(P, C)`` with ``out[p] = sum_k weights[p, k] * table[ids[p, k]]``.
+    """
+    if ids.ndim != 2 or weights.shape != ids.shape:
+        raise ValueError(f"ids, weights: expected equal (P, K) shapes, got {tuple(ids.shape)}, {tuple(weights.shape)}")
+    if ids.shape[0] == 0:
+        return table.new_zeros(0, table.shape[1]) + table.sum() * 0.0
+    return _WeightedRowSum.apply(table, ids, weights.to(table.dtype).detach())
+
+
+def touched_rows(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The distinct rows referenced by ``ids`` and ``ids`` renumbered into them, without sorting.
+
+    Args:
+        ids: ``(P, K)`` int64 row ids in ``[0, num_rows)``.
+        num_rows: Number of rows of the table.
+
+    Returns:
+        ``(rows (U,) ascending int64, local (P, K) int64)`` with ``rows[local] == ids``.
+    """
+    mark = torch.zeros(num_rows, dtype=torch.bool, device=ids.device)
+    mark[ids.reshape(-1)] = True
+    rows = torch.nonzero(mark, as_tuple=True)[0]
+    remap = torch.empty(num_rows, dtype=torch.long, device=ids.device)
+    remap[rows] = torch.arange(rows.numel(), device=ids.device)
+    return rows, remap[ids]
+
+
+class RowAdam:
+    """Adam over the rows of growable tables, updating only the rows a step touched.
+
+    Every row is its own Adam (moments and step count): a step with gradients for rows ``R`` applies
+    exactly ``torch.optim.Adam``'s update (no weight decay, no amsgrad) to those rows and leaves all other
+    rows and their moments unchanged (lazy Adam: untouched rows do not coast on their momentum). New rows
+    start with zero moments and step 0, so their first updates get full bias correction.
+    State grows on demand to the tables' capacity.
+
+    Example:
+        >>> opt = RowAdam(lr=0.01)
+        >>> table = torch.zeros(10, 4)
+        >>> opt.step([table], torch.tensor([2, 5]), [torch.ones(2, 4)])
+        >>> bool(table[2, 0] < 0) and bool(table[0, 0] == 0)
+        True
+    """
+
+    def __init__(self, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        """Set the hyper-parameters.
+
+        Args:
+            lr: Learning rate.
+            betas: Adam's (beta1, beta2).
+            eps: Adam's epsilon (added to the bias-corrected root of the second moment).
+        """
+        if lr <= 0:
+            raise ValueError(f"lr: expected > 0, got {lr}")
+        self.lr = float(lr)
+        self.betas = (float(betas[0]), float(betas[1]))
+        self.eps = float(eps)
+        self.exp_avg: list[torch.Tensor] = []
+        self.exp_avg_sq: list[torch.Tensor] = []
+        self.steps: torch.Tensor | None = None
+
+    def _ensure(self, params: list[torch.Tensor]) -> None:
+        """Allocate or zero-pad the state to the tables' current shapes."""
+        n = int(params[0].shape[0])
+        if not self.exp_avg:
+            self.exp_avg = [torch.zeros_like(p, memory_format=torch.contiguous_format).detach() for p in params]
+            self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.contiguous_format).detach() for p in params]
+            self.steps = torch.zeros(n, dtype=torch.int64, device=params[0].device)
+            return
+        if len(params) != len(self.exp_avg):
+            raise ValueError(f"params: expected {len(self.exp_avg)} tables, got {len(params)}")
+        old = int(self.steps.shape[0])
+        if n < old:
+            raise ValueError(f"params: tables shrank from {old} to {n} rows")
+        if n > old:
+            for states in (self.exp_avg, self.exp_avg_sq):
+                for i, s in enumerate(states):
+                    states[i] = torch.cat([s, s.new_zeros(n - old, *s.shape[1:])])
+            self.steps = torch.cat([self.steps, self.steps.new_zeros(n - old)])
+
+    @torch.no_grad()
+    def step(self, params: list[torch.Tensor], rows: torch.Tensor, grads: list[torch.Tensor]) -> None:
+        """Apply one Adam update to ``rows`` of every table.
+
+        Args:
+            params: The tables (same number of rows each), updated in place.
+            rows: ``(U,)`` distinct int64 row ids.
+            grads: Per table, ``(U, C)`` gradients of those rows.
+        """
+        if len(params) != len(grads):
+            raise ValueError(f"grads: expected one per table ({len(params)}), got {len(grads)}")
+        self._ensure(params)
+        if rows.numel() == 0:
+            return
+        b1, b2 = self.betas
+        step = self.steps[rows] + 1
+        self.steps[rows] = step
+        sf = step.to(torch.float64)
+        bc1 = (1.0 - b1**sf).to(params[0].dtype)[:, None]
+        bc2_sqrt = (1.0 - b2**sf).sqrt().to(params[0].dtype)[:, None]
+        for p, g, m_all, v_all in zip(params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
+            if g.shape != (rows.shape[0], p.shape[1]):
+                raise ValueError(f"grads: expected shape {(rows.shape[0], p.shape[1])}, got {tuple(g.shape)}")
+            m = m_all[rows].lerp_(g, 1.0 - b1)
+            v = v_all[rows].mul_(b2).addcmul_(g, g, value=1.0 - b2)
+            m_all[rows] = m
+            v_all[rows] = v
+            denom = (v.sqrt() / bc2_sqrt).add_(self.eps)
+            p[rows] = p[rows] - self.lr / bc1 * m / denom
