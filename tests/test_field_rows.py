@@ -115,3 +115,21 @@ def test_row_adam_grows_with_the_tables():
         RowAdam(lr=0.0)
     with pytest.raises(ValueError, match="grads"):
         opt.step([bigger], torch.tensor([1]), [])
+
+
+@pytest.mark.parametrize("skips", [(2,), (), (1, 3)])
+def test_decoder_forward_parts_matches_concatenated_forward(skips):
+    from o2vmap.field.config import DecoderConfig
+    from o2vmap.field.decoders import MLPDecoder
+
+    torch.manual_seed(0)
+    dec = MLPDecoder(10, 3, DecoderConfig(hidden_dim=8, num_layers=4, skips=skips))
+    feature = torch.randn(20, 6, requires_grad=True)
+    encoding = torch.randn(20, 4)
+    ref = dec(torch.cat([feature, encoding], dim=-1))
+    g_ref = torch.autograd.grad(ref.square().sum(), [feature, *dec.parameters()])
+    out = dec.forward_parts(feature, encoding)
+    g_out = torch.autograd.grad(out.square().sum(), [feature, *dec.parameters()])
+    torch.testing.assert_close(out, ref)
+    for a, b in zip(g_out, g_ref, strict=True):
+        torch.testing.assert_close(a, b)

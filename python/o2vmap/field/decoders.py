@@ -45,6 +45,36 @@ class MLPDecoder(torch.nn.Module):
             h = torch.relu_(layer(h))
         return self.output(h)
 
+    def forward_parts(self, feature: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` of ``cat([feature, encoding])`` without concatenating.
+
+        The input and skip layers apply their weight's column blocks to each part separately, so no
+        ``(P, in_dim)`` copies are made and no gradient is computed for ``encoding`` (a fixed function of p).
+
+        Args:
+            feature: ``(P, F)`` interpolated feature (differentiated).
+            encoding: ``(P, in_dim - F)`` positional encoding (not differentiated).
+
+        Returns:
+            ``(P, out_dim)`` logits, equal to ``forward(cat([feature, encoding], -1))``.
+        """
+        nf = feature.shape[1]
+        enc = encoding.detach()
+        h = feature
+        for i, layer in enumerate(self.layers):
+            w = layer.weight
+            if i == 0 or i in self.skips:
+                lead = 0 if i == 0 else h.shape[1]
+                out = torch.nn.functional.linear(feature, w[:, lead : lead + nf], layer.bias)
+                if enc.shape[1]:
+                    out = out + torch.nn.functional.linear(enc, w[:, lead + nf :])
+                if i:
+                    out = out + torch.nn.functional.linear(h, w[:, :lead])
+                h = torch.relu_(out)
+            else:
+                h = torch.relu_(layer(h))
+        return self.output(h)
+
 
 class OccupancyDecoder(MLPDecoder):
     """f_d: interpolated geometry feature + encoding -> occupancy in [0, 1] (sigmoid)."""
@@ -59,6 +89,10 @@ class OccupancyDecoder(MLPDecoder):
         """Return ``(P,)`` occupancies in [0, 1]."""
         return torch.sigmoid(super().forward(x)).squeeze(-1)
 
+    def decode(self, feature: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
+        """``(P,)`` occupancies of ``cat([feature, encoding])`` (see :meth:`MLPDecoder.forward_parts`)."""
+        return torch.sigmoid(self.forward_parts(feature, encoding)).squeeze(-1)
+
 
 class ColorDecoder(MLPDecoder):
     """f_c: interpolated color feature + encoding -> RGB in [0, 1] (sigmoid)."""
@@ -70,3 +104,7 @@ class ColorDecoder(MLPDecoder):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Return ``(P, 3)`` colors in [0, 1]."""
         return torch.sigmoid(super().forward(x))
+
+    def decode(self, feature: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
+        """``(P, 3)`` colors of ``cat([feature, encoding])`` (see :meth:`MLPDecoder.forward_parts`)."""
+        return torch.sigmoid(self.forward_parts(feature, encoding))

@@ -97,7 +97,7 @@ class NeuralField(torch.nn.Module):
         occ = enc.geometry.new_zeros(enc.num_points)
         if enc.index.numel() == 0:
             return occ
-        return occ.index_put((enc.index,), self.occupancy(torch.cat([enc.geometry, enc.encoding], dim=-1)))
+        return occ.index_put((enc.index,), self.occupancy.decode(enc.geometry, enc.encoding))
 
     def decode_color(self, enc: EncodedPoints, subset: torch.Tensor | None = None) -> torch.Tensor:
         """Color ``(P, 3)`` in [0, 1] of encoded points (0 outside allocated voxels or outside ``subset``).
@@ -113,7 +113,7 @@ class NeuralField(torch.nn.Module):
             idx, cf, pe = idx[subset], cf[subset], pe[subset]
         if idx.numel() == 0:
             return col
-        return col.index_put((idx,), self.color(torch.cat([cf, pe], dim=-1)))
+        return col.index_put((idx,), self.color.decode(cf, pe))
 
     def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy ``(P,)`` and color ``(P, 3)`` at ``(P, 3)`` world points, in one batched pass.
