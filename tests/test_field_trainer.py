@@ -129,3 +129,36 @@ def test_datasets_frame_is_accepted():
     )
     tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), FieldConfig())
     assert tr.step(frame, iterations=1).new_voxels > 0
+
+
+def test_render_normalisation_divides_by_accumulation(plane_trainer):
+    import copy
+
+    from o2vmap.field.rendering import render
+
+    pose = _frame(0.1).pose
+    raw_cfg = copy.deepcopy(plane_trainer.config)
+    raw_cfg.render.normalize = False
+    raw = render(plane_trainer.field, pose, K, W, H, raw_cfg)
+    norm = plane_trainer.render(pose, K, W, H)
+    hit = raw.accumulation > plane_trainer.config.render.min_accumulation
+    np.testing.assert_allclose(norm.depth[hit], raw.depth[hit] / raw.accumulation[hit], rtol=1e-5)
+    np.testing.assert_allclose(norm.color[hit], raw.color[hit] / raw.accumulation[hit, None], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(norm.depth[~hit], raw.depth[~hit])
+    np.testing.assert_array_equal(norm.accumulation, raw.accumulation)
+
+
+@pytest.mark.parametrize(("row_adam", "color_uses_geometry"), [(False, True), (True, False)])
+def test_trainer_variants_fit_the_plane(row_adam, color_uses_geometry):
+    cfg = FieldConfig(seed=1)
+    cfg.sampling.num_rays = 128
+    cfg.optim.row_adam = row_adam
+    cfg.decoder.color_uses_geometry = color_uses_geometry
+    tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+    assert (tr.table_optimizer is not None) == row_adam
+    first = tr.step(_frame(0.0), iterations=40)
+    for i in range(1, 4):
+        tr.step(_frame(0.02 * i), iterations=8)
+    assert first.depth_loss < 0.01
+    view = tr.render(_frame(0.03).pose, K, W // 2, H // 2)
+    assert np.median(np.abs(view.depth - PLANE_Z)) < 0.1

@@ -52,6 +52,9 @@ class DecoderConfig:
     """Number of hidden layers (each Linear + ReLU)."""
     skips: tuple[int, ...] = (2,)
     """Hidden layers whose input is concatenated with the decoder input (feature + encoding) again."""
+    color_uses_geometry: bool = True
+    """True: f_c also reads the interpolated geometry feature phi_d (input = [phi_c, phi_d, encoding], as the
+    shared-feature decoders of ConvONet); the color loss then also shapes phi_d. False: [phi_c, encoding]."""
     occupancy_bias: float = -2.0
     """Initial bias of the occupancy output logit (sigmoid(-2) ~ 0.12: space starts mostly empty)."""
 
@@ -93,6 +96,12 @@ class RenderConfig:
     pass only."""
     chunk_rays: int = 8192
     """Rays per chunk (bounds memory at any resolution)."""
+    normalize: bool = True
+    """True: where a pixel's accumulated weight A exceeds ``min_accumulation``, the rendered depth and color
+    are D / A and I / A (the expectation given that the ray hits a surface; on trained rays A ~ 1, elsewhere
+    it removes the bias of D towards 0); False: the raw sums D and I. Training always uses the raw sums."""
+    min_accumulation: float = 0.3
+    """Pixels with A at or below this keep the raw D and I when ``normalize`` is True."""
     keep_samples: int = 4
     """Per pixel, how many highest-weight samples (points, t, weights) are returned for semantic rendering."""
 
@@ -105,9 +114,9 @@ class OptimConfig:
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
     first_frame_iters: int = 30
     """Adam steps on the very first frame (the map starts empty)."""
-    lr_tables: float = 0.02
+    lr_tables: float = 0.1
     """Learning rate of the corner feature tables."""
-    lr_decoders: float = 0.005
+    lr_decoders: float = 0.01
     """Learning rate of the decoders (and of the encoding, if learnable)."""
     row_adam: bool = True
     """True: the tables are optimised by :class:`o2vmap.field.rows.RowAdam` on the rows each step touches

@@ -43,7 +43,8 @@ class NeuralField(torch.nn.Module):
         with torch.random.fork_rng(devices=[]):  # seeded decoder init without touching the global RNG
             torch.manual_seed(self.config.seed + 1)
             self.occupancy = OccupancyDecoder(in_dim, self.config.decoder)
-            self.color = ColorDecoder(in_dim, self.config.decoder)
+            color_in = in_dim + (self.config.tables.feature_dim if self.config.decoder.color_uses_geometry else 0)
+            self.color = ColorDecoder(color_in, self.config.decoder)
         self.to(self.device)
 
     def sync_tables(self, optimizer: torch.optim.Optimizer | None = None) -> bool:
@@ -109,6 +110,8 @@ class NeuralField(torch.nn.Module):
         """
         col = enc.color.new_zeros(enc.num_points, 3)
         idx, cf, pe = enc.index, enc.color, enc.encoding
+        if self.config.decoder.color_uses_geometry:
+            cf = torch.cat([cf, enc.geometry], dim=-1)
         if subset is not None:
             idx, cf, pe = idx[subset], cf[subset], pe[subset]
         if idx.numel() == 0:

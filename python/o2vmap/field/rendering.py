@@ -115,9 +115,9 @@ class ImageRender:
     """A rendered view (numpy, on the CPU)."""
 
     depth: npt.NDArray[np.float32]
-    """``(H, W)`` z-depth in meters."""
+    """``(H, W)`` z-depth in meters (D / A where normalised, see ``RenderConfig.normalize``)."""
     color: npt.NDArray[np.float32]
-    """``(H, W, 3)`` RGB in [0, 1]."""
+    """``(H, W, 3)`` RGB in [0, 1] (I / A where normalised)."""
     accumulation: npt.NDArray[np.float32]
     """``(H, W)`` accumulated weight (0: the ray met nothing)."""
     sample_points: npt.NDArray[np.float32]
@@ -229,9 +229,14 @@ def render(
     for c, s in enumerate(range(0, n, chunk)):
         e = min(n, s + chunk)
         out = render_rays(field, origins[s:e], dirs[s:e], cfg, seed=cfg.seed + 7919 * c)
-        depth[s:e] = out.depth.cpu().numpy()
-        color[s:e] = out.color.cpu().numpy()
-        acc[s:e] = out.accumulation.cpu().numpy()
+        d_c, c_c, a_c = out.depth, out.color, out.accumulation
+        if cfg.render.normalize:
+            hit = a_c > cfg.render.min_accumulation
+            inv = torch.where(hit, 1.0 / a_c.clamp_min(1e-12), torch.ones_like(a_c))
+            d_c, c_c = d_c * inv, c_c * inv[:, None]
+        depth[s:e] = d_c.cpu().numpy()
+        color[s:e] = c_c.cpu().numpy()
+        acc[s:e] = a_c.cpu().numpy()
         k = min(keep, out.weights.shape[1])
         top = torch.topk(out.weights, k, dim=1).indices.sort(dim=1).values
         s_t[s:e, :k] = torch.gather(out.t, 1, top).cpu().numpy()

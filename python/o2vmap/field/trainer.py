@@ -27,6 +27,8 @@ class _Keyframe:
     v: npt.NDArray[np.float32]
     depth: npt.NDArray[np.float32]
     rgb: npt.NDArray[np.float32]
+    alloc: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
+    """(u, v, depth) of the valid pixels on the allocation stride grid (dropped after allocation)."""
 
 
 @dataclass
@@ -187,21 +189,31 @@ class FieldTrainer:
         c = np.asarray(rgb)
         if c.shape != (*d.shape, 3):
             raise ValueError(f"rgb: expected shape {(*d.shape, 3)} to match depth, got {c.shape}")
-        c = c.astype(np.float32) / 255.0 if c.dtype == np.uint8 else c.astype(np.float32)
         ok = np.isfinite(d) & (d > self.config.sampling.near) & (d < self.config.sampling.far)
-        if not ok.any():
+        flat = np.flatnonzero(ok)
+        if flat.size == 0:
             raise ValueError("depth: the frame has no valid depth pixel (empty frame)")
-        v, u = np.nonzero(ok)
-        return _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), d[v, u], c[v, u])
+        v, u = np.divmod(flat, d.shape[1])
+        # convert only the kept pixels (not the whole image) to float
+        col = c.reshape(-1, 3)[flat]
+        col = col.astype(np.float32) / 255.0 if c.dtype == np.uint8 else col.astype(np.float32)
+        stride = max(1, self.config.optim.allocate_stride)
+        kf = _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), d.reshape(-1)[flat], col)
+        # the allocation subset: valid pixels on the stride grid, in row-major order
+        gv, gu = np.nonzero(ok[::stride, ::stride])
+        gv, gu = gv * stride, gu * stride
+        kf.alloc = (gu.astype(np.float32), gv.astype(np.float32), d[gv, gu])
+        return kf
 
     def _allocate(self, kf: _Keyframe) -> int:
         """Allocate base voxels at the back-projected depth (every allocate_stride-th pixel in u and v)."""
-        stride = max(1, self.config.optim.allocate_stride)
-        sel = (kf.u.astype(np.int64) % stride == 0) & (kf.v.astype(np.int64) % stride == 0)
-        if not sel.any():
-            sel[:] = True
-        o, d = pixel_rays(kf.pose, kf.K, kf.u[sel], kf.v[sel])
-        pts = o + d * kf.depth[sel, None]
+        if kf.alloc is not None and kf.alloc[0].size:
+            gu, gv, depth = kf.alloc
+        else:  # no valid pixel on the stride grid: use them all
+            gu, gv, depth = kf.u, kf.v, kf.depth
+        kf.alloc = None  # not needed once allocated (keyframes stay lean)
+        o, dr = pixel_rays(kf.pose, kf.K, gu, gv)
+        pts = o + dr * depth[:, None]
         return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32)))
 
     def _batch(self, kf: _Keyframe, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
