@@ -15,7 +15,11 @@ surface counts
 integrated from
   the same mapped frames, its marching-cubes mesh ray cast at the same pixels;
 - ``mapping_fps``: mapped frames / seconds inside ``FieldTrainer.step`` (frame decoding excluded);
-  ``iters_per_s``: Adam steps / the same seconds.
+  ``iters_per_s``: Adam steps / the same seconds;
+- ``mapping_fps_cpu``, ``iters_per_s_cpu``: the same per second of this process's CPU time (what the rates
+  would be on an unshared core; wall-clock rates on a shared machine depend on the other load);
+- ``depth_l1_both_m``, ``tsdf_depth_l1_both_m``: depth L1 of field and TSDF on the pixels where both render a
+  surface (with the TSDF peer only).
 
 Prints one JSON object with ``--json`` (details go to stderr).
 """
@@ -198,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
         "psnr_db": float(np.mean(psnrs)),
         "tsdf_depth_l1_m": None,
         "frames": len(mapped),
+        "mapping_fps_cpu": len(mapped) / step_cpu,
+        "iters_per_s_cpu": iters / step_cpu,
     }
     print(
         f"field: {vmap.num_base_voxels} voxels, {vmap.num_corners} corners, stream wall {wall:.1f} s, "
@@ -222,6 +228,8 @@ def run(args: argparse.Namespace) -> int:
             ok = (gt > 0) & (fd > 0) & (td > 0)
             both_f.append(np.abs(fd[ok] - gt[ok]).mean())
             both_t.append(np.abs(td[ok] - gt[ok]).mean())
+        result["depth_l1_both_m"] = float(np.mean(both_f))
+        result["tsdf_depth_l1_both_m"] = float(np.mean(both_t))
         print(
             f"tsdf: integrate+mesh {tsdf_s:.1f} s, coverage {np.mean(t_cov):.3f}; depth L1 where both have a "
             f"surface: field {np.mean(both_f):.4f} m, tsdf {np.mean(both_t):.4f} m; tsdf mesh color PSNR "

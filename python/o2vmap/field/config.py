@@ -2,12 +2,15 @@
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
 ``iters_per_frame = 6`` Adam steps (30 on the first frame) of ``num_rays = 1024`` rays with 12 stratified +
-8 near-surface samples each; held-out views render in two passes (32 coarse samples, then the training sample
-distribution around the coarse depth). Measured on the 7-Scenes kitchen stream (640x480, every 2nd frame) on
-the 2-core development machine: ~100 ms of single-thread CPU time per Adam step, i.e. ~1.4-1.5 mapped frames per
-second of CPU time; wall-clock rates there were much lower because the cores were shared. To reach 2 FPS on such
-a CPU, ``iters_per_frame = 4`` should do (estimated from the step cost, not measured); on a GPU raise
-``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
+8 near-surface samples each; the tables are stepped by a row-subset Adam (only the corners a step touches, lr 0.1),
+the decoders by Adam (lr 0.01); the color decoder also reads phi_d. Held-out views render in two passes (32 coarse
+samples, then the training sample distribution around the coarse depth) and are normalised by the accumulated
+weight. Measured on the 7-Scenes kitchen stream (640x480, every 2nd of 100 frames) on the shared 2-core
+development machine with one torch thread: ~58 ms of CPU time per Adam step including per-frame work (best of
+three interleaved runs; 76 ms before the row-subset Adam, the radix-grouped table backward and the split decoder
+input layers), and ``o2vmap bench field`` measured 1.9 mapped frames per second of CPU time but only 1.2 per
+second of wall time, because the cores are shared: the 2 FPS wall-clock bar is not met there.
+On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
 from __future__ import annotations
