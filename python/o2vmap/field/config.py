@@ -2,12 +2,15 @@
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
 ``iters_per_frame = 6`` Adam steps (30 on the first frame) of ``num_rays = 1024`` rays with 12 stratified +
-8 near-surface samples each; held-out views render in two passes (32 coarse samples, then the training sample
-distribution around the coarse depth). Measured on the 7-Scenes kitchen stream (640x480, every 2nd frame) on
-the 2-core development machine: ~100 ms of single-thread CPU time per Adam step, i.e. ~1.4-1.5 mapped frames per
-second of CPU time; wall-clock rates there were much lower because the cores were shared. To reach 2 FPS on such
-a CPU, ``iters_per_frame = 4`` should do (estimated from the step cost, not measured); on a GPU raise
-``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
+8 near-surface samples each; the tables are stepped by a row-subset Adam (only the corners a step touches, lr 0.1),
+the decoders by Adam (lr 0.01); the color decoder also reads phi_d. Held-out views render in two passes (32 coarse
+samples, then the training sample distribution around the coarse depth) and are normalised by the accumulated
+weight. Measured on the 7-Scenes kitchen stream (640x480, every 2nd of 100 frames) on the shared 2-core
+development machine with one torch thread: ~58 ms of CPU time per Adam step including per-frame work (best of
+three interleaved runs; 76 ms before the row-subset Adam, the radix-grouped table backward and the split decoder
+input layers), and ``o2vmap bench field`` measured 1.9 mapped frames per second of CPU time but only 1.2 per
+second of wall time, because the cores are shared: the 2 FPS wall-clock bar is not met there.
+On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
 from __future__ import annotations
@@ -52,6 +55,9 @@ class DecoderConfig:
     """Number of hidden layers (each Linear + ReLU)."""
     skips: tuple[int, ...] = (2,)
     """Hidden layers whose input is concatenated with the decoder input (feature + encoding) again."""
+    color_uses_geometry: bool = True
+    """True: f_c also reads the interpolated geometry feature phi_d (input = [phi_c, phi_d, encoding], as the
+    shared-feature decoders of ConvONet); the color loss then also shapes phi_d. False: [phi_c, encoding]."""
     occupancy_bias: float = -2.0
     """Initial bias of the occupancy output logit (sigmoid(-2) ~ 0.12: space starts mostly empty)."""
 
@@ -93,6 +99,12 @@ class RenderConfig:
     pass only."""
     chunk_rays: int = 8192
     """Rays per chunk (bounds memory at any resolution)."""
+    normalize: bool = True
+    """True: where a pixel's accumulated weight A exceeds ``min_accumulation``, the rendered depth and color
+    are D / A and I / A (the expectation given that the ray hits a surface; on trained rays A ~ 1, elsewhere
+    it removes the bias of D towards 0); False: the raw sums D and I. Training always uses the raw sums."""
+    min_accumulation: float = 0.3
+    """Pixels with A at or below this keep the raw D and I when ``normalize`` is True."""
     keep_samples: int = 4
     """Per pixel, how many highest-weight samples (points, t, weights) are returned for semantic rendering."""
 
@@ -105,10 +117,14 @@ class OptimConfig:
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
     first_frame_iters: int = 30
     """Adam steps on the very first frame (the map starts empty)."""
-    lr_tables: float = 0.02
+    lr_tables: float = 0.1
     """Learning rate of the corner feature tables."""
-    lr_decoders: float = 0.005
+    lr_decoders: float = 0.01
     """Learning rate of the decoders (and of the encoding, if learnable)."""
+    row_adam: bool = True
+    """True: the tables are optimised by :class:`o2vmap.field.rows.RowAdam` on the rows each step touches
+    (lazy Adam, cost independent of the map size); False: plain ``torch.optim.Adam`` over the whole tables
+    (every row's moments decay and it keeps moving on momentum each step)."""
     lambda_color: float = 0.2
     """lambda_c: weight of the color term of the loss."""
     keyframe_every: int = 5

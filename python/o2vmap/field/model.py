@@ -10,7 +10,7 @@ import torch
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.decoders import ColorDecoder, OccupancyDecoder
 from o2vmap.field.encoding import make_encoding
-from o2vmap.field.tables import CornerTables
+from o2vmap.field.tables import CornerTables, TableRows
 
 
 class NeuralField(torch.nn.Module):
@@ -43,7 +43,8 @@ class NeuralField(torch.nn.Module):
         with torch.random.fork_rng(devices=[]):  # seeded decoder init without touching the global RNG
             torch.manual_seed(self.config.seed + 1)
             self.occupancy = OccupancyDecoder(in_dim, self.config.decoder)
-            self.color = ColorDecoder(in_dim, self.config.decoder)
+            color_in = in_dim + (self.config.tables.feature_dim if self.config.decoder.color_uses_geometry else 0)
+            self.color = ColorDecoder(color_in, self.config.decoder)
         self.to(self.device)
 
     def sync_tables(self, optimizer: torch.optim.Optimizer | None = None) -> bool:
@@ -61,11 +62,14 @@ class NeuralField(torch.nn.Module):
             torch.from_numpy(valid).to(dev),
         )
 
-    def encode(self, points: torch.Tensor) -> EncodedPoints:
+    def encode(self, points: torch.Tensor, track_rows: bool = False) -> EncodedPoints:
         """Look up and interpolate the corner features of ``(P, 3)`` world points and encode them.
 
         Args:
             points: World points on any device (moved to the field's device).
+            track_rows: Interpolate from a gathered copy of the touched table rows (``EncodedPoints.rows``)
+                instead of the tables, so that an optimiser can update just those rows
+                (:class:`o2vmap.field.rows.RowAdam`); the tables then get no gradient.
 
         Returns:
             The points inside allocated voxels with their features and encodings.
@@ -80,15 +84,21 @@ class NeuralField(torch.nn.Module):
         self.sync_tables()
         ids, weights, valid = self.lookup(points)
         idx = torch.nonzero(valid, as_tuple=True)[0]
-        geo, colf = self.tables.interpolate(ids[idx], weights[idx])
-        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]))
+        ids, weights = ids[idx], weights[idx]
+        rows = None
+        if track_rows:
+            rows = self.tables.gather(ids)
+            geo, colf = self.tables.interpolate_rows(rows, weights)
+        else:
+            geo, colf = self.tables.interpolate(ids, weights)
+        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]), rows)
 
     def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
         """Occupancy ``(P,)`` in [0, 1] of encoded points (0 outside allocated voxels)."""
         occ = enc.geometry.new_zeros(enc.num_points)
         if enc.index.numel() == 0:
             return occ
-        return occ.index_put((enc.index,), self.occupancy(torch.cat([enc.geometry, enc.encoding], dim=-1)))
+        return occ.index_put((enc.index,), self.occupancy.decode(enc.geometry, enc.encoding))
 
     def decode_color(self, enc: EncodedPoints, subset: torch.Tensor | None = None) -> torch.Tensor:
         """Color ``(P, 3)`` in [0, 1] of encoded points (0 outside allocated voxels or outside ``subset``).
@@ -100,11 +110,13 @@ class NeuralField(torch.nn.Module):
         """
         col = enc.color.new_zeros(enc.num_points, 3)
         idx, cf, pe = enc.index, enc.color, enc.encoding
+        if self.config.decoder.color_uses_geometry:
+            cf = torch.cat([cf, enc.geometry], dim=-1)
         if subset is not None:
             idx, cf, pe = idx[subset], cf[subset], pe[subset]
         if idx.numel() == 0:
             return col
-        return col.index_put((idx,), self.color(torch.cat([cf, pe], dim=-1)))
+        return col.index_put((idx,), self.color.decode(cf, pe))
 
     def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy ``(P,)`` and color ``(P, 3)`` at ``(P, 3)`` world points, in one batched pass.
@@ -136,3 +148,5 @@ class EncodedPoints:
     """``(V, feature_dim)`` interpolated phi_c."""
     encoding: torch.Tensor
     """``(V, E)`` positional encodings."""
+    rows: TableRows | None = None
+    """The gathered table rows the features came from (``encode(..., track_rows=True)``), else None."""

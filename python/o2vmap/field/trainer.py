@@ -13,6 +13,7 @@ from o2vmap.field.config import FieldConfig
 from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
 from o2vmap.field.rendering import ImageRender, render, render_samples
+from o2vmap.field.rows import RowAdam
 from o2vmap.field.sampling import check_intrinsics, check_pose, pixel_rays, sample_rays
 
 
@@ -26,6 +27,8 @@ class _Keyframe:
     v: npt.NDArray[np.float32]
     depth: npt.NDArray[np.float32]
     rgb: npt.NDArray[np.float32]
+    alloc: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
+    """(u, v, depth) of the valid pixels on the allocation stride grid (dropped after allocation)."""
 
 
 @dataclass
@@ -96,15 +99,19 @@ class FieldTrainer:
         self.voxel_map = voxel_map
         self.field = NeuralField(voxel_map, self.config)
         oc = self.config.optim
-        self.optimizer = torch.optim.Adam(
-            [
-                {"params": list(self.field.tables.parameters()), "lr": oc.lr_tables},
-                {
-                    "params": [p for n, p in self.field.named_parameters() if not n.startswith("tables.")],
-                    "lr": oc.lr_decoders,
-                },
-            ]
-        )
+        decoder_params = [p for n, p in self.field.named_parameters() if not n.startswith("tables.")]
+        self.table_optimizer: RowAdam | None = None
+        if oc.row_adam:
+            # tables: Adam on the rows each step touches; decoders: torch Adam
+            self.table_optimizer = RowAdam(oc.lr_tables)
+            self.optimizer = torch.optim.Adam(decoder_params, lr=oc.lr_decoders)
+        else:
+            self.optimizer = torch.optim.Adam(
+                [
+                    {"params": list(self.field.tables.parameters()), "lr": oc.lr_tables},
+                    {"params": decoder_params, "lr": oc.lr_decoders},
+                ]
+            )
         self.keyframes: list[_Keyframe] = []
         self.frames_seen = 0
         self.total_iterations = 0
@@ -140,7 +147,7 @@ class FieldTrainer:
         oc = self.config.optim
         index = self.frames_seen
         new_vox = self._allocate(kf)
-        self.field.sync_tables(self.optimizer)
+        self.field.sync_tables(None if self.table_optimizer is not None else self.optimizer)
         is_key = index % max(1, oc.keyframe_every) == 0
         if iterations is None:
             iterations = oc.first_frame_iters if index == 0 else oc.iters_per_frame
@@ -182,21 +189,31 @@ class FieldTrainer:
         c = np.asarray(rgb)
         if c.shape != (*d.shape, 3):
             raise ValueError(f"rgb: expected shape {(*d.shape, 3)} to match depth, got {c.shape}")
-        c = c.astype(np.float32) / 255.0 if c.dtype == np.uint8 else c.astype(np.float32)
         ok = np.isfinite(d) & (d > self.config.sampling.near) & (d < self.config.sampling.far)
-        if not ok.any():
+        flat = np.flatnonzero(ok)
+        if flat.size == 0:
             raise ValueError("depth: the frame has no valid depth pixel (empty frame)")
-        v, u = np.nonzero(ok)
-        return _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), d[v, u], c[v, u])
+        v, u = np.divmod(flat, d.shape[1])
+        # convert only the kept pixels (not the whole image) to float
+        col = c.reshape(-1, 3)[flat]
+        col = col.astype(np.float32) / 255.0 if c.dtype == np.uint8 else col.astype(np.float32)
+        stride = max(1, self.config.optim.allocate_stride)
+        kf = _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), d.reshape(-1)[flat], col)
+        # the allocation subset: valid pixels on the stride grid, in row-major order
+        gv, gu = np.nonzero(ok[::stride, ::stride])
+        gv, gu = gv * stride, gu * stride
+        kf.alloc = (gu.astype(np.float32), gv.astype(np.float32), d[gv, gu])
+        return kf
 
     def _allocate(self, kf: _Keyframe) -> int:
         """Allocate base voxels at the back-projected depth (every allocate_stride-th pixel in u and v)."""
-        stride = max(1, self.config.optim.allocate_stride)
-        sel = (kf.u.astype(np.int64) % stride == 0) & (kf.v.astype(np.int64) % stride == 0)
-        if not sel.any():
-            sel[:] = True
-        o, d = pixel_rays(kf.pose, kf.K, kf.u[sel], kf.v[sel])
-        pts = o + d * kf.depth[sel, None]
+        if kf.alloc is not None and kf.alloc[0].size:
+            gu, gv, depth = kf.alloc
+        else:  # no valid pixel on the stride grid: use them all
+            gu, gv, depth = kf.u, kf.v, kf.depth
+        kf.alloc = None  # not needed once allocated (keyframes stay lean)
+        o, dr = pixel_rays(kf.pose, kf.K, gu, gv)
+        pts = o + dr * depth[:, None]
         return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32)))
 
     def _batch(self, kf: _Keyframe, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
@@ -251,6 +268,7 @@ class FieldTrainer:
             torch.from_numpy(t),
             torch.from_numpy(valid),
             color_min_weight=sc.color_min_weight,
+            track_rows=self.table_optimizer is not None,
         )
         dev = self.field.device
         loss, parts = mapping_loss(
@@ -263,4 +281,9 @@ class FieldTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.table_optimizer is not None and out.rows is not None:
+            tables = self.field.tables
+            self.table_optimizer.step(
+                [tables.geometry, tables.color], out.rows.rows, out.rows.grads(tables.feature_dim)
+            )
         return parts
