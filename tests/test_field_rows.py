@@ -133,3 +133,21 @@ def test_decoder_forward_parts_matches_concatenated_forward(skips):
     torch.testing.assert_close(out, ref)
     for a, b in zip(g_out, g_ref, strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_row_adam_state_round_trips_and_continues_identically():
+    torch.manual_seed(0)
+    a, b = torch.randn(6, 3), None
+    opt = RowAdam(lr=0.05)
+    rows = torch.tensor([1, 4])
+    opt.step([a], rows, [torch.randn(2, 3)])
+    b = a.clone()
+    twin = RowAdam(lr=1.0)
+    twin.load_state_dict(opt.state_dict())
+    g = torch.randn(2, 3)
+    opt.step([a], rows, [g])
+    twin.step([b], rows, [g.clone()])
+    assert torch.equal(a, b)
+    assert torch.equal(opt.steps, twin.steps)
+    with pytest.raises(ValueError, match="state"):
+        twin.load_state_dict({"lr": 0.1})

@@ -9,6 +9,8 @@ for :class:`RowAdam` (see ``tests/test_field_rows.py``).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -129,6 +131,35 @@ class RowAdam:
         self.exp_avg: list[torch.Tensor] = []
         self.exp_avg_sq: list[torch.Tensor] = []
         self.steps: torch.Tensor | None = None
+
+    def state_dict(self) -> dict[str, Any]:
+        """The optimiser state (hyper-parameters, per-row moments and step counts) for saving."""
+        return {
+            "lr": self.lr,
+            "betas": self.betas,
+            "eps": self.eps,
+            "exp_avg": [t.clone() for t in self.exp_avg],
+            "exp_avg_sq": [t.clone() for t in self.exp_avg_sq],
+            "steps": None if self.steps is None else self.steps.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state from :meth:`state_dict` (moments, step counts and hyper-parameters).
+
+        Raises:
+            ValueError: When the state is malformed (missing keys or inconsistent row counts).
+        """
+        try:
+            exp_avg, exp_avg_sq, steps = list(state["exp_avg"]), list(state["exp_avg_sq"]), state["steps"]
+            lr, betas, eps = float(state["lr"]), tuple(float(b) for b in state["betas"]), float(state["eps"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"state: not a RowAdam state ({exc})") from exc
+        rows = {int(t.shape[0]) for t in exp_avg + exp_avg_sq} | ({int(steps.shape[0])} if steps is not None else set())
+        if len(exp_avg) != len(exp_avg_sq) or len(rows) > 1 or (steps is None) != (not exp_avg):
+            raise ValueError("state: RowAdam moments and step counts disagree in count or rows")
+        self.lr, self.betas, self.eps = lr, (betas[0], betas[1]), eps
+        self.exp_avg, self.exp_avg_sq = [t.clone() for t in exp_avg], [t.clone() for t in exp_avg_sq]
+        self.steps = None if steps is None else steps.clone()
 
     def _ensure(self, params: list[torch.Tensor]) -> None:
         """Allocate or zero-pad the state to the tables' current shapes."""

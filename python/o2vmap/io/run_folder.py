@@ -288,6 +288,7 @@ def _trainer_state(trainer: Any) -> dict[str, Any]:
     return {
         "field": trainer.field.state_dict(),
         "optimizer": trainer.optimizer.state_dict(),
+        "table_optimizer": None if trainer.table_optimizer is None else trainer.table_optimizer.state_dict(),
         "table_capacity": int(trainer.field.tables.capacity),
         "frames_seen": int(trainer.frames_seen),
         "total_iterations": int(trainer.total_iterations),
@@ -307,6 +308,11 @@ def _load_trainer_state(trainer: Any, state: dict[str, Any]) -> None:
         raise ValueError(f"table capacity {trainer.field.tables.capacity} != saved {capacity} (config differs?)")
     trainer.field.load_state_dict(state["field"])
     trainer.optimizer.load_state_dict(state["optimizer"])
+    saved_rows = state.get("table_optimizer")
+    if (saved_rows is None) != (trainer.table_optimizer is None):
+        raise ValueError("field state: the saved table optimiser does not match optim.row_adam of the config")
+    if saved_rows is not None:
+        trainer.table_optimizer.load_state_dict(saved_rows)
     trainer.frames_seen = int(state["frames_seen"])
     trainer.total_iterations = int(state["total_iterations"])
     trainer.keyframes = [_Keyframe(**{k: v.numpy() for k, v in kf.items()}) for kf in state["keyframes"]]
