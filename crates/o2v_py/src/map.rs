@@ -226,7 +226,11 @@ impl PyVoxelMap {
 
     /// Split leaf `node` into 8 children (queues are inherited); returns the children's ids `(8,) int64`.
     fn split<'py>(&self, py: Python<'py>, node: i64) -> PyResult<Bound<'py, PyArray1<i64>>> {
-        let id = u32::try_from(node).unwrap_or(u32::MAX);
+        let Ok(id) = u32::try_from(node) else {
+            return Err(pyo3::exceptions::PyKeyError::new_err(format!(
+                "node id {node} not found"
+            )));
+        };
         let children = self.with_write(py, |map| map.split_node(id))?.py()?;
         Ok(to_1d(py, children.iter().map(|&c| c as i64).collect()))
     }
