@@ -382,6 +382,29 @@ impl FeatureQueues {
     /// (node, scale) must be contiguous in `votes`; they are applied in order. Different queues are updated in
     /// parallel; rows are converted to f32 once per queue and rounded back to the storage precision once.
     pub fn apply_votes(&mut self, votes: &[Vote], unit_features: &[f32], frame: u32) {
+        // size the arena once for the blocks this batch opens (no repeated geometric growth and copies)
+        let mut opening = 0usize;
+        let mut start = 0;
+        while start < votes.len() {
+            let (node, scale) = (votes[start].node, votes[start].scale);
+            let mut end = start + 1;
+            while end < votes.len() && votes[end].node == node && votes[end].scale == scale {
+                end += 1;
+            }
+            let i = node as usize * self.num_scales + scale as usize;
+            let open = i < self.slots.len() && self.slots[i] != NO_BLOCK;
+            if !open && votes[start..end].iter().any(|v| v.k > 0.0) {
+                opening += 1;
+            }
+            start = end;
+        }
+        if opening > 0 {
+            let blocks = self.lens.len() + opening;
+            self.rows.grow(blocks * self.capacity * self.dim);
+            self.weights.reserve(opening * self.capacity);
+            self.last_seen.reserve(opening * self.capacity);
+            self.lens.reserve(opening);
+        }
         // group contiguous votes of one queue, allocate blocks
         let mut groups: Vec<(u32, usize, usize)> = Vec::new();
         let mut start = 0;
