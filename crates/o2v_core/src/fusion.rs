@@ -334,6 +334,8 @@ impl VoxelMap {
             pixels_total: (w * h) as u64,
             ..Default::default()
         };
+        // (u - cx) / fx once per column (the same f32 division as per pixel, so results are unchanged)
+        let xs: Vec<f32> = (0..w).map(|u| (u as f32 - k.cx) / k.fx).collect();
         let rows: Vec<BackProjectedRow> = if w == 0 {
             Vec::new()
         } else {
@@ -355,8 +357,7 @@ impl VoxelMap {
                         } else if z < dmin || z > dmax {
                             rej[2] += 1;
                         } else {
-                            let x = (u as f32 - k.cx) / k.fx;
-                            let p = pose.apply(Vec3::new(x * z, y * z, z));
+                            let p = pose.apply(Vec3::new(xs[u] * z, y * z, z));
                             if let Some(key) = voxel_key(p, vs) {
                                 pts.push(p);
                                 cols.push((v * w + u) as u32);
