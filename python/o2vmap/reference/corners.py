@@ -49,8 +49,9 @@ class ReferenceGrid:
         corner_codes, corner_ids = first_appearance_unique(encode_keys(corner_keys))
         self.corner_ids = corner_ids.reshape(-1, 8)
         self.num_corners = corner_codes.size
-        self._sorted_codes = np.sort(encode_keys(self.keys))
-        self._sorted_ids = np.argsort(encode_keys(self.keys), kind="stable")
+        own_codes = encode_keys(self.keys)
+        self._sorted_ids = np.argsort(own_codes, kind="stable")
+        self._sorted_codes = own_codes[self._sorted_ids]
 
     def base_of_points(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]:
         """Base voxel id of each point, -1 where none is allocated."""

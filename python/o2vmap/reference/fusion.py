@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from o2vmap.reference.corners import encode_keys
+
 MASK_BITS = 28
-_KEY_OFFSET = 1 << 20
 MAX_GRID_COORD = 1.0e7
 
 
@@ -66,12 +67,6 @@ def backproject(
     return pts, pixel.astype(np.int64), counts
 
 
-def pack_keys(keys: np.ndarray) -> np.ndarray:
-    """Pack ``(N, 3)`` integer voxel keys (|key| < 2^20) into sortable int64 codes."""
-    k = keys.astype(np.int64) + _KEY_OFFSET
-    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
-
-
 def unit_rows(x: np.ndarray) -> np.ndarray:
     """Rows of ``x`` scaled to unit length (float32)."""
     x = x.astype(np.float32)
@@ -113,8 +108,8 @@ class ReferenceMap:
     # ---- octree ----
     def _allocate(self, keys: np.ndarray) -> np.ndarray:
         """Allocate keys (N, 3) in order of first appearance; returns the base id of each."""
-        codes = pack_keys(keys)
-        old = pack_keys(self.base_keys)
+        codes = encode_keys(keys)
+        old = encode_keys(self.base_keys)
         found = np.zeros(len(codes), bool)
         if len(old):
             so = np.sort(old)
@@ -128,7 +123,7 @@ class ReferenceMap:
             self.base_keys = np.concatenate([self.base_keys, new_keys.astype(np.int32)])
             self.base_root = np.concatenate([self.base_root, n0 + np.arange(n_new)])
             self._add_nodes(np.zeros(n_new, np.int64), new_keys.astype(np.int64))
-        allc = pack_keys(self.base_keys)
+        allc = encode_keys(self.base_keys)
         order = np.argsort(allc, kind="stable")
         return order[np.searchsorted(allc[order], codes)]
 
