@@ -162,3 +162,25 @@ def test_trainer_variants_fit_the_plane(row_adam, color_uses_geometry):
     assert first.depth_loss < 0.01
     view = tr.render(_frame(0.03).pose, K, W // 2, H // 2)
     assert np.median(np.abs(view.depth - PLANE_Z)) < 0.1
+
+
+def test_background_fills_pixels_the_field_does_not_cover(plane_trainer):
+    from o2vmap.field.rendering import render
+
+    # a camera looking away from the plane (rotated 180 degrees about y): no allocated voxel in view
+    pose = np.diag([-1.0, 1.0, -1.0, 1.0])
+    mean = np.concatenate([_frame(0.02 * i).rgb.reshape(-1, 3) / 255.0 for i in range(12)]).mean(0)
+    np.testing.assert_allclose(plane_trainer.background_color, mean, atol=1e-5)
+    view = plane_trainer.render(pose, K, W, H)
+    assert view.accumulation.max() == 0.0
+    np.testing.assert_allclose(view.color, np.broadcast_to(mean, view.color.shape), atol=1e-5)
+    black = render(plane_trainer.field, pose, K, W, H, background=None)
+    assert black.color.max() == 0.0
+    # pixels on the plane (A ~ 1, normalised) are not changed by the background
+    on = plane_trainer.render(_frame(0.1).pose, K, W, H)
+    off = render(plane_trainer.field, _frame(0.1).pose, K, W, H)
+    hit = on.accumulation > plane_trainer.config.render.min_accumulation
+    assert hit.mean() > 0.9
+    np.testing.assert_allclose(on.color[hit], off.color[hit], atol=1e-6)
+    with pytest.raises(ValueError, match="background: expected 3 finite RGB values"):
+        render(plane_trainer.field, pose, K, W, H, background=[0.5, np.nan, 0.5])

@@ -21,17 +21,23 @@ integrated from
 - ``depth_l1_both_m``, ``tsdf_depth_l1_both_m``: depth L1 of field and TSDF on the pixels where both render a
   surface (with the TSDF peer only).
 
+Frames are read by the 7-Scenes reader, which registers the raw color images to the depth camera
+(:mod:`o2vmap.datasets.registration`; ``--no-register-color`` uses them as stored, ``color_registered`` in the
+JSON says which).
+
 Prints one JSON object with ``--json`` (details go to stderr).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -54,25 +60,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device")
     parser.add_argument("--threads", type=int, default=1, help="torch and core threads (1: the machine is shared)")
     parser.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF peer")
+    parser.add_argument(
+        "--no-register-color",
+        action="store_true",
+        help="use the color images as stored (raw 7-Scenes color is not registered to depth; see datasets.registration)",
+    )
     parser.add_argument("--mesh", type=Path, default=None, help="also write the field's mesh to this PLY")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def load_frame(
-    root: Path, index: int
-) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float64]]:
-    """Read a 7-Scenes frame: rgb (H, W, 3) uint8, depth (H, W) m (0 = none), pose (4, 4) cam-to-world."""
-    import cv2
+@functools.lru_cache(maxsize=2)
+def _open(root: Path, register_color: bool) -> Any:
+    """The 7-Scenes dataset at ``root`` (opened once per process)."""
+    from o2vmap.datasets import load
 
-    stem = root / f"frame-{index:06d}"
-    bgr = cv2.imread(str(stem) + ".color.jpg", cv2.IMREAD_COLOR)
-    raw = cv2.imread(str(stem) + ".depth.png", cv2.IMREAD_UNCHANGED)
-    if bgr is None or raw is None:
-        raise FileNotFoundError(f"frame {index}: cannot read {stem}.color.jpg / .depth.png")
-    depth = raw.astype(np.float32) / 1000.0
-    depth[(raw == 0) | (raw == 65535)] = 0.0
-    pose = np.loadtxt(str(stem) + ".pose.txt", dtype=np.float64).reshape(4, 4)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth, pose
+    return load(root, format="sevenscenes", color_intrinsics="auto" if register_color else "none")
+
+
+def load_frames(
+    root: Path, indices: list[int], register_color: bool = True
+) -> list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float64]]]:
+    """Read 7-Scenes frames through the dataset reader: rgb (H, W, 3) uint8, depth (H, W) m (0 = none), pose.
+
+    Args:
+        root: The 7-Scenes folder.
+        indices: Frame numbers (``frame-XXXXXX``) to read.
+        register_color: Register color to depth (the reader's default for raw 7-Scenes frames); False reads
+            the color images as stored.
+
+    Raises:
+        FileNotFoundError: A requested frame is not in the folder.
+    """
+    ds = _open(Path(root), register_color)
+    position = {int(n): i for i, n in enumerate(ds.indices)}
+    missing = [i for i in indices if i not in position]
+    if missing:
+        raise FileNotFoundError(f"--data: frames {missing[:5]} not found in {root}")
+    frames = []
+    for i in indices:
+        f = ds[position[i]]
+        frames.append((f.rgb, f.depth, f.pose))
+    return frames
 
 
 def _intrinsics(scale: int = 1) -> npt.NDArray[np.float64]:
@@ -168,8 +196,9 @@ def run(args: argparse.Namespace) -> int:
     step_cpu = 0.0
     iters = 0
     t_all = time.perf_counter()
+    register = not args.no_register_color
     for i in range(0, args.frames, args.stride):
-        rgb, depth, pose = load_frame(root, i)
+        ((rgb, depth, pose),) = load_frames(root, [i], register)
         c0 = time.process_time()
         stats = trainer.step(rgb=rgb, depth=depth, pose=pose, K=K)
         step_cpu += time.process_time() - c0
@@ -183,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
         )
     wall = time.perf_counter() - t_all
     s = args.eval_scale
-    held = [load_frame(root, i) for i in range(args.heldout_first, args.heldout_first + args.heldout)]
+    held = load_frames(root, list(range(args.heldout_first, args.heldout_first + args.heldout)), register)
     l1s, covs, psnrs, field_depths = [], [], [], []
     t0 = time.perf_counter()
     for rgb, depth, pose in held:
@@ -202,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
         "psnr_db": float(np.mean(psnrs)),
         "tsdf_depth_l1_m": None,
         "frames": len(mapped),
+        "color_registered": register,
         "mapping_fps_cpu": len(mapped) / step_cpu,
         "iters_per_s_cpu": iters / step_cpu,
     }

@@ -20,6 +20,7 @@ from o2vmap.datasets.images import (
     read_instances,
 )
 from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.datasets.registration import register_color
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class Dataset(Sequence[Frame]):
         skipped: Sequence[Skipped] = (),
         notes: Sequence[str] = (),
         ground_truth: GroundTruth | None = None,
+        color_intrinsics: Intrinsics | None = None,
     ) -> None:
         """Build a dataset from already-located frames (readers call this; users call ``load``).
 
@@ -101,6 +103,10 @@ class Dataset(Sequence[Frame]):
             skipped: Frames or poses the reader left out, with reasons.
             notes: Other facts the reader wants to report (e.g. poses without images).
             ground_truth: Optional semantic ground truth.
+            color_intrinsics: Intrinsics of an unregistered color camera: each color image is resampled onto
+                the depth camera's pixel grid (:func:`o2vmap.datasets.registration.register_color`) so that
+                frames come out registered, described by ``intrinsics``. None: color and depth are already
+                registered.
         """
         if size_mismatch not in SIZE_MISMATCH_CHOICES:
             raise ValueError(f"size_mismatch must be one of {SIZE_MISMATCH_CHOICES}, got {size_mismatch!r}")
@@ -115,6 +121,7 @@ class Dataset(Sequence[Frame]):
         self.skipped = list(skipped)
         self.notes = list(notes)
         self.ground_truth = ground_truth
+        self.color_intrinsics = color_intrinsics
         self._records = list(records)
 
     def __len__(self) -> int:
@@ -193,6 +200,11 @@ class Dataset(Sequence[Frame]):
     def _load(self, record: FrameRecord) -> Frame:
         rgb = read_color(record.color)
         depth = read_depth(record.depth, self.depth_scale, self.invalid_depth)
+        if self.color_intrinsics is not None:
+            try:
+                rgb = register_color(rgb, self.intrinsics, self.color_intrinsics)
+            except ValueError as exc:
+                raise DatasetError(f"{record.color}: {exc}") from None
         rgb, depth = match_sizes(rgb, depth, self.size_mismatch, f"{record.color} / {record.depth}")
         k = self.intrinsics
         if rgb.shape[:2] != (k.height, k.width):

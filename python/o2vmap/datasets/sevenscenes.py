@@ -1,14 +1,22 @@
 """The 7-Scenes / 3DMatch / tsdf-fusion layout: ``frame-XXXXXX.{color.jpg,depth.png,pose.txt}``.
 
 Depth is 16-bit millimetres; 0 and 65535 mean no measurement. ``camera-intrinsics.txt`` holds the 3x3 camera
-matrix (7-Scenes itself ships none: its published values fx = fy = 585, cx = 320, cy = 240 are used
-then, and noted).
+matrix of the depth camera (7-Scenes itself ships none: its published values fx = fy = 585, cx = 320, cy = 240
+are used then, and noted).
+
+Raw 7-Scenes frames are not registered: the color image comes from the Kinect's RGB camera (fx = fy = 525),
+the depth image from its IR camera (fx = fy = 585), so one pixel index looks along two different rays. The
+reader registers color to depth (:func:`o2vmap.datasets.registration.register_color`) with the color camera
+of ``color-intrinsics.txt`` when the folder has one, else, when the depth camera is the 7-Scenes one, with
+the Kinect RGB values :data:`KINECT_RGB` (noted in the dataset's notes). Pass ``color_intrinsics="none"`` for
+folders whose color is already registered.
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -22,6 +30,10 @@ FORMAT = "sevenscenes"
 DEPTH_SCALE = 1000.0
 INVALID_DEPTH = (65535,)
 _POSE = re.compile(r"^frame-(\d+)\.pose\.txt$")
+SEVENSCENES_DEPTH = (585.0, 585.0, 320.0, 240.0)
+"""fx, fy, cx, cy of the 7-Scenes depth camera at 640x480 (the values its authors publish)."""
+KINECT_RGB = (525.0, 525.0, 320.0, 240.0)
+"""fx, fy, cx, cy of the Kinect v1 RGB camera at 640x480, the color camera of raw 7-Scenes frames."""
 
 
 def is_sevenscenes(root: Path) -> bool:
@@ -68,6 +80,7 @@ def read_sevenscenes(
     size_mismatch: SizeMismatch = "reject",
     invalid_poses: InvalidPoses = "raise",
     fps: float = 30.0,
+    color_intrinsics: Intrinsics | Literal["auto", "none"] = "auto",
 ) -> Dataset:
     """Open a 7-Scenes style folder (one sequence, frames side by side).
 
@@ -78,6 +91,9 @@ def read_sevenscenes(
         size_mismatch: Policy when color and depth differ in size (intrinsics then apply to the result size).
         invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses; non-finite ones are always skipped.
         fps: Frame rate for timestamps (``index / fps``).
+        color_intrinsics: The color camera, to register color to depth: an :class:`Intrinsics`;
+            ``"auto"``: ``color-intrinsics.txt`` when present, else :data:`KINECT_RGB` when the depth camera is
+            the 7-Scenes one, else none; ``"none"``: the color is already registered.
 
     Returns:
         The dataset. Frames with a pose but a missing color or depth image are skipped and reported.
@@ -119,6 +135,7 @@ def read_sevenscenes(
         else:
             intrinsics = Intrinsics(w, h, 585.0, 585.0, 320.0, 240.0)
             notes.append("no camera-intrinsics.txt: using the 7-Scenes values fx = fy = 585, cx = 320, cy = 240")
+    color_k = _color_camera(root, color_intrinsics, intrinsics, image_size(located[0][1]), notes)
     records = records_from_pose_files(root, located, fps, skipped, invalid_poses)
     return Dataset(
         root,
@@ -130,4 +147,35 @@ def read_sevenscenes(
         size_mismatch=size_mismatch,
         skipped=skipped,
         notes=notes,
+        color_intrinsics=color_k,
     )
+
+
+def _color_camera(
+    root: Path,
+    choice: Intrinsics | str,
+    depth_k: Intrinsics,
+    color_size: tuple[int, int],
+    notes: list[str],
+) -> Intrinsics | None:
+    """The color camera to register with (see :func:`read_sevenscenes`), or None; notes what was chosen."""
+    if isinstance(choice, Intrinsics):
+        return None if choice == depth_k else choice
+    if choice == "none":
+        return None
+    if choice != "auto":
+        raise ValueError(f"color_intrinsics: expected Intrinsics, 'auto' or 'none', got {choice!r}")
+    w, h = color_size
+    path = root / "color-intrinsics.txt"
+    if path.is_file():
+        color_k = read_camera_intrinsics(path, w, h)
+        notes.append(f"color registered to depth with {path.name}")
+        return None if color_k == depth_k else color_k
+    depth_values = (depth_k.fx, depth_k.fy, depth_k.cx, depth_k.cy)
+    if (depth_k.width, depth_k.height) == (640, 480) and (w, h) == (640, 480) and depth_values == SEVENSCENES_DEPTH:
+        notes.append(
+            "raw 7-Scenes frames: color registered to depth with the Kinect RGB camera fx = fy = 525, cx = 320, "
+            "cy = 240 (pass color_intrinsics='none' if the color is already registered)"
+        )
+        return Intrinsics(w, h, *KINECT_RGB)
+    return None

@@ -105,6 +105,11 @@ class RenderConfig:
     it removes the bias of D towards 0); False: the raw sums D and I. Training always uses the raw sums."""
     min_accumulation: float = 0.3
     """Pixels with A at or below this keep the raw D and I when ``normalize`` is True."""
+    background: Literal["mean", "black"] = "mean"
+    """Color behind the field where a ray's weight does not reach 1 (pixels that keep the raw sums): the
+    unaccounted share ``1 - A`` of such a pixel's color is filled with this. 'mean': the mean color of the
+    mapped pixels (:attr:`o2vmap.field.trainer.FieldTrainer.background_color`); 'black': nothing (the raw
+    sum I). Training always uses the raw sums."""
     keep_samples: int = 4
     """Per pixel, how many highest-weight samples (points, t, weights) are returned for semantic rendering."""
 

@@ -197,6 +197,7 @@ def render(
     width: int,
     height: int,
     config: FieldConfig | None = None,
+    background: npt.ArrayLike | None = None,
 ) -> ImageRender:
     """Render depth, color, accumulation and near-surface samples of a pinhole view, in bounded-memory chunks.
 
@@ -207,11 +208,20 @@ def render(
         width: Image width in pixels.
         height: Image height in pixels.
         config: Settings (the field's when None).
+        background: RGB in [0, 1] behind the field: pixels that keep the raw sums (accumulated weight A at or
+            below ``render.min_accumulation``, or every pixel without ``render.normalize``) get ``(1 - A)``
+            of it added to their color. None: black.
 
     Returns:
         The rendered view.
     """
     cfg = config or field.config
+    bg = None
+    if background is not None:
+        bg = np.asarray(background, dtype=np.float32)
+        if bg.shape != (3,) or not np.all(np.isfinite(bg)):
+            raise ValueError(f"background: expected 3 finite RGB values, got {bg.tolist()}")
+        bg = torch.from_numpy(bg).to(field.device)
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"width, height: expected positive sizes, got {width} x {height}")
     check_intrinsics(K)
@@ -230,10 +240,14 @@ def render(
         e = min(n, s + chunk)
         out = render_rays(field, origins[s:e], dirs[s:e], cfg, seed=cfg.seed + 7919 * c)
         d_c, c_c, a_c = out.depth, out.color, out.accumulation
+        raw = torch.ones_like(a_c, dtype=torch.bool)
         if cfg.render.normalize:
             hit = a_c > cfg.render.min_accumulation
+            raw = ~hit
             inv = torch.where(hit, 1.0 / a_c.clamp_min(1e-12), torch.ones_like(a_c))
             d_c, c_c = d_c * inv, c_c * inv[:, None]
+        if bg is not None:
+            c_c = c_c + torch.where(raw, (1.0 - a_c).clamp_min(0.0), torch.zeros_like(a_c))[:, None] * bg
         depth[s:e] = d_c.cpu().numpy()
         color[s:e] = c_c.cpu().numpy()
         acc[s:e] = a_c.cpu().numpy()

@@ -115,6 +115,10 @@ class FieldTrainer:
         self.keyframes: list[_Keyframe] = []
         self.frames_seen = 0
         self.total_iterations = 0
+        self.color_sum = np.zeros(3, np.float64)
+        """Sum of the colors of every valid-depth pixel of the mapped frames (for :attr:`background_color`)."""
+        self.color_count = 0
+        """Number of those pixels."""
 
     def step(
         self,
@@ -144,6 +148,8 @@ class FieldTrainer:
         t0 = time.perf_counter()
         rgb, depth, pose, K = _frame_arrays(frame, rgb, depth, pose, K)
         kf = self._prepare(rgb, depth, pose, K)
+        self.color_sum += kf.rgb.sum(axis=0, dtype=np.float64)
+        self.color_count += int(kf.rgb.shape[0])
         oc = self.config.optim
         index = self.frames_seen
         new_vox = self._allocate(kf)
@@ -173,9 +179,25 @@ class FieldTrainer:
             seconds=time.perf_counter() - t0,
         )
 
+    @property
+    def background_color(self) -> npt.NDArray[np.float32]:
+        """RGB in [0, 1] rendered behind the field.
+
+        The mean color of the mapped pixels with ``render.background = 'mean'`` (gray 0.5 before any frame),
+        black with ``'black'``.
+        """
+        if self.config.render.background == "black":
+            return np.zeros(3, np.float32)
+        if self.color_count == 0:
+            return np.full(3, 0.5, np.float32)
+        return (self.color_sum / self.color_count).astype(np.float32)
+
     def render(self, pose: npt.ArrayLike, K: npt.ArrayLike, width: int, height: int) -> ImageRender:
-        """Render a view of the current field (see :func:`o2vmap.field.rendering.render`)."""
-        return render(self.field, pose, K, width, height, self.config)
+        """Render a view of the current field with :attr:`background_color` behind it.
+
+        See :func:`o2vmap.field.rendering.render`.
+        """
+        return render(self.field, pose, K, width, height, self.config, background=self.background_color)
 
     # ---- internals ----
 

@@ -292,6 +292,8 @@ def _trainer_state(trainer: Any) -> dict[str, Any]:
         "table_capacity": int(trainer.field.tables.capacity),
         "frames_seen": int(trainer.frames_seen),
         "total_iterations": int(trainer.total_iterations),
+        "color_sum": [float(x) for x in trainer.color_sum],
+        "color_count": int(trainer.color_count),
         "keyframes": [
             {name: torch.from_numpy(getattr(kf, name).copy()) for name in ("pose", "K", "u", "v", "depth", "rgb")}
             for kf in trainer.keyframes
@@ -315,4 +317,9 @@ def _load_trainer_state(trainer: Any, state: dict[str, Any]) -> None:
         trainer.table_optimizer.load_state_dict(saved_rows)
     trainer.frames_seen = int(state["frames_seen"])
     trainer.total_iterations = int(state["total_iterations"])
+    # runs saved before the background color existed have no sums: the trainer then renders gray 0.5
+    import numpy as np
+
+    trainer.color_sum = np.asarray(state.get("color_sum", [0.0, 0.0, 0.0]), np.float64)
+    trainer.color_count = int(state.get("color_count", 0))
     trainer.keyframes = [_Keyframe(**{k: v.numpy() for k, v in kf.items()}) for kf in state["keyframes"]]
