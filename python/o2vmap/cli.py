@@ -24,6 +24,8 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("query",), "o2vmap.commands.query", "List the instances of a run that best match a text query."),
     (("render",), "o2vmap.commands.render", "Render color, depth or a query's relevance from a run at a pose."),
     (("export",), "o2vmap.commands.export", "Export a run's mesh, leaf voxel points or instances (PLY / JSON)."),
+    (("serve-mcp",), "o2vmap.commands.serve_mcp", "Serve a run's map to LLM agents over MCP (stdio)."),
+    (("plan",), "o2vmap.commands.plan", "Rank an LLM's candidate steps of a task by the run's map."),
 ]
 
 

@@ -1,0 +1,89 @@
+"""A minimal client of an OpenAI-compatible chat-completions endpoint (standard library only: ``urllib``).
+
+Works with any server speaking ``POST {base_url}/chat/completions`` (OpenAI, vLLM, llama.cpp, Ollama, LM Studio, ...).
+"""
+
+from __future__ import annotations
+
+import json
+import urllib.error
+import urllib.request
+from collections.abc import Sequence
+from typing import Any
+
+REPLY_SNIPPET = 300
+"""Characters of a bad reply quoted in error messages."""
+
+
+class ChatEndpointError(RuntimeError):
+    """The endpoint was unreachable, timed out, answered an HTTP error or a reply that is not a chat completion."""
+
+
+def chat_completion(
+    base_url: str,
+    model: str,
+    messages: Sequence[dict[str, str]],
+    *,
+    api_key: str | None = None,
+    timeout_s: float = 30.0,
+    temperature: float = 0.0,
+    json_mode: bool = False,
+) -> str:
+    """Send one chat completion request and return the first choice's message text.
+
+    Args:
+        base_url: API root, e.g. ``http://127.0.0.1:8000/v1`` (``/chat/completions`` is appended).
+        model: Model name sent as ``model``.
+        messages: ``[{"role": ..., "content": ...}, ...]``.
+        api_key: Sent as ``Authorization: Bearer ...`` when given.
+        timeout_s: Seconds to wait for the connection and for each read.
+        temperature: Sampling temperature.
+        json_mode: Also send ``response_format = {"type": "json_object"}`` (not every server supports it).
+
+    Returns:
+        ``choices[0].message.content``.
+
+    Raises:
+        ChatEndpointError: Unreachable, timed out, HTTP error status, or not a chat completion (the message names
+            the URL and, for a timeout, the timeout).
+    """
+    url = base_url.rstrip("/") + "/chat/completions"
+    body: dict[str, Any] = {"model": model, "messages": list(messages), "temperature": temperature}
+    if json_mode:
+        body["response_format"] = {"type": "json_object"}
+    headers = {"Content-Type": "application/json", "Accept": "application/json"}
+    if api_key:
+        headers["Authorization"] = f"Bearer {api_key}"
+    request = urllib.request.Request(url, data=json.dumps(body).encode("utf-8"), headers=headers, method="POST")
+    try:
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
+            raw = response.read()
+    except urllib.error.HTTPError as exc:
+        detail = exc.read()[:REPLY_SNIPPET].decode("utf-8", "replace")
+        raise ChatEndpointError(f"base_url: {url} answered HTTP {exc.code} {exc.reason}: {detail}") from exc
+    except urllib.error.URLError as exc:
+        if isinstance(exc.reason, TimeoutError):
+            raise ChatEndpointError(_timeout_message(url, timeout_s)) from exc
+        raise ChatEndpointError(f"base_url: cannot reach {url}: {exc.reason} (timeout {timeout_s:g} s)") from exc
+    except TimeoutError as exc:
+        raise ChatEndpointError(_timeout_message(url, timeout_s)) from exc
+    except OSError as exc:
+        raise ChatEndpointError(f"base_url: connection to {url} failed: {exc} (timeout {timeout_s:g} s)") from exc
+    return _message_text(raw, url)
+
+
+def _timeout_message(url: str, timeout_s: float) -> str:
+    return f"base_url: no answer from {url} within the timeout of {timeout_s:g} s"
+
+
+def _message_text(raw: bytes, url: str) -> str:
+    """``choices[0].message.content`` of a chat completion body."""
+    snippet = raw[:REPLY_SNIPPET].decode("utf-8", "replace")
+    try:
+        reply = json.loads(raw.decode("utf-8"))
+        content = reply["choices"][0]["message"]["content"]
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, IndexError, TypeError) as exc:
+        raise ChatEndpointError(f"{url}: the reply is not a chat completion ({exc!r}); it began: {snippet!r}") from exc
+    if not isinstance(content, str):
+        raise ChatEndpointError(f"{url}: choices[0].message.content is not text; the reply began: {snippet!r}")
+    return content

@@ -1,0 +1,276 @@
+"""Planner helper for LLM-grounded tree search: an LLM proposes candidate steps, the map ranks them.
+
+Given a task, :class:`Planner` asks an OpenAI-compatible chat-completions endpoint (:class:`PlannerConfig`;
+nothing is sent unless ``base_url`` and ``model`` are set) for candidate next steps, each naming the physical
+objects it needs, in the strict JSON format of :data:`SYSTEM_PROMPT`. Each key object is located in the map
+(:meth:`o2vmap.agent.tools.MapTools.locate`), and the steps are ranked by how well the map grounds them:
+
+- ``score`` = mean over the step's key objects of the relevancy of the best-ranked instance for that object
+  (LERF relevancy in [0, 1], 0.5 = no better than the canonical negatives; 0 when the map has no instance);
+- an object is *present* when that relevancy is above ``FOUND_RELEVANCY`` (``locate``'s ``found``);
+- order: steps whose key objects are all present first, then steps with an absent object (or no key object),
+  each group by descending score; ties keep the LLM's order.
+
+A tree search expands the best-ranked steps first and re-plans from there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from o2vmap.agent.arguments import check_text
+from o2vmap.agent.chat import chat_completion
+
+SYSTEM_PROMPT = """You plan the next step of a robot that has a 3D map of the objects around it.
+Propose between 1 and {max_steps} alternative candidate next steps for the user's task, the most promising first.
+Each step is one short imperative sentence and names the physical objects it needs (1 to {max_objects} short noun
+phrases such as "mug" or "kitchen table", the way one would search for them in the map).
+Reply with ONLY a JSON object of exactly this form, no prose and no code fences:
+{{"steps": [{{"step": "<imperative sentence>", "objects": ["<object>", "..."]}}]}}"""
+"""System prompt; ``{max_steps}`` and ``{max_objects}`` are filled in from the config."""
+
+REPLY_SNIPPET = 200
+"""Characters of a malformed reply quoted in error messages."""
+
+
+@dataclass
+class PlannerConfig:
+    """Where and how to ask the LLM. The planner is off (no network call) unless ``base_url`` and ``model`` are set."""
+
+    base_url: str | None = None
+    """Root of an OpenAI-compatible API, e.g. ``http://127.0.0.1:8000/v1`` (``/chat/completions`` is appended)."""
+    model: str | None = None
+    """Model name sent with each request."""
+    api_key_env: str = "OPENAI_API_KEY"
+    """Environment variable holding the API key (sent as a Bearer token when set; local servers need none)."""
+    timeout_s: float = 30.0
+    """Seconds to wait for the connection and for the reply."""
+    max_steps: int = 5
+    """Most candidate steps asked for (extra ones in a reply are dropped)."""
+    max_objects: int = 4
+    """Most key objects per step asked for (extra ones are dropped)."""
+    temperature: float = 0.0
+    """Sampling temperature."""
+    json_mode: bool = False
+    """Also request ``response_format = {"type": "json_object"}`` (for servers that support it)."""
+
+    @property
+    def configured(self) -> bool:
+        """True when ``base_url`` and ``model`` are both set."""
+        return bool(self.base_url and self.base_url.strip() and self.model and self.model.strip())
+
+    def check(self) -> None:
+        """Check the values.
+
+        Raises:
+            PlannerNotConfiguredError: ``base_url`` or ``model`` is missing.
+            ValueError: A value out of range (the message names the field).
+        """
+        if not self.configured:
+            missing = [name for name in ("base_url", "model") if not (getattr(self, name) or "").strip()]
+            raise PlannerNotConfiguredError(
+                f"planner: not configured ({', '.join(missing)} missing); give the endpoint's base URL and a model"
+            )
+        if not re.match(r"https?://", str(self.base_url).strip()):
+            raise ValueError(f"base_url: expected an http:// or https:// URL, got {self.base_url!r}")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s: expected > 0 seconds, got {self.timeout_s}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps: expected >= 1, got {self.max_steps}")
+        if self.max_objects < 1:
+            raise ValueError(f"max_objects: expected >= 1, got {self.max_objects}")
+
+
+class PlannerNotConfiguredError(ValueError):
+    """The planner has no endpoint (``base_url``) or no ``model``; nothing was sent."""
+
+
+class PlanReplyError(ValueError):
+    """The LLM's reply is not the JSON step list the prompt asks for (the message says where and quotes it)."""
+
+
+@dataclass(frozen=True)
+class CandidateStep:
+    """One step proposed by the LLM."""
+
+    step: str
+    """The step, one imperative sentence."""
+    objects: tuple[str, ...]
+    """Key objects the step needs (deduplicated, in the LLM's order)."""
+
+
+ChatFunction = Callable[..., str]
+"""``chat(base_url, model, messages, *, api_key, timeout_s, temperature, json_mode) -> reply text``."""
+
+
+def build_messages(task: str, config: PlannerConfig) -> list[dict[str, str]]:
+    """The chat messages of a planning request: the system prompt, then ``Task: ...``."""
+    system = SYSTEM_PROMPT.format(max_steps=config.max_steps, max_objects=config.max_objects)
+    return [{"role": "system", "content": system}, {"role": "user", "content": f"Task: {task}"}]
+
+
+def parse_steps(content: str, max_steps: int = 5, max_objects: int = 4) -> list[CandidateStep]:
+    """Candidate steps from an LLM reply.
+
+    Accepted: the JSON object of :data:`SYSTEM_PROMPT`, also inside a code fence or surrounded by prose, or a bare
+    list of steps; ``key_objects`` for ``objects``; a single text for a one-object list. Steps beyond
+    ``max_steps`` and objects beyond ``max_objects`` are dropped; object names are stripped and deduplicated.
+
+    Args:
+        content: The reply's message text.
+        max_steps: Most steps kept.
+        max_objects: Most objects kept per step.
+
+    Returns:
+        At least one step.
+
+    Raises:
+        PlanReplyError: No JSON, no non-empty ``steps`` list, or a step without a text or with objects that are not
+            texts (the message names the place, e.g. ``steps[1].objects``, and quotes the reply).
+    """
+    data = _extract_json(content)
+    steps = data.get("steps") if isinstance(data, dict) else data
+    if not isinstance(steps, list) or not steps:
+        raise _reply_error("expected a JSON object with a non-empty 'steps' list", content)
+    out = []
+    for i, item in enumerate(steps[:max_steps]):
+        if not isinstance(item, dict):
+            raise _reply_error(f"steps[{i}]: expected an object with 'step' and 'objects'", content)
+        text = item.get("step")
+        if not isinstance(text, str) or not text.strip():
+            raise _reply_error(f"steps[{i}].step: expected a non-empty text", content)
+        objects = item.get("objects", item.get("key_objects"))
+        if isinstance(objects, str):
+            objects = [objects]
+        if not isinstance(objects, list) or not all(isinstance(o, str) for o in objects):
+            raise _reply_error(f"steps[{i}].objects: expected a list of texts", content)
+        names = list(dict.fromkeys(o.strip() for o in objects if o.strip()))[:max_objects]
+        out.append(CandidateStep(step=text.strip(), objects=tuple(names)))
+    return out
+
+
+def rank_steps(steps: Sequence[CandidateStep], locate: Callable[[str], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Ground candidate steps in the map and rank them (the rule is in the module docstring).
+
+    Args:
+        steps: The candidate steps, in the LLM's order.
+        locate: ``text -> MapTools.locate(text)``-like dict (``found``, ``relevancy``, ``object_id``, ``position``,
+            ``confidence``); called once per distinct object name.
+
+    Returns:
+        The steps best first: ``rank``, ``llm_rank``, ``step``, ``score``, ``grounded`` (all key objects present),
+        ``missing`` (absent key objects) and ``objects`` (per key object: ``name``, ``found``, ``object_id``,
+        ``relevancy``, ``confidence``, ``position``).
+    """
+    cache: dict[str, dict[str, Any]] = {}
+    scored = []
+    for index, step in enumerate(steps):
+        objects = []
+        for name in step.objects:
+            key = name.lower()
+            if key not in cache:
+                cache[key] = locate(name)
+            where = cache[key]
+            objects.append(
+                {
+                    "name": name,
+                    "found": bool(where["found"]),
+                    "object_id": where["object_id"],
+                    "relevancy": where["relevancy"],
+                    "confidence": where["confidence"],
+                    "position": where["position"],
+                }
+            )
+        relevancies = [o["relevancy"] if o["relevancy"] is not None else 0.0 for o in objects]
+        score = sum(relevancies) / len(relevancies) if relevancies else 0.0
+        missing = [o["name"] for o in objects if not o["found"]]
+        grounded = bool(objects) and not missing
+        scored.append(
+            {"llm_rank": index + 1, "step": step.step, "score": round(score, 6), "grounded": grounded}
+            | {"missing": missing, "objects": objects}
+        )
+    scored.sort(key=lambda s: (not s["grounded"], -s["score"], s["llm_rank"]))
+    return [{"rank": rank + 1} | s for rank, s in enumerate(scored)]
+
+
+class Planner:
+    """Asks the LLM for candidate steps of a task and ranks them against the map."""
+
+    def __init__(self, config: PlannerConfig, tools: Any, chat: ChatFunction = chat_completion) -> None:
+        """Bind a config and the map tools.
+
+        Args:
+            config: The endpoint (checked when planning; an unconfigured planner never calls ``chat``).
+            tools: A :class:`~o2vmap.agent.tools.MapTools` (its ``locate`` grounds the key objects).
+            chat: The chat-completions client (a stand-in for tests).
+        """
+        self.config = config
+        self.tools = tools
+        self.chat = chat
+
+    def propose(self, task: object) -> list[CandidateStep]:
+        """The LLM's candidate steps for a task (one request).
+
+        Raises:
+            ToolArgumentError: Empty ``task``.
+            PlannerNotConfiguredError: No ``base_url`` / ``model`` (nothing is sent).
+            ValueError: A config value out of range.
+            ChatEndpointError: Unreachable endpoint, timeout, HTTP error.
+            PlanReplyError: A reply that is not the asked-for JSON.
+        """
+        text = check_text(task, "task")
+        self.config.check()
+        config = self.config
+        reply = self.chat(
+            str(config.base_url).strip(),
+            str(config.model).strip(),
+            build_messages(text, config),
+            api_key=os.environ.get(config.api_key_env) or None,
+            timeout_s=float(config.timeout_s),
+            temperature=float(config.temperature),
+            json_mode=bool(config.json_mode),
+        )
+        return parse_steps(reply, config.max_steps, config.max_objects)
+
+    def plan(self, task: object) -> dict[str, Any]:
+        """Candidate steps of a task ranked by the map.
+
+        Returns:
+            ``{"task", "model", "steps": [...]}`` with the steps of :func:`rank_steps`.
+
+        Raises:
+            The errors of :meth:`propose`.
+        """
+        text = check_text(task, "task")
+        steps = self.propose(text)
+        return {"task": text, "model": self.config.model, "steps": rank_steps(steps, self.tools.locate)}
+
+
+def _extract_json(content: object) -> Any:
+    """The JSON value of a reply: the whole text, a fenced block, or the first ``{...}`` / ``[...]`` in prose."""
+    if not isinstance(content, str) or not content.strip():
+        raise _reply_error("empty reply (expected a JSON object)", str(content or ""))
+    text = content.strip()
+    fenced = re.search(r"```(?:json|JSON)?\s*(.*?)```", text, re.DOTALL)
+    if fenced:
+        text = fenced.group(1).strip()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        first = min((i for i in (text.find("{"), text.find("[")) if i >= 0), default=-1)
+        if first >= 0:
+            try:
+                return json.JSONDecoder().raw_decode(text, first)[0]
+            except json.JSONDecodeError:
+                pass
+        raise _reply_error(f"not JSON ({exc.msg} at character {exc.pos})", content) from exc
+
+
+def _reply_error(what: str, content: str) -> PlanReplyError:
+    snippet = content[:REPLY_SNIPPET] + ("..." if len(content) > REPLY_SNIPPET else "")
+    return PlanReplyError(f"planner reply: {what}; the reply began: {snippet!r}")

@@ -1,0 +1,31 @@
+"""``o2vmap serve-mcp RUN_DIR``: serve a run folder's map to LLM agents over the Model Context Protocol (stdio).
+
+Tools: ``list_objects``, ``query_objects``, ``locate``, ``render_view``, ``map_info``, and ``plan`` when
+``--planner-base-url`` and ``--planner-model`` are given. Needs the ``mcp`` package: ``pip install 'o2vmap[agent]'``.
+An MCP client starts it as a subprocess, e.g. command ``o2vmap`` with args ``["serve-mcp", "/path/to/run"]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from o2vmap.commands.planner_options import add_planner_options, planner_config_from_args
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``o2vmap serve-mcp``."""
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="run folder written by 'o2vmap map'")
+    add_planner_options(parser, prefix="planner-")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until the client closes the connection; returns the exit code."""
+    try:
+        from o2vmap.agent.mcp_server import serve
+    except ImportError as exc:
+        raise RuntimeError(f"serve-mcp needs the mcp package ({exc}); pip install 'o2vmap[agent]'") from exc
+    if not args.run_dir.is_dir():
+        raise FileNotFoundError(f"RUN_DIR: run folder not found: {args.run_dir}")
+    serve(args.run_dir, planner_config_from_args(args, prefix="planner-"))
+    return 0

@@ -1,0 +1,99 @@
+"""Look-at, rigid-pose checks and the object view pose of the agent tools (pure numpy, no map)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from o2vmap.agent.viewpoint import (
+    MIN_VIEW_DISTANCE,
+    VIEW_MARGIN,
+    check_rigid_pose,
+    look_at,
+    object_view_pose,
+)
+
+K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
+W, H = 64, 48
+
+
+def _project(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    return np.stack([K[0, 0] * local[:, 0] / local[:, 2] + K[0, 2], K[1, 1] * local[:, 1] / local[:, 2] + K[1, 2]], 1)
+
+
+@pytest.mark.parametrize(
+    ("eye", "target", "up"),
+    [
+        ((2.0, 0.5, 1.5), (0.0, 0.0, 0.7), (0.0, 0.0, 1.0)),
+        ((0.0, -3.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+        ((0.0, 0.0, 2.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # looking straight down: up is parallel
+        ((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),  # no up given
+    ],
+)
+def test_look_at_is_rigid_and_aims_at_the_target(eye: tuple, target: tuple, up: tuple) -> None:
+    pose = look_at(eye, target, up)
+    check_rigid_pose(pose)
+    direction = np.subtract(target, eye) / np.linalg.norm(np.subtract(target, eye))
+    assert np.allclose(pose[:3, 2], direction) and np.allclose(pose[:3, 3], eye)
+    assert np.allclose(_project(pose, np.array([target])), [[K[0, 2], K[1, 2]]])
+    if abs(np.dot(direction, (0.0, 0.0, 1.0))) < 0.99 and any(up):
+        assert abs(np.dot(pose[:3, 0], up)) < 1e-9  # image x stays level
+        assert np.dot(pose[:3, 1], up) < 0  # image y (down) points down in the world
+
+
+def test_look_at_refuses_a_zero_direction() -> None:
+    with pytest.raises(ValueError, match="eye"):
+        look_at((1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match="target"):
+        look_at((1.0, 2.0, 3.0), (1.0, 2.0))
+
+
+def test_check_rigid_pose() -> None:
+    pose = look_at((1.0, 2.0, 3.0), (0.0, 0.0, 0.0))
+    assert np.allclose(check_rigid_pose(pose.reshape(-1).tolist()), pose)
+    mirrored = pose.copy()
+    mirrored[:3, 0] *= -1
+    for bad, message in [
+        (pose[:3], "4x4"),
+        (np.where(np.eye(4) > 0, np.nan, pose), "finite"),
+        (np.vstack([pose[:3], [0.0, 0.0, 1.0, 1.0]]), "last row"),
+        (mirrored, "determinant"),
+        (np.diag([1.0, 1.1, 1.0, 1.0]), "not a rigid"),
+    ]:
+        with pytest.raises(ValueError, match=message) as error:
+            check_rigid_pose(bad, "my_pose")
+        assert str(error.value).startswith("my_pose:")
+
+
+def test_object_view_frames_the_box_from_the_closest_camera_that_sees_it() -> None:
+    center = np.array([0.3, -0.2, 0.8])
+    lo, hi = center - (0.2, 0.1, 0.15), center + (0.2, 0.1, 0.15)
+    sees_far = look_at((3.0, 0.0, 1.5), center)
+    sees_near = look_at((-1.5, -0.5, 1.4), center)
+    closest_but_looks_away = look_at(center + (0.4, 0.0, 0.0), center + (1.4, 0.0, 0.0))
+    poses = np.stack([sees_far, closest_but_looks_away, sees_near])
+    pose, index = object_view_pose(center, lo, hi, K, W, H, poses)
+    assert index == 2
+    check_rigid_pose(pose)
+    offset = pose[:3, 3] - center
+    reference = sees_near[:3, 3] - center
+    assert np.allclose(offset / np.linalg.norm(offset), reference / np.linalg.norm(reference))
+    radius = 0.5 * np.linalg.norm(hi - lo)
+    half_fov = min(math.atan(0.5 * W / K[0, 0]), math.atan(0.5 * H / K[1, 1]))
+    assert np.isclose(np.linalg.norm(offset), max(VIEW_MARGIN * radius / math.sin(half_fov), MIN_VIEW_DISTANCE))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    uv = _project(pose, corners)
+    assert np.all((uv >= 0) & (uv <= (W - 1, H - 1)))
+    assert np.allclose(_project(pose, center[None]), [[K[0, 2], K[1, 2]]])
+
+
+def test_object_view_without_cameras_and_for_a_point() -> None:
+    center = np.array([1.0, 2.0, 0.5])
+    pose, index = object_view_pose(center, center, center, K, W, H, None)
+    assert index is None
+    check_rigid_pose(pose)
+    assert np.isclose(np.linalg.norm(pose[:3, 3] - center), MIN_VIEW_DISTANCE)
+    assert pose[2, 3] > center[2] and np.dot(pose[:3, 1], (0.0, 0.0, 1.0)) < 0  # from above, upright
