@@ -73,6 +73,7 @@ def chat_completion(
 
 
 def _timeout_message(url: str, timeout_s: float) -> str:
+    """The error text of a request that got no answer in time (names the URL and the timeout)."""
     return f"base_url: no answer from {url} within the timeout of {timeout_s:g} s"
 
 

@@ -272,5 +272,6 @@ def _extract_json(content: object) -> Any:
 
 
 def _reply_error(what: str, content: str) -> PlanReplyError:
+    """A :class:`PlanReplyError` saying what is wrong and quoting the start of the reply."""
     snippet = content[:REPLY_SNIPPET] + ("..." if len(content) > REPLY_SNIPPET else "")
     return PlanReplyError(f"planner reply: {what}; the reply began: {snippet!r}")

@@ -367,6 +367,7 @@ def _known_ids(items: list[dict[str, Any]]) -> str:
 
 
 def _object_json(item: dict[str, Any]) -> dict[str, Any]:
+    """One instance of :meth:`Mapper.instances` as ``list_objects`` reports it (with its box ``size``)."""
     lo, hi = np.asarray(item["extent_min"]), np.asarray(item["extent_max"])
     return {
         "id": int(item["id"]),
@@ -388,4 +389,5 @@ def _finite(value: float) -> float | None:
 
 
 def _floats(values: Any) -> list[float | None]:
+    """Numbers (any array-like) as a flat list of JSON-safe floats (see :func:`_finite`)."""
     return [_finite(v) for v in np.asarray(values, dtype=np.float64).reshape(-1)]

@@ -169,6 +169,7 @@ def _reference_camera(
 
 
 def _vector3(values: Sequence[float], name: str) -> np.ndarray:
+    """Three finite numbers as a float64 ``(3,)`` copy; ValueError naming ``name`` otherwise."""
     vector = np.asarray(values, dtype=np.float64).reshape(-1)
     if vector.shape != (3,) or not np.all(np.isfinite(vector)):
         raise ValueError(f"{name}: expected 3 finite numbers, got {np.asarray(values).tolist()}")
