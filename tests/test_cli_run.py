@@ -129,12 +129,55 @@ def test_export_mesh_points_instances(run_dir: Path, tmp_path: Path, scene: Path
     header, offset = read_ply_header(points)
     count = int(next(line for line in header if line.startswith("element vertex")).split()[-1])
     assert "property int instance" in header and "property uchar red" in header
-    dtype = np.dtype([("p", "<f4", 3), ("instance", "<i4"), ("observed", "u1"), ("rgb", "u1", 3), ("relevance", "<f4")])
+    dtype = np.dtype(
+        [
+            ("p", "<f4", 3),
+            ("instance", "<i4"),
+            ("observed", "u1"),
+            ("label", "<i4"),
+            ("label_relevance", "<f4"),
+            ("rgb", "u1", 3),
+            ("relevance", "<f4"),
+        ]
+    )
     body = np.frombuffer(points.read_bytes()[offset:], dtype=dtype)
     assert body.shape == (count,) and (body["instance"] >= 0).any() and body["relevance"].max() > 0.5
     listed = json.loads(inst.read_text())
     scores = [i["score"] for i in listed["instances"] if i["score"] is not None]
     assert listed["query"] == name and scores == sorted(scores, reverse=True)
+
+
+def test_export_points_top_label(run_dir: Path, tmp_path: Path, scene: Path) -> None:
+    objects = _objects(scene)
+    name = _visible_class(scene)
+    points = tmp_path / "labels.ply"
+    assert cli.main(["export", str(run_dir), "--points", str(points)]) == 0  # default: the run's class list
+    header, offset = read_ply_header(points)
+    labels = [line.split(" ", 3)[3] for line in header if line.startswith("comment label ")]
+    assert name in labels and "table" in labels
+    assert "property int label" in header and "property float label_relevance" in header
+    dtype = np.dtype(
+        [("p", "<f4", 3), ("instance", "<i4"), ("observed", "u1"), ("label", "<i4"), ("label_relevance", "<f4")]
+    )
+    body = np.frombuffer(points.read_bytes()[offset:], dtype=dtype)
+    assert np.array_equal(body["label"] < 0, body["observed"] == 0)  # -1 exactly where never observed
+    # the observed leaves inside the object's box are labelled with its class (most of them: boxes are loose)
+    box = next(o for o in objects.values() if o["class"] == name)
+    inside = np.all((body["p"] >= np.array(box["aabb_min"])) & (body["p"] <= np.array(box["aabb_max"])), axis=1)
+    inside &= body["observed"] > 0
+    assert inside.any()
+    assert np.mean(body["label"][inside] == labels.index(name)) > 0.5
+    # an explicit list (names or a file) replaces it; bad lists are refused
+    listing = tmp_path / "labels.txt"
+    listing.write_text(f"{name}\ntable\n")
+    assert cli.main(["export", str(run_dir), "--points", str(points), "--labels", str(listing)]) == 0
+    header, _ = read_ply_header(points)
+    assert [line for line in header if line.startswith("comment label ")] == [
+        f"comment label 0 {name}",
+        "comment label 1 table",
+    ]
+    assert cli.main(["export", str(run_dir), "--points", str(points), "--labels", " , "]) == 1
+    assert cli.main(["export", str(run_dir), "--points", str(points), "--labels", "a,b,a"]) == 1
 
 
 def test_resume_continues_without_repeating(

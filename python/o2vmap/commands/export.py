@@ -3,8 +3,11 @@
 - ``--mesh``: the neural field's marching-cubes mesh with vertex colors; with ``--query`` the colors come from
   the relevance of each vertex's leaf voxel (JET colormap) and a float ``relevance`` property is added.
 - ``--points``: one point per leaf voxel center with ``instance`` (int, -1 = none: the instance whose box holds the
-  center and whose feature is closest to the leaf's), ``observed`` (uchar) and, with ``--query``, ``relevance`` (float)
-  and its colormap as colors.
+  center and whose feature is closest to the leaf's), ``observed`` (uchar), ``label`` (int, -1 = unobserved: the
+  argmax over the label list of the leaf's relevance to each label, as the 3D evaluation predicts labels) with
+  ``label_relevance`` (float, the winning relevance), the label list as ``comment label <i> <name>`` header lines
+  and, with ``--query``, ``relevance`` (float) and its colormap as colors. The label list is ``--labels`` or, by
+  default, the run's class list (simulated scenes record one); without either, no label properties are written.
 - ``--instances``: the instance list (id, centroid, extent, points, frames; with ``--query`` a ``score`` and
   ``relevancy`` each, best first).
 
@@ -29,6 +32,57 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--points", type=Path, default=None, metavar="OUT.ply", help="write leaf voxel centers")
     parser.add_argument("--query", default=None, metavar="TEXT", help="color / score everything by this text")
     parser.add_argument("--instances", type=Path, default=None, metavar="OUT.json", help="write the instance list")
+    parser.add_argument(
+        "--labels",
+        default=None,
+        metavar="A,B,... | FILE",
+        help="label list for the points' top-label property: comma-separated names or a text file with one name a "
+        "line (default: the run's class list, if it records one)",
+    )
+
+
+def parse_labels(text: str | None, run_classes: dict[str, str] | None) -> list[str]:
+    """The label list: ``--labels`` (names or a file of names) or the run's class names (sorted by id).
+
+    Raises:
+        ValueError: ``--labels`` names no label, or repeats one (the message names ``--labels``).
+    """
+    if text is None:
+        classes = run_classes or {}
+        names = [classes[k] for k in sorted(classes, key=int)]
+        return list(dict.fromkeys(n for n in names if n))
+    path = Path(text)
+    if path.is_file():
+        names = [line.strip() for line in path.read_text().splitlines()]
+    else:
+        names = [part.strip() for part in text.split(",")]
+    names = [n for n in names if n]
+    if not names:
+        raise ValueError(f"--labels: expected comma-separated names or a file of names, got {text!r}")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"--labels: repeated label(s) {repeated}")
+    return names
+
+
+def leaf_labels(
+    mapper: Any, leaf_ids: np.ndarray, labels: list[str], seen: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top label of each leaf: ``(label index (L,) int32, -1 = unobserved; its relevance (L,) float32)``.
+
+    Each label is scored with :data:`o2vmap.eval.metrics3d.PROMPT_TEMPLATE` by the mapper's voxel relevance; the
+    label is the argmax (:func:`o2vmap.eval.metrics3d.predict_labels`), as in the 3D evaluation. Leaves not
+    ``seen`` (never observed) get label -1 and relevance 0.
+    """
+    from o2vmap.eval.metrics3d import PROMPT_TEMPLATE, predict_labels
+
+    table = np.zeros((len(labels), leaf_ids.shape[0]), np.float32)
+    for c, name in enumerate(labels):  # per label, not per voxel
+        ids, rel, _ = mapper.voxel_relevance(PROMPT_TEMPLATE.format(name))
+        table[c] = _lookup((np.asarray(ids, np.int64), np.asarray(rel, np.float32)), leaf_ids)
+    best = predict_labels(table).astype(np.int32) if labels else np.zeros(leaf_ids.shape[0], np.int32)
+    score = table[best, np.arange(leaf_ids.shape[0])] if labels else np.zeros(leaf_ids.shape[0], np.float32)
+    return np.where(seen, best, -1).astype(np.int32), np.where(seen, score, 0.0).astype(np.float32)
 
 
 def leaf_instances(mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray) -> np.ndarray:
@@ -37,9 +91,8 @@ def leaf_instances(mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray) -> np
     out = np.full(leaf_ids.shape[0], -1, np.int32)
     if len(table["ids"]) == 0 or leaf_ids.size == 0:
         return out
-    ids, feats, observed = mapper.map.fused_features()
-    row = {int(i): r for r, i in enumerate(ids)}
-    leaf_feat = feats[[row[int(i)] for i in leaf_ids]].sum(axis=1)
+    ids, feats, _ = mapper.map.fused_features()
+    leaf_feat = _rows(np.asarray(ids, np.int64), leaf_ids, feats).sum(axis=1)
     leaf_feat /= np.maximum(np.linalg.norm(leaf_feat, axis=1, keepdims=True), 1e-12)
     half = 0.5 * float(mapper.map.voxel_size)
     lo, hi = table["extent_min"] - half, table["extent_max"] + half
@@ -63,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
         path = getattr(args, name)
         if path is not None and path.suffix.lower() != ".ply":
             raise ValueError(f"--{name}: expected a .ply file, got {path}")
-    mapper, _ = load_run_for_queries(args.run_dir)
+    mapper, info = load_run_for_queries(args.run_dir)
+    labels = parse_labels(args.labels, info.run.get("classes"))
     relevance = None
     if args.query is not None:
         leaf_ids, rel, centers = mapper.voxel_relevance(args.query)
@@ -80,13 +134,19 @@ def run(args: argparse.Namespace) -> int:
     if args.points is not None:
         leaf_ids = np.asarray(mapper.map.leaf_ids(), np.int64)
         centers = mapper.map.nodes()[0][leaf_ids] if leaf_ids.size else np.zeros((0, 3), np.float32)
-        _, _, observed = mapper.map.fused_features()
-        props = {"instance": leaf_instances(mapper, leaf_ids, centers), "observed": observed.any(axis=1)}
+        f_ids, _, observed = mapper.map.fused_features()
+        seen = _rows(np.asarray(f_ids, np.int64), leaf_ids, observed.any(axis=1))
+        props = {"instance": leaf_instances(mapper, leaf_ids, centers), "observed": seen}
+        comments = ["o2vmap leaf voxel centers"]
+        if labels:
+            label, label_rel = leaf_labels(mapper, leaf_ids, labels, seen)
+            props |= {"label": label, "label_relevance": label_rel}
+            comments += [f"label {i} {name}" for i, name in enumerate(labels)]
         if relevance is not None:
             point_rel = _lookup(relevance, leaf_ids)
             props |= {"rgb": colormap(point_rel), "relevance": point_rel}
-        write_ply(args.points, centers, props, comment="o2vmap leaf voxel centers")
-        print(f"wrote {args.points} ({len(leaf_ids)} points)")
+        write_ply(args.points, centers, props, comment=comments)
+        print(f"wrote {args.points} ({len(leaf_ids)} points{f', {len(labels)} labels' if labels else ''})")
     if args.instances is not None:
         items = mapper.instances()
         if args.query is not None:
@@ -99,6 +159,16 @@ def run(args: argparse.Namespace) -> int:
         atomic_write_json(args.instances, {"query": args.query, "instances": items})
         print(f"wrote {args.instances} ({len(items)} instances)")
     return 0
+
+
+def _rows(ids: np.ndarray, wanted: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Rows of ``values`` (one per id of ``ids``) for the ids ``wanted``; raises KeyError for an unknown id."""
+    order = np.argsort(ids, kind="stable")
+    pos = np.searchsorted(ids[order], wanted)
+    pos = np.clip(pos, 0, max(0, ids.size - 1))
+    if wanted.size and (ids.size == 0 or np.any(ids[order][pos] != wanted)):
+        raise KeyError("leaf ids without fused features (map inconsistent)")
+    return values[order[pos]]
 
 
 def _lookup(relevance: tuple[np.ndarray, np.ndarray], leaves: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ def write_ply(
     vertices: npt.ArrayLike,
     properties: dict[str, npt.ArrayLike] | None = None,
     faces: npt.ArrayLike | None = None,
-    comment: str = "o2vmap",
+    comment: str | Sequence[str] = "o2vmap",
 ) -> Path:
     """Write points or a triangle mesh with extra vertex properties, atomically.
 
@@ -28,7 +29,7 @@ def write_ply(
         properties: Name -> ``(V,)`` array (``float32``, ``uint8``, ``int32``, ...); ``rgb`` as ``(V, 3)`` uint8
             is written as red, green, blue.
         faces: Optional ``(F, 3)`` vertex indices.
-        comment: A header comment.
+        comment: A header comment, or several (one ``comment`` line each; none may contain a line break).
 
     Returns:
         The destination path.
@@ -61,7 +62,11 @@ def write_ply(
     table = np.empty(v.shape[0], dtype=dtype)
     for name, a in columns:
         table[name] = a
-    header = ["ply", "format binary_little_endian 1.0", f"comment {comment}", f"element vertex {v.shape[0]}"]
+    comments = [comment] if isinstance(comment, str) else list(comment)
+    if any("\n" in c or "\r" in c for c in comments):
+        raise ValueError("comment: a PLY header comment cannot contain a line break")
+    header = ["ply", "format binary_little_endian 1.0", *(f"comment {c}" for c in comments)]
+    header.append(f"element vertex {v.shape[0]}")
     header += [f"property {_PLY_TYPES[a.dtype.str.lstrip('<>|=')]} {n}" for n, a in columns]
     body = [table.tobytes()]
     if faces is not None:
