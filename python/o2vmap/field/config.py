@@ -60,10 +60,6 @@ class DecoderConfig:
     shared-feature decoders of ConvONet); the color loss then also shapes phi_d. False: [phi_c, encoding]."""
     occupancy_bias: float = -2.0
     """Initial bias of the occupancy output logit (sigmoid(-2) ~ 0.12: space starts mostly empty)."""
-    precision: Literal["float32", "bfloat16"] = "float32"
-    """Arithmetic of the decoder matrix products: 'float32', or 'bfloat16' (torch autocast: bf16 inputs and
-    weights, fp32 accumulation; parameters, gradients, optimiser state and everything outside the decoders
-    stay float32). bfloat16 halves the decoder cost on CPUs with AMX/AVX512-BF16 and on GPUs."""
 
 
 @dataclass

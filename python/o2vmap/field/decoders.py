@@ -91,7 +91,7 @@ class OccupancyDecoder(MLPDecoder):
 
     def decode(self, feature: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
         """``(P,)`` occupancies of ``cat([feature, encoding])`` (see :meth:`MLPDecoder.forward_parts`)."""
-        return torch.sigmoid(self.forward_parts(feature, encoding).float()).squeeze(-1)
+        return torch.sigmoid(self.forward_parts(feature, encoding)).squeeze(-1)
 
 
 class ColorDecoder(MLPDecoder):
@@ -107,4 +107,4 @@ class ColorDecoder(MLPDecoder):
 
     def decode(self, feature: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
         """``(P, 3)`` colors of ``cat([feature, encoding])`` (see :meth:`MLPDecoder.forward_parts`)."""
-        return torch.sigmoid(self.forward_parts(feature, encoding).float())
+        return torch.sigmoid(self.forward_parts(feature, encoding))

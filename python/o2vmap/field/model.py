@@ -98,9 +98,7 @@ class NeuralField(torch.nn.Module):
         occ = enc.geometry.new_zeros(enc.num_points)
         if enc.index.numel() == 0:
             return occ
-        with self._autocast():
-            values = self.occupancy.decode(enc.geometry, enc.encoding)
-        return occ.index_put((enc.index,), values.float())
+        return occ.index_put((enc.index,), self.occupancy.decode(enc.geometry, enc.encoding))
 
     def decode_color(self, enc: EncodedPoints, subset: torch.Tensor | None = None) -> torch.Tensor:
         """Color ``(P, 3)`` in [0, 1] of encoded points (0 outside allocated voxels or outside ``subset``).
@@ -118,16 +116,7 @@ class NeuralField(torch.nn.Module):
             idx, cf, pe = idx[subset], cf[subset], pe[subset]
         if idx.numel() == 0:
             return col
-        with self._autocast():
-            values = self.color.decode(cf, pe)
-        return col.index_put((idx,), values.float())
-
-    def _autocast(self) -> torch.autocast:
-        """The decoders' autocast context (enabled for ``decoder.precision = 'bfloat16'``)."""
-        precision = self.config.decoder.precision
-        if precision not in ("float32", "bfloat16"):
-            raise ValueError(f"decoder.precision: expected 'float32' or 'bfloat16', got {precision!r}")
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16")
+        return col.index_put((idx,), self.color.decode(cf, pe))
 
     def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy ``(P,)`` and color ``(P, 3)`` at ``(P, 3)`` world points, in one batched pass.
