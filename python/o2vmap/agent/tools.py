@@ -10,7 +10,8 @@ query against the canonical negatives (``r = min_n softmax(10 * [cos(f, q), cos(
 the closest negative phrase), ``confidence = clip(2 * (r - 0.5), 0, 1)``: 0 when the instance is no better than
 "object" / "things" / "stuff" / "texture", 1 when it matches the query infinitely better. An instance is *found*
 when ``r > FOUND_RELEVANCY``. The oracle embedder of the simulator gives relevancies near 1 for present classes;
-CLIP features give smaller margins (a present object typically scores r = 0.55-0.65, confidence 0.1-0.3).
+CLIP features give smaller margins (LERF reports relevancies a little above 0.5 for present objects, so expect low
+confidences; not measured here, where no CLIP weights are available).
 """
 
 from __future__ import annotations
