@@ -24,6 +24,7 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("query",), "o2vmap.commands.query", "List the instances of a run that best match a text query."),
     (("render",), "o2vmap.commands.render", "Render color, depth or a query's relevance from a run at a pose."),
     (("export",), "o2vmap.commands.export", "Export a run's mesh, leaf voxel points or instances (PLY / JSON)."),
+    (("view",), "o2vmap.commands.view", "Browse a run in a local web viewer; type queries to recolor the map."),
 ]
 
 
