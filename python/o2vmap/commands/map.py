@@ -3,11 +3,17 @@
 Saves the run every ``--save-every`` frames and at the end (atomically: a crash or Ctrl-C never leaves an
 unreadable run; Ctrl-C saves before exiting). ``--resume`` loads the run and continues with the next frame of the
 same selection; frames already mapped are not repeated.
+
+The run folder's ``log.txt`` gets one line per frame (stage times, fps), the saves, warnings and errors; a
+``--resume`` appends to it (see :mod:`o2vmap.io.run_log`). ``--rerun`` streams the frames, the growing map and the
+instance boxes to a rerun viewer, ``--rerun-save FILE.rrd`` writes them to a file (see :mod:`o2vmap.viz.rerun_log`;
+needs the ``rerun`` extra).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from pathlib import Path
@@ -42,6 +48,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--save-every", type=int, default=50, metavar="N", help="save every N frames (0: only at the end; default 50)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument(
+        "--rerun", action="store_true", help="stream frames, map and instances to a rerun viewer (o2vmap[rerun])"
+    )
+    parser.add_argument(
+        "--rerun-save", type=Path, default=None, metavar="FILE.rrd", help="write the rerun recording to a file"
+    )
+    parser.add_argument(
+        "--rerun-every", type=int, default=5, metavar="N", help="log the map to rerun every N frames (default 5)"
+    )
 
 
 class _Progress:
@@ -87,10 +102,7 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     """Map the dataset into the run folder; returns the exit code."""
-    from o2vmap.datasets import load
-    from o2vmap.io.config_file import build_config
-    from o2vmap.io.run_folder import MANIFEST, load_mapper, read_run_info, save_mapper
-    from o2vmap.mapper import Mapper
+    from o2vmap.io.run_folder import MANIFEST, read_run_info
 
     if args.save_every < 0:
         raise ValueError(f"--save-every: expected >= 0, got {args.save_every}")
@@ -106,14 +118,62 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--resume: {out} was mapped from {saved.get('path')}, not {args.dataset}")
         if args.frames is not None and args.frames != saved.get("frames"):
             raise ValueError(f"--frames: the run used {saved.get('frames')!r}; resume it with the same selection")
-        frames_text = saved.get("frames")
-        fmt = saved.get("format")
+        frames_text, fmt = saved.get("frames"), saved.get("format")
     else:
         if (out / MANIFEST).exists():
             raise ValueError(f"--out: {out} already holds a run; pass --resume to continue it or choose another folder")
-        frames_text = args.frames
-        fmt = args.format
+        frames_text, fmt = args.frames, args.format
+    # argument errors come out before anything is written
     selection = parse_frames(frames_text)
+    config = None
+    if not args.resume:
+        from o2vmap.io.config_file import build_config
+
+        config = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
+    rerun = _open_rerun(args)
+    from o2vmap.io.run_log import run_log
+
+    try:
+        with run_log(out) as log:
+            return _map(args, out, (selection, frames_text, fmt), config, log, rerun)
+    finally:
+        if rerun is not None:
+            rerun.close()
+
+
+def _open_rerun(args: argparse.Namespace) -> Any:
+    """The rerun logger asked for by ``--rerun`` / ``--rerun-save``, or None."""
+    if not args.rerun and args.rerun_save is None:
+        return None
+    from o2vmap.viz.rerun_log import RerunLogger
+
+    return RerunLogger(spawn=args.rerun, save=args.rerun_save, map_every=args.rerun_every, recording_name=str(args.out))
+
+
+def _map(
+    args: argparse.Namespace,
+    out: Path,
+    frames: tuple[slice, str | None, str | None],
+    config: Any,
+    log: logging.Logger,
+    rerun: Any,
+) -> int:
+    """Load the dataset and the mapper, map the remaining frames, save; logs to ``log`` and ``rerun``.
+
+    Args:
+        args: The command's arguments.
+        out: The run folder.
+        frames: ``(selection, its text, dataset format)``.
+        config: The new run's config (None with ``--resume``).
+        log: The run's logger.
+        rerun: A :class:`o2vmap.viz.rerun_log.RerunLogger` or None.
+    """
+    from o2vmap.datasets import load
+    from o2vmap.io.run_folder import load_mapper, save_mapper
+    from o2vmap.io.run_log import frame_line
+    from o2vmap.mapper import Mapper
+
+    selection, frames_text, fmt = frames
     dataset = load(args.dataset, format=fmt)
     frames = dataset[selection]
     classes = (
@@ -139,40 +199,65 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         mapper, info = load_mapper(out, classes=classes)
         position = int(info.run.get("position", info.frames_added))
+        log.info(
+            "resume %s at frame %d/%d (dataset %s, frames %r)", out, position, len(frames), args.dataset, frames_text
+        )
     else:
-        config = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
         mapper = Mapper(config, classes=classes)
         position = 0
+        log.info(
+            "start %s: %d frames of %s (%s, frames %s), preset %s",
+            *(out, len(frames), args.dataset, dataset.format, frames_text or "all", args.preset),
+        )
     progress = _Progress(len(frames), position, args.quiet)
     pending: list[dict[str, Any]] = []
+    session_start, session_frames = time.perf_counter(), 0
 
     def save(stage: str) -> None:
         progress.stage(stage)
         run_info["position"] = position
-        save_mapper(mapper, out, run=run_info, new_stats=pending)
+        saved = save_mapper(mapper, out, run=run_info, new_stats=pending)
         pending.clear()
+        log.info("saved generation %d at %d/%d frames", saved.generation, position, len(frames))
 
     try:
         progress.stage("load")
         for i in range(position, len(frames)):
-            stats = mapper.add_frame(frames[i])
+            frame = frames[i]
+            stats = mapper.add_frame(frame)
             position = i + 1
+            session_frames += 1
             pending.append(stats)
             progress.advance(stats)
+            fps = session_frames / max(time.perf_counter() - session_start, 1e-9)
+            log.info(frame_line(position, len(frames), stats, fps))
+            if rerun is not None:
+                rerun.log_frame(i, frame, mapper, stats)
             if args.save_every and position % args.save_every == 0 and position < len(frames):
                 save("save")
         save("save")
+        _log_last_map(rerun, position, mapper)
     except KeyboardInterrupt:
         save("save (interrupted)")
+        _log_last_map(rerun, position, mapper)
         progress.close()
+        log.warning("interrupted at %d/%d frames; saved (--resume continues)", position, len(frames))
         print(f"o2vmap map: interrupted; saved {position}/{len(frames)} frames to {out} (--resume continues)")
         return 130
     finally:
         mapper.close()
     progress.close()
     s = mapper.summary()
-    print(
+    summary = (
         f"mapped {position}/{len(frames)} frames into {out}: {s['leaves']} leaves, {s['instances']} instances, "
         f"{s['fps']:.2f} frames/s"
     )
+    log.info("done: %s", summary)
+    print(summary)
     return 0
+
+
+def _log_last_map(rerun: Any, position: int, mapper: Any) -> None:
+    """Log the map as it is after the last mapped frame to rerun (when asked for and a frame was mapped)."""
+    if rerun is not None and position > 0:
+        rerun.log_map(position - 1, mapper)

@@ -226,6 +226,26 @@ def run_poses(info: Any) -> npt.NDArray[np.float64]:
     return poses[: int(info.run.get("position", info.frames_added))]
 
 
+def leaf_points(voxel_map: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """The leaf voxels of a core map: ``(leaf_ids (N,) ascending, centers (N, 3), sizes (N,))``."""
+    leaf_ids = np.asarray(voxel_map.leaf_ids(), np.int64)
+    if leaf_ids.size == 0:
+        return leaf_ids, np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+    all_centers, all_sizes, *_ = voxel_map.nodes()
+    return leaf_ids, np.asarray(all_centers[leaf_ids], np.float32), np.asarray(all_sizes[leaf_ids], np.float32)
+
+
+def map_colors(mapper: Any, points: npt.ArrayLike, up: npt.ArrayLike) -> tuple[npt.NDArray[np.uint8], str]:
+    """Colors of map points: the field's color when the mapper has a field, else gray by height.
+
+    Returns:
+        ``((N, 3) RGB uint8, "field" or "height")``.
+    """
+    if mapper.trainer is not None:
+        return field_colors(mapper.trainer, points), "field"
+    return height_colors(points, up), "height"
+
+
 def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -> SceneData:
     """Gather what the viewer draws from a loaded run.
 
@@ -238,17 +258,10 @@ def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -
         The scene's arrays.
     """
     vmap = mapper.map
-    leaf_ids = np.asarray(vmap.leaf_ids(), np.int64)
-    centers, sizes = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-    if leaf_ids.size:
-        all_centers, all_sizes, *_ = vmap.nodes()
-        centers, sizes = np.asarray(all_centers[leaf_ids], np.float32), np.asarray(all_sizes[leaf_ids], np.float32)
+    leaf_ids, centers, sizes = leaf_points(vmap)
     poses = run_poses(info) if info is not None else np.zeros((0, 4, 4))
     up = estimate_up(poses)
-    if mapper.trainer is not None:
-        colors, source = field_colors(mapper.trainer, centers), "field"
-    else:
-        colors, source = height_colors(centers, up), "height"
+    colors, source = map_colors(mapper, centers, up)
     table = vmap.instances()
     scene = SceneData(
         leaf_ids=leaf_ids,
