@@ -200,7 +200,7 @@ def _map(
         mapper, info = load_mapper(out, classes=classes)
         position = int(info.run.get("position", info.frames_added))
         log.info(
-            "resume %s at frame %d/%d (dataset %s, frames %r)", out, position, len(frames), args.dataset, frames_text
+            "resume %s at %d/%d frames (%s, frames %s)", out, position, len(frames), args.dataset, frames_text or "all"
         )
     else:
         mapper = Mapper(config, classes=classes)

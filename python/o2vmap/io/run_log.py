@@ -30,12 +30,12 @@ def run_log(run_dir: str | os.PathLike[str], console: bool = True) -> Iterator[l
     """Append the ``o2vmap`` loggers' records (INFO and above) and Python warnings to ``RUN_DIR/log.txt``.
 
     While the context is open, records of every ``o2vmap.*`` logger and :func:`warnings.warn` calls go to the
-    file (and, WARNING and above, to stderr when ``console``). An exception leaving the context is logged as an
+    file (and warnings to stderr when ``console``; errors are the caller's to print). An exception leaving the context is logged as an
     error with its traceback (``KeyboardInterrupt`` as a warning) and re-raised.
 
     Args:
         run_dir: The run folder (created if missing).
-        console: Also print warnings and errors on stderr.
+        console: Also print warnings on stderr.
 
     Yields:
         The ``o2vmap.run`` logger.
@@ -50,6 +50,7 @@ def run_log(run_dir: str | os.PathLike[str], console: bool = True) -> Iterator[l
         stderr = logging.StreamHandler(sys.stderr)
         stderr.setFormatter(logging.Formatter("o2vmap: %(levelname)s: %(message)s"))
         stderr.setLevel(logging.WARNING)
+        stderr.addFilter(lambda record: record.levelno < logging.ERROR)  # the CLI prints errors itself
         handlers.append(stderr)
     package = logging.getLogger("o2vmap")
     old_level = package.level

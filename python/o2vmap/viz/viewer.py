@@ -106,17 +106,18 @@ class MapViewer:
             self._set_initial_camera()
 
     def _set_initial_camera(self) -> None:
-        """Look at the map's median point from the first camera (or from above one corner without cameras)."""
+        """Look at the map's median point from behind and above the first camera (or one corner without cameras)."""
         scene = self.scene
         center = np.median(scene.points, axis=0).astype(np.float64)
-        if scene.poses.shape[0]:
-            start = scene.poses[0, :3, 3].astype(np.float64)
-        else:
-            extent = float(np.linalg.norm(scene.points.max(axis=0) - scene.points.min(axis=0)))
-            start = center + max(extent, 0.5) * (np.array([0.7, 0.7, 0.0]) + 0.5 * scene.up)
+        extent = max(float(np.linalg.norm(scene.points.max(axis=0) - scene.points.min(axis=0))), 0.5)
+        away = scene.poses[0, :3, 3] - center if scene.poses.shape[0] else np.array([0.7, 0.7, 0.0])
+        away = away - scene.up * (away @ scene.up)  # horizontal direction from the map to the first camera
+        if np.linalg.norm(away) < 1e-6:
+            away = np.array([1.0, 0.0, 0.0]) if abs(scene.up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        away = away / np.linalg.norm(away)
         camera = self.server.initial_camera
         camera.look_at = tuple(center.tolist())
-        camera.position = tuple(start.tolist())
+        camera.position = tuple((center + 0.8 * extent * away + 0.6 * extent * scene.up).tolist())
         camera.up = tuple(float(x) for x in scene.up)
 
     def _add_mesh(self, colors: np.ndarray | None) -> Any:

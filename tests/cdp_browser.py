@@ -1,0 +1,147 @@
+"""A minimal headless Chromium driven over the Chrome DevTools Protocol (no webdriver), for the viewer's browser test.
+
+Chromium is Debian's ``chromium`` package (``scripts/install_browser.sh``); WebGL runs on its bundled SwiftShader.
+The protocol goes over a websocket (``websockets``, a dependency of viser).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+_CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+
+
+def find_chromium() -> str | None:
+    """Path of a Chromium binary: ``$O2V_CHROMIUM``, else the first of chromium / chromium-browser / google-chrome."""
+    explicit = os.environ.get("O2V_CHROMIUM")
+    if explicit:
+        return explicit if Path(explicit).is_file() else None
+    for name in _CANDIDATES:
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+class HeadlessChromium:
+    """One headless Chromium with one page; use as a context manager."""
+
+    def __init__(self, binary: str, url: str, width: int = 1024, height: int = 640, timeout: float = 20.0) -> None:
+        self.binary, self.url, self.timeout = binary, url, timeout
+        self.size = (width, height)
+        self._profile = tempfile.mkdtemp(prefix="o2v-chromium-")
+        self._process: subprocess.Popen[bytes] | None = None
+        self._socket: Any = None
+        self._next_id = 0
+
+    def __enter__(self) -> HeadlessChromium:
+        from websockets.sync.client import connect
+
+        args = [
+            self.binary,
+            "--headless",
+            "--no-sandbox",  # CI runs as root
+            "--use-angle=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--no-first-run",
+            "--no-default-browser-check",
+            "--disable-extensions",
+            "--disable-background-networking",
+            "--remote-debugging-address=127.0.0.1",
+            "--remote-debugging-port=0",
+            f"--user-data-dir={self._profile}",
+            f"--window-size={self.size[0]},{self.size[1]}",
+            self.url,
+        ]
+        self._process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        port_file = Path(self._profile) / "DevToolsActivePort"
+        deadline = time.monotonic() + self.timeout
+        while not (port_file.is_file() and port_file.read_text().strip()):
+            if self._process.poll() is not None:
+                raise RuntimeError(f"chromium exited with code {self._process.returncode} before DevTools opened")
+            if time.monotonic() > deadline:
+                raise TimeoutError("chromium did not open its DevTools port")
+            time.sleep(0.05)
+        port = int(port_file.read_text().split()[0])
+        page = None
+        while page is None:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as response:
+                targets = json.loads(response.read())
+            page = next((t for t in targets if t.get("type") == "page"), None)
+            if page is None:
+                if time.monotonic() > deadline:
+                    raise TimeoutError("chromium opened no page")
+                time.sleep(0.05)
+        self._socket = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=self.timeout)
+        width, height = self.size
+        self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._socket is not None:
+            self._socket.close()
+        if self._process is not None:
+            self._process.terminate()
+            try:
+                self._process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
+        shutil.rmtree(self._profile, ignore_errors=True)
+
+    def call(self, method: str, timeout: float | None = None, **params: Any) -> dict[str, Any]:
+        """Send one protocol command and return its result (events in between are dropped).
+
+        ``timeout`` (default: the browser's) bounds the wait for the reply.
+        """
+        self._next_id += 1
+        message_id = self._next_id
+        self._socket.send(json.dumps({"id": message_id, "method": method, "params": params}))
+        while True:
+            reply = json.loads(self._socket.recv(timeout=self.timeout if timeout is None else timeout))
+            if reply.get("id") == message_id:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+
+    def evaluate(self, expression: str) -> Any:
+        """Value of a JavaScript expression in the page (JSON-able values only)."""
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        if "exceptionDetails" in result:
+            raise RuntimeError(f"JavaScript error: {result['exceptionDetails']}")
+        return result.get("result", {}).get("value")
+
+    def wait_for(self, expression: str, timeout: float = 20.0, what: str = "") -> Any:
+        """Poll a JavaScript expression until it is truthy; its value (TimeoutError naming ``what`` otherwise)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            value = self.evaluate(expression)
+            if value:
+                return value
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout:.0f}s waiting for {what or expression}")
+            time.sleep(0.1)
+
+    def type_text(self, text: str) -> None:
+        """Type into the focused element (real input events, so React sees them)."""
+        self.call("Input.insertText", text=text)
+
+    def text(self) -> str:
+        """The page's visible text."""
+        return str(self.evaluate("document.body.innerText"))
+
+    def screenshot(self, path: Path, timeout: float = 60.0) -> Path:
+        """Save a PNG of the page (software WebGL on a busy machine can take many seconds for the first one)."""
+        data = self.call("Page.captureScreenshot", timeout=timeout, format="png")["data"]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(base64.b64decode(data))
+        return path
