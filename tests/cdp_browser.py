@@ -139,9 +139,19 @@ class HeadlessChromium:
         """The page's visible text."""
         return str(self.evaluate("document.body.innerText"))
 
-    def screenshot(self, path: Path, timeout: float = 60.0) -> Path:
-        """Save a PNG of the page (software WebGL on a busy machine can take many seconds for the first one)."""
-        data = self.call("Page.captureScreenshot", timeout=timeout, format="png")["data"]
+    def screenshot(self, path: Path, timeout: float = 60.0, tries: int = 4) -> Path:
+        """Save a PNG of the page once it has settled: two captures in a row are identical (or ``tries`` are done).
+
+        The first capture of a WebGL page comes out half faded in, and on a busy machine software WebGL can take
+        many seconds for it (``timeout`` per capture); later ones are quick.
+        """
+        previous = None
+        for _ in range(max(1, tries)):
+            data = base64.b64decode(self.call("Page.captureScreenshot", timeout=timeout, format="png")["data"])
+            if data == previous:
+                break
+            previous = data
+            time.sleep(0.3)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(base64.b64decode(data))
+        path.write_bytes(data)
         return path

@@ -184,7 +184,7 @@ def test_browser_query_reports_the_object(run_dir: Path, scene: Path, tmp_path: 
             assert match is not None, f"the page never reported a top instance:\n{page.text()}"
             phases["answered"] = time.monotonic() - start
             page.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach((b) => b.click())")
-            time.sleep(2.0)  # let the recolored points and the highlighted box fade in
+            page.evaluate("document.activeElement.blur()")  # no blinking caret: consecutive captures can agree
             shot = page.screenshot(_artifacts(tmp_path) / "viewer_query.png")
             phases["screenshot"] = time.monotonic() - start
             print(f"viewer screenshot: {shot}")

@@ -111,3 +111,18 @@ def test_view_without_viser_names_the_extra(
     monkeypatch.setitem(sys.modules, "viser", None)  # import viser -> ImportError
     assert cli.main(["view", str(tmp_path)]) == 1
     assert "pip install 'o2vmap[viewer]'" in capsys.readouterr().err
+
+
+def test_scene_data_of_a_map_without_field_or_instances() -> None:
+    from types import SimpleNamespace
+
+    from o2vmap import _core
+    from o2vmap.viz.scene_data import build_scene_data
+
+    voxel_map = _core.VoxelMap(voxel_size=0.16, feature_dim=8)
+    voxel_map.allocate_points(np.array([[0.05, 0.05, 0.05], [0.05, 0.05, 0.6], [1.0, 0.05, 0.3]], np.float32))
+    data = build_scene_data(SimpleNamespace(map=voxel_map, trainer=None))
+    assert data.points.shape == (3, 3) and data.color_source == "height" and data.point_size == pytest.approx(0.16)
+    assert data.colors[np.argmin(data.points[:, 2]), 0] < data.colors[np.argmax(data.points[:, 2]), 0]
+    assert data.instance_ids.size == 0 and data.box_edges.shape == (0, 2, 3)
+    assert data.poses.shape == (0, 4, 4) and data.mesh_vertices is None and data.up.tolist() == [0, 0, 1]
