@@ -26,6 +26,7 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("export",), "o2vmap.commands.export", "Export a run's mesh, leaf voxel points or instances (PLY / JSON)."),
     (("serve-mcp",), "o2vmap.commands.serve_mcp", "Serve a run's map to LLM agents over MCP (stdio)."),
     (("plan",), "o2vmap.commands.plan", "Rank an LLM's candidate steps of a task by the run's map."),
+    (("view",), "o2vmap.commands.view", "Browse a run in a local web viewer; type queries to recolor the map."),
 ]
 
 
