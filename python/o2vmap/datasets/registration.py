@@ -3,9 +3,10 @@
 Some datasets (raw 7-Scenes among them) store the color image of the RGB camera and the depth image of the IR
 camera without registering one to the other: the same pixel index looks along different rays. Mapping then
 pairs each depth sample with the color of a neighbouring point, which blurs every fused color and costs several
-dB of PSNR (measured on the 7-Scenes kitchen: warping a mapped frame's color into a held-out view through the
-held-out depth gives 20.5 dB unregistered and 26.4 dB after this registration with the 525 px color focal
-length).
+dB of PSNR. Measured on the 7-Scenes kitchen (``tests/test_datasets_registration.py``,
+``test_real_sevenscenes_is_registered``): frame 0's color warped into frame 20 through frame 20's depth matches
+frame 20's color at 23.1 dB as stored and at 27.8 dB after this registration with the 525 px color focal length;
+in ``o2vmap bench field`` the held-out color PSNR of the neural field rose from 18.3 to 19.2 dB.
 
 :func:`register_color` resamples the color image onto the depth camera's pixel grid: depth pixel ``(u, v)``
 takes the color at ``K_color K_depth^-1 (u, v, 1)``. It assumes the two cameras share their optical centre;
