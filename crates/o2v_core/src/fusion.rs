@@ -3,9 +3,10 @@
 //! [`VoxelMap::integrate_frame`] back-projects the valid depth pixels of one frame to world points and hands them to
 //! [`VoxelMap::integrate_points`], which
 //! 1. allocates the base voxels the points fall in (new ids in the order of their first point);
-//! 2. groups the points of each leaf into `(leaf, scale, mask)` pairs with pixel counts (points are sorted by leaf,
-//!    then each leaf's `(scale, mask)` labels are sorted and run-length counted: cost O(pixels log pixels), never
-//!    pixels x D);
+//! 2. groups the points of each leaf into `(leaf, scale, mask)` pairs with pixel counts: points are grouped by base
+//!    voxel with a counting sort over runs of consecutive points in one voxel (one hash lookup per run), only the
+//!    points of base voxels that have split descend the octree (a counting sort by child per level), and each
+//!    leaf's `(scale, mask)` labels are counted in a dense per-worker table: cost O(pixels), never pixels x D;
 //! 3. **splits** every leaf that can still split ([`crate::Octree::can_split`]) and that received, at some scale `s`,
 //!    two masks `a != b` of that scale, each covering at least `split_min_pixels` of its points, whose features have
 //!    `cos(f_a, f_b) < split_threshold` (masks of different scales are not compared: they nest by design). Split
@@ -22,11 +23,11 @@
 
 use crate::error::{O2vError, Result};
 use crate::features::{Vote, dot, normalize_in_place};
-use crate::key::{KeyHasher, voxel_key};
+use crate::key::{KeyMap, grid_floor, voxel_key};
 use crate::map::VoxelMap;
+use crate::octree::Octree;
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
-use std::hash::BuildHasherDefault;
 
 /// Counters of one integration.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -251,7 +252,8 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
         }
     }
     // a branch-free scan per chunk (vectorises); the position is only searched for on error
-    let ok = |l: &i32| (*l >= -1) & ((*l as i64) < m as i64);
+    let m32 = m as i32; // m < MAX_MASKS < 2^31
+    let ok = |l: &i32| (*l >= -1) & (*l < m32);
     let all_ok = masks
         .label_maps
         .par_chunks(1 << 15)
@@ -273,21 +275,218 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
     Ok(unit)
 }
 
-/// One image row after back-projection: world points, their pixel indices and voxel keys, and the rejected
-/// counts (invalid, non-positive, out of range).
-type BackProjectedRow = (Vec<Vec3>, Vec<u32>, Vec<IVec3>, [u64; 3]);
+const MASK_BITS: u32 = 28;
+const MASK_MASK: u32 = (1 << MASK_BITS) - 1;
 
-/// One leaf's grouped labels: `(scale << 28 | mask, count)` sorted by key, and whether the leaf must split.
-struct LeafGroup {
+/// Pixels (or points) per parallel block of the first pass.
+const BLOCK_POINTS: usize = 1 << 13;
+
+/// Index of [`KeptPoints::rejected`] for NaN or infinite depths (non-finite points).
+const REJECT_INVALID: u8 = 0;
+/// Index of [`KeptPoints::rejected`] for depths <= 0.
+const REJECT_NONPOSITIVE: u8 = 1;
+/// Index of [`KeptPoints::rejected`] for depths outside `[depth_min, depth_max]` or points beyond the grid range.
+const REJECT_OUT_OF_RANGE: u8 = 2;
+/// Class of a kept pixel (not an index of [`KeptPoints::rejected`]).
+const KEPT: u8 = 3;
+
+/// Recomputes the world point of a kept label column with the same f32 arithmetic as the first pass (so the point is
+/// bit for bit the one that was keyed). Only the points of split nodes are recomputed, to descend the octree.
+trait PointSource: Sync {
+    /// The world point of label column `col`.
+    fn point(&self, col: u32) -> Vec3;
+}
+
+impl PointSource for [Vec3] {
+    #[inline]
+    fn point(&self, col: u32) -> Vec3 {
+        self[col as usize]
+    }
+}
+
+/// The pinhole back-projection of one depth frame, with the per-column and per-row factors `(u - cx) / fx` and
+/// `(v - cy) / fy` computed once (the same f32 divisions as per pixel, so results are unchanged).
+struct Projection<'a> {
+    depth: &'a [f32],
+    width: usize,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    pose: RigidPose,
+}
+
+/// Per-pixel results of [`Projection::key_row`]: base voxel key coordinates and the class of each pixel of a row.
+#[derive(Default)]
+struct RowScratch {
+    kx: Vec<i32>,
+    ky: Vec<i32>,
+    kz: Vec<i32>,
+    class: Vec<u8>,
+}
+
+impl<'a> Projection<'a> {
+    fn new(frame: &DepthFrame<'a>, k: &Intrinsics, pose: RigidPose) -> Self {
+        Projection {
+            depth: frame.depth,
+            width: frame.width,
+            xs: (0..frame.width).map(|u| (u as f32 - k.cx) / k.fx).collect(),
+            ys: (0..frame.height).map(|v| (v as f32 - k.cy) / k.fy).collect(),
+            pose,
+        }
+    }
+
+    /// `R (xf z, yf z, z) + t` for a pixel with factors `(xf, yf)` and depth `z`.
+    #[inline(always)]
+    fn world(&self, xf: f32, yf: f32, z: f32) -> Vec3 {
+        self.pose.apply(Vec3::new(xf * z, yf * z, z))
+    }
+
+    /// Key and classify the pixels of row `v` (depths `z`) into `out`. Branch-free over plain arrays, so it
+    /// vectorises (a pixel's class: [`KEPT`] or the first rejection reason, in the order of [`KeptPoints::rejected`]).
+    fn key_row(&self, v: usize, z: &[f32], voxel_size: f32, depth_range: (f32, f32), out: &mut RowScratch) {
+        let n = z.len();
+        for a in [&mut out.kx, &mut out.ky, &mut out.kz] {
+            a.resize(n, 0);
+        }
+        out.class.resize(n, 0);
+        let (xs, kx, ky, kz, class) = (
+            &self.xs[..n],
+            &mut out.kx[..n],
+            &mut out.ky[..n],
+            &mut out.kz[..n],
+            &mut out.class[..n],
+        );
+        let (yf, (dmin, dmax)) = (self.ys[v], depth_range);
+        for u in 0..n {
+            let d = z[u];
+            let p = self.world(xs[u], yf, d);
+            let q = p / voxel_size; // as voxel_key
+            let ((ox, x), (oy, y), (oz, z)) = (grid_floor(q.x), grid_floor(q.y), grid_floor(q.z));
+            (kx[u], ky[u], kz[u]) = (x, y, z);
+            let in_range = (d >= dmin) & (d <= dmax) & ox & oy & oz;
+            let c = if in_range { KEPT } else { REJECT_OUT_OF_RANGE };
+            let c = if d > 0.0 { c } else { REJECT_NONPOSITIVE };
+            class[u] = if d.is_finite() { c } else { REJECT_INVALID };
+        }
+    }
+
+    /// Back-project and key every pixel, in parallel blocks of whole rows.
+    fn keep_points(&self, voxel_size: f32, depth_range: (f32, f32)) -> Vec<KeptPoints> {
+        let w = self.width;
+        if w == 0 || self.depth.is_empty() {
+            return Vec::new();
+        }
+        let rows = (BLOCK_POINTS / w).max(1);
+        self.depth
+            .par_chunks(rows * w)
+            .enumerate()
+            .map_init(RowScratch::default, |scratch, (i, block)| {
+                let mut kept = KeptPoints::with_capacity(block.len());
+                for (r, z) in block.chunks(w).enumerate() {
+                    let v = i * rows + r;
+                    self.key_row(v, z, voxel_size, depth_range, scratch);
+                    kept.extend_row((v * w) as u32, scratch);
+                }
+                kept
+            })
+            .collect()
+    }
+}
+
+impl PointSource for Projection<'_> {
+    #[inline]
+    fn point(&self, col: u32) -> Vec3 {
+        let c = col as usize;
+        self.world(self.xs[c % self.width], self.ys[c / self.width], self.depth[c])
+    }
+}
+
+/// The kept points of one block of pixels (or points), in input order: their label columns, split into runs of
+/// consecutive points in one base voxel, and the counts of rejected ones.
+#[derive(Debug, Default, PartialEq)]
+struct KeptPoints {
+    cols: Vec<u32>,
+    /// `(base voxel key, number of points)`, covering `cols` in order.
+    runs: Vec<(IVec3, u32)>,
+    /// Rejected as invalid, non-positive, out of range (see [`REJECT_INVALID`] ...).
+    rejected: [u64; 3],
+}
+
+impl KeptPoints {
+    fn with_capacity(n: usize) -> Self {
+        KeptPoints {
+            cols: Vec::with_capacity(n),
+            ..Default::default()
+        }
+    }
+
+    /// Keep the point of label column `col`, in the base voxel `key`.
+    #[inline]
+    fn push(&mut self, col: u32, key: IVec3) {
+        self.cols.push(col);
+        match self.runs.last_mut() {
+            Some((k, n)) if *k == key => *n += 1,
+            _ => self.runs.push((key, 1)),
+        }
+    }
+
+    /// Keep or count the pixels of a row keyed by [`Projection::key_row`]; `first` is the row's first label column.
+    fn extend_row(&mut self, first: u32, row: &RowScratch) {
+        for (u, &c) in row.class.iter().enumerate() {
+            if c == KEPT {
+                self.push(first + u as u32, IVec3::new(row.kx[u], row.ky[u], row.kz[u]));
+            } else {
+                self.rejected[c as usize] += 1;
+            }
+        }
+    }
+
+    /// Key the points `points` (label columns from `first`): non-finite ones are invalid, those beyond the grid range
+    /// out of range.
+    fn from_points(first: u32, points: &[Vec3], voxel_size: f32) -> Self {
+        let mut kept = KeptPoints::with_capacity(points.len());
+        for (i, &p) in points.iter().enumerate() {
+            if !p.is_finite() {
+                kept.rejected[REJECT_INVALID as usize] += 1;
+            } else if let Some(key) = voxel_key(p, voxel_size) {
+                kept.push(first + i as u32, key);
+            } else {
+                kept.rejected[REJECT_OUT_OF_RANGE as usize] += 1;
+            }
+        }
+        kept
+    }
+}
+
+/// A leaf and the range of the grouped label columns that holds its points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct LeafRange {
     leaf: u32,
     start: usize,
     end: usize,
-    pairs: Vec<(u32, u32)>,
-    split: bool,
 }
 
-const MASK_BITS: u32 = 28;
-const MASK_MASK: u32 = (1 << MASK_BITS) - 1;
+/// One leaf's labels: `(scale << 28 | mask, count)` ascending by key, whether the leaf splits, and how many of its
+/// points have no label at any scale.
+struct LeafCount {
+    pairs: Vec<(u32, u32)>,
+    split: bool,
+    unlabeled: u64,
+}
+
+/// The kept points grouped by base voxel: the label columns of `bases[i]` are `order[starts[i]..starts[i + 1]]`, in
+/// input order; base voxels in the order of their first point.
+struct BaseGroups {
+    order: Vec<u32>,
+    bases: Vec<u32>,
+    starts: Vec<usize>,
+}
+
+/// Per-worker scratch of [`descend`]: child indices and a copy of the columns being partitioned.
+#[derive(Default)]
+struct Partition {
+    child: Vec<u8>,
+    tmp: Vec<u32>,
+}
 
 impl VoxelMap {
     /// Integrate one RGB-D frame's depth and masks (see the module documentation for the steps and the camera
@@ -328,62 +527,14 @@ impl VoxelMap {
         let k = Intrinsics::from_matrix(&frame.intrinsics)?;
         let pose = RigidPose::from_matrix(&frame.pose)?;
         let unit = check_masks(masks, w * h, self.config.num_scales, self.config.feature_dim)?;
-        let (dmin, dmax) = (self.config.depth_min, self.config.depth_max);
-        let vs = self.octree.voxel_size();
+        let projection = Projection::new(frame, &k, pose);
+        let depth_range = (self.config.depth_min, self.config.depth_max);
+        let kept = projection.keep_points(self.octree.voxel_size(), depth_range);
         let mut stats = IntegrationStats {
             pixels_total: (w * h) as u64,
             ..Default::default()
         };
-        // (u - cx) / fx once per column (the same f32 division as per pixel, so results are unchanged)
-        let xs: Vec<f32> = (0..w).map(|u| (u as f32 - k.cx) / k.fx).collect();
-        let rows: Vec<BackProjectedRow> = if w == 0 {
-            Vec::new()
-        } else {
-            frame
-                .depth
-                .par_chunks(w)
-                .enumerate()
-                .map(|(v, row)| {
-                    let mut pts = Vec::with_capacity(row.len());
-                    let mut cols = Vec::with_capacity(row.len());
-                    let mut keys = Vec::with_capacity(row.len());
-                    let mut rej = [0u64; 3];
-                    let y = (v as f32 - k.cy) / k.fy;
-                    for (u, &z) in row.iter().enumerate() {
-                        if !z.is_finite() {
-                            rej[0] += 1;
-                        } else if z <= 0.0 {
-                            rej[1] += 1;
-                        } else if z < dmin || z > dmax {
-                            rej[2] += 1;
-                        } else {
-                            let p = pose.apply(Vec3::new(xs[u] * z, y * z, z));
-                            if let Some(key) = voxel_key(p, vs) {
-                                pts.push(p);
-                                cols.push((v * w + u) as u32);
-                                keys.push(key);
-                            } else {
-                                rej[2] += 1; // beyond the grid range
-                            }
-                        }
-                    }
-                    (pts, cols, keys, rej)
-                })
-                .collect()
-        };
-        let n: usize = rows.iter().map(|r| r.0.len()).sum();
-        let mut points = Vec::with_capacity(n);
-        let mut cols = Vec::with_capacity(n);
-        let mut keys = Vec::with_capacity(n);
-        for (p, c, kk, rej) in rows {
-            points.extend_from_slice(&p);
-            cols.extend_from_slice(&c);
-            keys.extend_from_slice(&kk);
-            stats.rejected_invalid += rej[0];
-            stats.rejected_nonpositive += rej[1];
-            stats.rejected_out_of_range += rej[2];
-        }
-        self.integrate_checked(&points, &cols, &keys, w * h, masks, &unit, frame_index, &mut stats);
+        self.integrate_kept(&kept, &projection, w * h, masks, &unit, frame_index, &mut stats);
         Ok(stats)
     }
 
@@ -413,111 +564,88 @@ impl VoxelMap {
             return Err(O2vError::invalid("points", "expected fewer than 2^32 points"));
         }
         let unit = check_masks(masks, n, self.config.num_scales, self.config.feature_dim)?;
+        let vs = self.octree.voxel_size();
+        let kept: Vec<KeptPoints> = points
+            .par_chunks(BLOCK_POINTS)
+            .enumerate()
+            .map(|(i, chunk)| KeptPoints::from_points((i * BLOCK_POINTS) as u32, chunk, vs))
+            .collect();
         let mut stats = IntegrationStats {
             pixels_total: n as u64,
             ..Default::default()
         };
-        let vs = self.octree.voxel_size();
-        let finite = points.par_iter().filter(|p| p.is_finite()).count();
-        stats.rejected_invalid = (n - finite) as u64;
-        let kept: Vec<(u32, IVec3)> = (0..n as u32)
-            .into_par_iter()
-            .filter_map(|i| {
-                let p = points[i as usize];
-                if p.is_finite() {
-                    voxel_key(p, vs).map(|k| (i, k))
-                } else {
-                    None
-                }
-            })
-            .collect();
-        stats.rejected_out_of_range = (finite - kept.len()) as u64;
-        let cols: Vec<u32> = kept.iter().map(|x| x.0).collect();
-        let keys: Vec<IVec3> = kept.iter().map(|x| x.1).collect();
-        let pts: Vec<Vec3> = cols.iter().map(|&i| points[i as usize]).collect();
-        self.integrate_checked(&pts, &cols, &keys, n, masks, &unit, frame_index, &mut stats);
+        self.integrate_kept(&kept, points, n, masks, &unit, frame_index, &mut stats);
         Ok(stats)
     }
 
-    /// The shared second half: `points` lie in the grid range, `keys[i]` is the base voxel key of `points[i]` and
-    /// `cols[i]` its label column (of `ncols`).
+    /// The shared second half: `kept` holds the blocks of kept points in input order, `src` recomputes their points
+    /// from their label columns (of `ncols`).
     #[allow(clippy::too_many_arguments)]
-    fn integrate_checked(
+    fn integrate_kept<P: PointSource + ?Sized>(
         &mut self,
-        pts: &[Vec3],
-        pcols: &[u32],
-        keys: &[IVec3],
+        kept: &[KeptPoints],
+        src: &P,
         ncols: usize,
         masks: &MaskObservations,
         unit: &[f32],
         frame_index: u32,
         stats: &mut IntegrationStats,
     ) {
-        let s_count = self.config.num_scales;
-        let mut bases = Vec::with_capacity(pts.len());
-        let before = self.octree.num_base_voxels();
-        let mut prev: Option<(IVec3, u32)> = None;
-        for &key in keys {
-            let b = match prev {
-                Some((pk, pb)) if pk == key => pb,
-                _ => {
-                    let b = self.octree.allocate_key(key).0;
-                    prev = Some((key, b));
-                    b
-                }
-            };
-            bases.push(b);
+        for k in kept {
+            stats.rejected_invalid += k.rejected[REJECT_INVALID as usize];
+            stats.rejected_nonpositive += k.rejected[REJECT_NONPOSITIVE as usize];
+            stats.rejected_out_of_range += k.rejected[REJECT_OUT_OF_RANGE as usize];
+            stats.pixels_used += k.cols.len() as u64;
         }
+        let before = self.octree.num_base_voxels();
+        let mut groups = self.group_by_base(kept);
         stats.voxels_allocated = (self.octree.num_base_voxels() - before) as u64;
-        stats.pixels_used = pts.len() as u64;
-        let labels = masks.label_maps;
-        stats.rejected_unlabeled = pcols
-            .par_iter()
-            .filter(|&&c| (0..s_count).all(|s| labels[s * ncols + c as usize] < 0))
-            .count() as u64;
+        let mut ranges = leaf_ranges(&self.octree, &mut groups, src);
+        let order = &mut groups.order;
 
-        // group by leaf, split, regroup the points of split leaves
-        let mut active: Vec<u32> = (0..pts.len() as u32).collect();
+        // count each leaf's labels, split, regroup the points of split leaves into the children
+        let (s_count, n_masks, labels) = (self.config.num_scales, masks.confidence.len(), masks.label_maps);
+        let (min_pixels, threshold, dim) = (
+            self.config.split_min_pixels,
+            self.config.split_threshold,
+            self.config.feature_dim,
+        );
         let mut done: Vec<(u32, Vec<(u32, u32)>)> = Vec::new();
-        let min_pixels = self.config.split_min_pixels;
-        let threshold = self.config.split_threshold;
-        let dim = self.config.feature_dim;
-        let n_masks = masks.confidence.len();
+        let mut first = true;
         loop {
             let octree = &self.octree;
-            let leaves: Vec<u32> = active
+            let counted: Vec<LeafCount> = ranges
                 .par_iter()
-                .map(|&i| octree.leaf_in_base(bases[i as usize], pts[i as usize]))
-                .collect();
-            let (order, runs) = group_by_leaf(&leaves, &active);
-            let groups: Vec<LeafGroup> = runs
-                .par_iter()
-                .map_init(LabelCounter::default, |lc: &mut LabelCounter, &(leaf, start, end)| {
-                    let pairs = lc.count(&order[start..end], pcols, labels, ncols, s_count, n_masks);
-                    let split = octree.can_split(leaf) && disagree(&pairs, unit, dim, min_pixels, threshold);
-                    LeafGroup {
-                        leaf,
-                        start,
-                        end,
+                .map_init(LabelCounter::default, |lc: &mut LabelCounter, r| {
+                    let (pairs, unlabeled) = lc.count(&order[r.start..r.end], labels, ncols, s_count, n_masks);
+                    let split = octree.can_split(r.leaf) && disagree(&pairs, unit, dim, min_pixels, threshold);
+                    LeafCount {
                         pairs,
                         split,
+                        unlabeled,
                     }
                 })
                 .collect();
-            let mut next = Vec::new();
-            for g in groups {
-                if g.split {
-                    self.split_node(g.leaf).expect("can_split was checked");
+            if first {
+                // every kept point lies in exactly one leaf of the first round
+                stats.rejected_unlabeled = counted.iter().map(|c| c.unlabeled).sum();
+                first = false;
+            }
+            let mut parents = Vec::new();
+            for (r, c) in ranges.iter().zip(counted) {
+                if c.split {
+                    self.split_node(r.leaf).expect("can_split was checked");
                     stats.splits += 1;
-                    next.extend_from_slice(&order[g.start..g.end]);
-                } else if !g.pairs.is_empty() {
-                    done.push((g.leaf, g.pairs));
+                    parents.push(*r);
+                } else if !c.pairs.is_empty() {
+                    done.push((r.leaf, c.pairs));
                 }
             }
-            if next.is_empty() {
+            if parents.is_empty() {
                 break;
             }
-            active = next;
+            // parents ascend and split in that order, so their children's ids ascend too
+            ranges = descend_ranges(&self.octree, order, &parents, src);
         }
 
         let mut votes = Vec::new();
@@ -539,6 +667,168 @@ impl VoxelMap {
         }
         self.queues.apply_votes(&votes, unit, frame_index);
     }
+
+    /// Allocate the base voxels of the kept points (new ids in the order of their first point) and group the points'
+    /// label columns by base voxel: a counting sort over the runs, with one hash lookup per run, not per point.
+    fn group_by_base(&mut self, kept: &[KeptPoints]) -> BaseGroups {
+        let mut local: KeyMap<u32> = KeyMap::default();
+        let mut bases: Vec<u32> = Vec::new();
+        let mut counts: Vec<usize> = Vec::new();
+        let mut run_group = Vec::with_capacity(kept.iter().map(|k| k.runs.len()).sum());
+        let mut prev: Option<(IVec3, u32)> = None;
+        for &(key, len) in kept.iter().flat_map(|k| &k.runs) {
+            let g = match prev {
+                Some((pk, pg)) if pk == key => pg,
+                _ => {
+                    let next = bases.len() as u32;
+                    let g = *local.entry(key).or_insert(next);
+                    if g == next {
+                        bases.push(self.octree.allocate_key(key).0);
+                        counts.push(0);
+                    }
+                    prev = Some((key, g));
+                    g
+                }
+            };
+            counts[g as usize] += len as usize;
+            run_group.push(g);
+        }
+        let mut starts = Vec::with_capacity(bases.len() + 1);
+        starts.push(0);
+        for c in &counts {
+            starts.push(starts.last().unwrap() + c);
+        }
+        let mut next = starts.clone();
+        let mut order = vec![0u32; *starts.last().unwrap()];
+        let mut groups = run_group.iter();
+        for k in kept {
+            let mut pos = 0;
+            for &(_, len) in &k.runs {
+                let g = *groups.next().expect("one group per run") as usize;
+                let len = len as usize;
+                order[next[g]..next[g] + len].copy_from_slice(&k.cols[pos..pos + len]);
+                next[g] += len;
+                pos += len;
+            }
+        }
+        BaseGroups { order, bases, starts }
+    }
+}
+
+/// The leaves that hold the grouped points, ascending by id, each with its range of `groups.order` (reordered so that
+/// every leaf's points are contiguous). Only the points of base voxels whose root has split descend the octree.
+fn leaf_ranges<P: PointSource + ?Sized>(octree: &Octree, groups: &mut BaseGroups, src: &P) -> Vec<LeafRange> {
+    let spans: Vec<(usize, usize)> = groups.starts.windows(2).map(|s| (s[0], s[1])).collect();
+    let roots: Vec<LeafRange> = groups
+        .bases
+        .iter()
+        .zip(&spans)
+        .map(|(&b, &(start, end))| LeafRange {
+            leaf: octree.bases()[b as usize].root,
+            start,
+            end,
+        })
+        .collect();
+    let mut ranges = descend_ranges(octree, &mut groups.order, &roots, src);
+    ranges.sort_unstable_by_key(|r| r.leaf);
+    ranges
+}
+
+/// The leaves under each of `nodes` that hold its points, each node's points partitioned in place in `order`, in
+/// the order of `nodes` (children ascending by id under each node). Nodes are processed in parallel.
+fn descend_ranges<P: PointSource + ?Sized>(
+    octree: &Octree,
+    order: &mut [u32],
+    nodes: &[LeafRange],
+    src: &P,
+) -> Vec<LeafRange> {
+    let spans: Vec<(usize, usize)> = nodes.iter().map(|r| (r.start, r.end)).collect();
+    disjoint_ranges(order, &spans)
+        .into_par_iter()
+        .zip(nodes)
+        .map_init(Partition::default, |scratch, (cols, r)| {
+            let mut out = Vec::new();
+            descend(octree, r.leaf, cols, r.start, src, scratch, &mut out);
+            out
+        })
+        .flatten_iter()
+        .collect()
+}
+
+/// Append to `out` the leaves under `node` that hold the points of `cols` (which lie in `node` and start at offset
+/// `start` of the grouped columns), partitioning `cols` in place by child (a counting sort) level by level.
+fn descend<P: PointSource + ?Sized>(
+    octree: &Octree,
+    node: u32,
+    cols: &mut [u32],
+    start: usize,
+    src: &P,
+    scratch: &mut Partition,
+    out: &mut Vec<LeafRange>,
+) {
+    if cols.is_empty() {
+        return;
+    }
+    let n = &octree.nodes()[node as usize];
+    if n.is_leaf() {
+        out.push(LeafRange {
+            leaf: node,
+            start,
+            end: start + cols.len(),
+        });
+        return;
+    }
+    let locator = octree.child_locator(node);
+    scratch.child.clear();
+    let mut counts = [0usize; 8];
+    for &c in cols.iter() {
+        let i = locator.index(src.point(c)) as u8;
+        counts[i as usize] += 1;
+        scratch.child.push(i);
+    }
+    let mut offsets = [0usize; 9];
+    for i in 0..8 {
+        offsets[i + 1] = offsets[i] + counts[i];
+    }
+    scratch.tmp.clear();
+    scratch.tmp.extend_from_slice(cols);
+    let mut next = offsets;
+    for (&c, &i) in scratch.tmp.iter().zip(&scratch.child) {
+        cols[next[i as usize]] = c;
+        next[i as usize] += 1;
+    }
+    for i in 0..8 {
+        let (a, b) = (offsets[i], offsets[i + 1]);
+        descend(
+            octree,
+            locator.first_child + i as u32,
+            &mut cols[a..b],
+            start + a,
+            src,
+            scratch,
+            out,
+        );
+    }
+}
+
+/// Mutable views of the non-overlapping `spans` (`(start, end)`, in any order) of `data`, in the order of `spans`.
+/// Panics when two spans overlap or one exceeds `data`.
+fn disjoint_ranges<'a, T>(data: &'a mut [T], spans: &[(usize, usize)]) -> Vec<&'a mut [T]> {
+    let mut by_start: Vec<usize> = (0..spans.len()).collect();
+    by_start.sort_unstable_by_key(|&i| spans[i].0);
+    let mut out: Vec<Option<&'a mut [T]>> = (0..spans.len()).map(|_| None).collect();
+    let mut rest = data;
+    let mut offset = 0;
+    for i in by_start {
+        let (start, end) = spans[i];
+        let tail = std::mem::take(&mut rest);
+        let (_, tail) = tail.split_at_mut(start - offset);
+        let (chunk, tail) = tail.split_at_mut(end - start);
+        out[i] = Some(chunk);
+        rest = tail;
+        offset = end;
+    }
+    out.into_iter().map(|c| c.expect("every span is visited")).collect()
 }
 
 /// Largest `S x M` label table counted densely per leaf (larger ones are sorted).
@@ -554,54 +844,69 @@ struct LabelCounter {
 }
 
 impl LabelCounter {
-    /// `(scale << 28 | mask, count)` of the labels of the points `items` (columns `pcols[item]`), ascending by key.
+    /// `(scale << 28 | mask, count)` of the labels of the label columns `cols`, ascending by key, and the number of
+    /// columns without any label.
     fn count(
         &mut self,
-        items: &[u32],
-        pcols: &[u32],
+        cols: &[u32],
         labels: &[i32],
         ncols: usize,
         s_count: usize,
         n_masks: usize,
-    ) -> Vec<(u32, u32)> {
+    ) -> (Vec<(u32, u32)>, u64) {
         let table = s_count * n_masks;
+        let mut unlabeled = 0u64;
         self.touched.clear();
         if table <= DENSE_LABELS {
             if self.counts.len() < table {
                 self.counts.resize(table, 0);
             }
-            for &o in items {
-                let c = pcols[o as usize] as usize;
+            // few labels for the table size: remember the entries touched (then sort them), else scan the table
+            let track = table > cols.len() * s_count;
+            for &c in cols {
+                let mut any = false;
                 for s in 0..s_count {
-                    let l = labels[s * ncols + c];
+                    let l = labels[s * ncols + c as usize];
                     if l >= 0 {
+                        any = true;
                         let i = s * n_masks + l as usize;
                         let n = &mut self.counts[i];
-                        if *n == 0 {
+                        if track && *n == 0 {
                             self.touched.push(i as u32);
                         }
                         *n += 1;
                     }
                 }
+                unlabeled += !any as u64;
             }
-            self.touched.sort_unstable();
-            self.touched
+            if track {
+                self.touched.sort_unstable();
+            } else {
+                let counts = &self.counts[..table];
+                self.touched
+                    .extend((0..table as u32).filter(|&i| counts[i as usize] > 0));
+            }
+            let pairs = self
+                .touched
                 .iter()
                 .map(|&i| {
                     let i = i as usize;
                     let n = std::mem::take(&mut self.counts[i]);
                     ((((i / n_masks) as u32) << MASK_BITS) | (i % n_masks) as u32, n)
                 })
-                .collect()
+                .collect();
+            (pairs, unlabeled)
         } else {
-            for &o in items {
-                let c = pcols[o as usize] as usize;
+            for &c in cols {
+                let mut any = false;
                 for s in 0..s_count {
-                    let l = labels[s * ncols + c];
+                    let l = labels[s * ncols + c as usize];
                     if l >= 0 {
+                        any = true;
                         self.touched.push(((s as u32) << MASK_BITS) | l as u32);
                     }
                 }
+                unlabeled += !any as u64;
             }
             self.touched.sort_unstable();
             let mut pairs: Vec<(u32, u32)> = Vec::new();
@@ -611,56 +916,9 @@ impl LabelCounter {
                     _ => pairs.push((k, 1)),
                 }
             }
-            pairs
+            (pairs, unlabeled)
         }
     }
-}
-
-/// Group `items` by their `leaves` (same length) with a counting sort over the distinct leaves (O(items), a hash
-/// lookup only where the leaf changes from one item to the next): returns the items reordered so that each leaf's
-/// items are contiguous (in input order), and `(leaf, start, end)` runs in ascending leaf order.
-fn group_by_leaf(leaves: &[u32], items: &[u32]) -> (Vec<u32>, Vec<(u32, usize, usize)>) {
-    let mut index: std::collections::HashMap<u64, u32, BuildHasherDefault<KeyHasher>> = Default::default();
-    let mut distinct: Vec<u32> = Vec::new();
-    let mut dense = Vec::with_capacity(leaves.len());
-    let mut prev: Option<(u32, u32)> = None;
-    for &leaf in leaves {
-        let d = match prev {
-            Some((pl, pd)) if pl == leaf => pd,
-            _ => {
-                let next = distinct.len() as u32;
-                let d = *index.entry(leaf as u64).or_insert(next);
-                if d == next {
-                    distinct.push(leaf);
-                }
-                prev = Some((leaf, d));
-                d
-            }
-        };
-        dense.push(d);
-    }
-    // dense ids in ascending leaf order -> offsets
-    let mut rank: Vec<u32> = (0..distinct.len() as u32).collect();
-    rank.sort_unstable_by_key(|&d| distinct[d as usize]);
-    let mut start_of = vec![0usize; distinct.len()];
-    let mut counts = vec![0usize; distinct.len()];
-    for &d in &dense {
-        counts[d as usize] += 1;
-    }
-    let mut runs = Vec::with_capacity(distinct.len());
-    let mut offset = 0;
-    for &d in &rank {
-        start_of[d as usize] = offset;
-        runs.push((distinct[d as usize], offset, offset + counts[d as usize]));
-        offset += counts[d as usize];
-    }
-    let mut order = vec![0u32; items.len()];
-    for (&d, &item) in dense.iter().zip(items) {
-        let slot = &mut start_of[d as usize];
-        order[*slot] = item;
-        *slot += 1;
-    }
-    (order, runs)
 }
 
 /// Whether some scale has two masks with >= `min_pixels` pixels each whose unit features have cosine < `threshold`.
@@ -679,4 +937,73 @@ fn disagree(pairs: &[(u32, u32)], unit: &[f32], dim: usize, min_pixels: u32, thr
         }
     }
     false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn disjoint_ranges_follow_the_given_order() {
+        let mut data: Vec<u32> = (0..10).collect();
+        let views = disjoint_ranges(&mut data, &[(6, 9), (0, 2), (2, 2), (3, 6)]);
+        let got: Vec<Vec<u32>> = views.iter().map(|v| v.to_vec()).collect();
+        assert_eq!(got, vec![vec![6, 7, 8], vec![0, 1], vec![], vec![3, 4, 5]]);
+    }
+
+    #[test]
+    #[should_panic]
+    fn disjoint_ranges_reject_overlaps() {
+        let mut data = [0u8; 4];
+        disjoint_ranges(&mut data, &[(0, 3), (2, 4)]);
+    }
+
+    #[test]
+    fn kept_points_run_by_voxel_and_count_rejections() {
+        let p = |x: f32| Vec3::new(x, 0.5, 0.5);
+        let points = [p(0.1), p(0.2), p(f32::NAN), p(0.3), p(1.5), p(1e9), p(0.4)];
+        let kept = KeptPoints::from_points(10, &points, 1.0);
+        assert_eq!(kept.cols, vec![10, 11, 13, 14, 16]);
+        let key = |x: i32| IVec3::new(x, 0, 0);
+        assert_eq!(kept.runs, vec![(key(0), 3), (key(1), 1), (key(0), 1)]);
+        assert_eq!(kept.rejected, [1, 0, 1]);
+    }
+
+    #[test]
+    fn row_keys_match_the_per_pixel_point() {
+        // the vectorised row kernel and the per-column recomputation agree bit for bit with voxel_key
+        let depth: Vec<f32> = (0..64).map(|i| 0.3 + 0.137 * i as f32).collect();
+        let frame = DepthFrame {
+            depth: &depth,
+            width: 16,
+            height: 4,
+            intrinsics: [51.3, 0.0, 7.7, 0.0, 49.1, 1.9, 0.0, 0.0, 1.0],
+            pose: [
+                0.0, -1.0, 0.0, 0.31, 1.0, 0.0, 0.0, -2.7, 0.0, 0.0, 1.0, 0.05, 0.0, 0.0, 0.0, 1.0,
+            ],
+        };
+        let k = Intrinsics::from_matrix(&frame.intrinsics).unwrap();
+        let proj = Projection::new(&frame, &k, RigidPose::from_matrix(&frame.pose).unwrap());
+        let kept = proj.keep_points(0.16, (0.5, 8.0));
+        let mut keys = Vec::new();
+        for k in &kept {
+            for &(key, n) in &k.runs {
+                keys.extend(std::iter::repeat_n(key, n as usize));
+            }
+        }
+        let cols: Vec<u32> = kept.iter().flat_map(|k| k.cols.iter().copied()).collect();
+        let want: Vec<u32> = (0..64).filter(|&i| (0.5..=8.0).contains(&depth[i as usize])).collect();
+        assert_eq!(cols, want);
+        for (&c, key) in cols.iter().zip(keys) {
+            let z = depth[c as usize];
+            let (u, v) = ((c % 16) as f32, (c / 16) as f32);
+            let p = RigidPose::from_matrix(&frame.pose).unwrap().apply(Vec3::new(
+                (u - k.cx) / k.fx * z,
+                (v - k.cy) / k.fy * z,
+                z,
+            ));
+            assert_eq!(proj.point(c), p);
+            assert_eq!(voxel_key(p, 0.16), Some(key));
+        }
+    }
 }

@@ -19,14 +19,41 @@ pub const MAX_GRID_COORD: f32 = 1.0e7;
 #[inline]
 pub fn voxel_key(point: Vec3, voxel_size: f32) -> Option<IVec3> {
     let q = point / voxel_size;
-    // |floor(q)| < MAX_GRID_COORD  <=>  -(MAX_GRID_COORD - 1) <= q < MAX_GRID_COORD (false for NaN and inf)
-    let lo = 1.0 - MAX_GRID_COORD;
-    let ok = |x: f32| (x >= lo) & (x < MAX_GRID_COORD);
-    if ok(q.x) & ok(q.y) & ok(q.z) {
-        Some(IVec3::new(floor_i32(q.x), floor_i32(q.y), floor_i32(q.z)))
-    } else {
-        None
-    }
+    let ((ox, x), (oy, y), (oz, z)) = (grid_floor(q.x), grid_floor(q.y), grid_floor(q.z));
+    (ox & oy & oz).then_some(IVec3::new(x, y, z))
+}
+
+/// `(in_grid_range(q), floor(q))` for a grid coordinate `q` (a position in voxel units); the floor is 0 when `q` is
+/// out of range (or NaN). Branch-free with a plain truncating conversion, so loops over many coordinates vectorise
+/// (the saturating `as i32` does not: it is checked lane by lane).
+///
+/// ```
+/// use o2v_core::key::{MAX_GRID_COORD, grid_floor};
+/// assert_eq!((grid_floor(-0.5), grid_floor(2.0), grid_floor(-3.0)), ((true, -1), (true, 2), (true, -3)));
+/// assert_eq!((grid_floor(f32::NAN), grid_floor(MAX_GRID_COORD)), ((false, 0), (false, 0)));
+/// ```
+#[inline(always)]
+pub fn grid_floor(q: f32) -> (bool, i32) {
+    let ok = in_grid_range(q);
+    let q = if ok { q } else { 0.0 };
+    // SAFETY: `q` is 0 or in the grid range (-MAX_GRID_COORD, MAX_GRID_COORD), so it is finite and its truncation
+    // lies within i32 (|q| < 1e7 < 2^31), as `to_int_unchecked` requires.
+    let i: i32 = unsafe { q.to_int_unchecked() };
+    (ok, i - ((i as f32) > q) as i32)
+}
+
+/// Whether the grid coordinate `q` (a position in voxel units) lies in the grid range, `|floor(q)| <`
+/// [`MAX_GRID_COORD`]; false for NaN and infinities. Branch-free, so loops over many coordinates vectorise.
+///
+/// ```
+/// use o2v_core::key::{MAX_GRID_COORD, in_grid_range};
+/// assert!(in_grid_range(-0.5) && in_grid_range(MAX_GRID_COORD - 1.0));
+/// assert!(!in_grid_range(MAX_GRID_COORD) && !in_grid_range(f32::NAN) && !in_grid_range(f32::NEG_INFINITY));
+/// ```
+#[inline(always)]
+pub fn in_grid_range(q: f32) -> bool {
+    // |floor(q)| < MAX_GRID_COORD  <=>  -(MAX_GRID_COORD - 1) <= q < MAX_GRID_COORD (false for NaN)
+    (1.0 - MAX_GRID_COORD..MAX_GRID_COORD).contains(&q)
 }
 
 /// `x.floor() as i32` without a libm call, for `|x| < 2^31` (truncate, then correct negative non-integers);
@@ -95,3 +122,55 @@ impl Hasher for KeyHasher {
 
 /// Hash map from integer keys to ids using [`KeyHasher`].
 pub type KeyMap<V> = HashMap<IVec3, V, BuildHasherDefault<KeyHasher>>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_floor_is_floor_in_range_and_zero_outside() {
+        let mut values = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.999_999_8,
+            -2.999_999_8,
+            f32::MIN_POSITIVE,
+        ];
+        values.extend([
+            -f32::MIN_POSITIVE,
+            1.0 - MAX_GRID_COORD,
+            MAX_GRID_COORD - 1.0,
+            4_194_303.5,
+            -8_388_607.0,
+        ]);
+        let mut x = 1.0e-3f32;
+        while x < MAX_GRID_COORD {
+            values.extend([x, -x, x + 0.5, -x - 0.5]);
+            x *= 1.37;
+        }
+        for q in values {
+            let in_range = q.floor().abs() < MAX_GRID_COORD;
+            assert_eq!(
+                grid_floor(q),
+                (in_range, if in_range { q.floor() as i32 } else { 0 }),
+                "q = {q}"
+            );
+            assert_eq!(in_grid_range(q), in_range, "q = {q}");
+        }
+        for q in [
+            MAX_GRID_COORD,
+            -MAX_GRID_COORD,
+            1.0e9,
+            -1.0e30,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ] {
+            assert_eq!(grid_floor(q), (false, 0), "q = {q}");
+        }
+    }
+}

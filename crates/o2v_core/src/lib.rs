@@ -25,6 +25,6 @@ pub use config::{FeaturePrecision, MapConfig, RetrievalConfig};
 pub use corners::TrilinearLookup;
 pub use error::{O2vError, Result};
 pub use map::VoxelMap;
-pub use octree::{BaseVoxel, NO_NODE, Node, Octree};
+pub use octree::{BaseVoxel, ChildLocator, NO_NODE, Node, Octree};
 pub use raycast::{RayHits, RaySamples, RaySampling};
 pub use retrieval::{CandidateBox, InstanceTable, ObservationResult, QueryHits, RetrievalMap};

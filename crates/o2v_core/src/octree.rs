@@ -9,8 +9,8 @@
 //!   on leaf nodes; a node that has split is no longer a leaf but keeps its id.
 
 use crate::error::{O2vError, Result};
-use crate::key::{KeyMap, corner_offset, floor_i32, key_origin, voxel_key};
-use glam::{IVec3, Vec3};
+use crate::key::{KeyMap, corner_offset, key_origin, voxel_key};
+use glam::{DVec3, IVec3, Vec3};
 use rayon::prelude::*;
 
 /// Marker for "no node" (no parent, no children).
@@ -47,6 +47,40 @@ impl Node {
     #[inline]
     pub fn is_leaf(&self) -> bool {
         self.first_child == NO_NODE
+    }
+}
+
+/// Locates the child of one split node that holds a point (see [`Octree::child_locator`]).
+///
+/// ```
+/// use glam::Vec3;
+/// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+/// t.allocate_points(&[Vec3::splat(0.5)]);
+/// let children = t.split(0).unwrap(); // the root of the first base voxel
+/// let locator = t.child_locator(0);
+/// assert_eq!(locator.index(Vec3::new(0.75, 0.25, 0.75)), 5); // x high, y low, z high
+/// assert_eq!(locator.first_child + 5, children[5]);
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ChildLocator {
+    /// Side of a child in meters.
+    pub child_size: f32,
+    /// Grid coordinate (in child cells) of the planes between the low and high children, `2 * coord + 1` per axis
+    /// (f64: exact for every coordinate).
+    pub middle: DVec3,
+    /// Node id of child 0.
+    pub first_child: u32,
+}
+
+impl ChildLocator {
+    /// The index (0..8, bit 0 -> x, bit 1 -> y, bit 2 -> z) of the child that holds `point`; points outside the node
+    /// are clamped into it. A coordinate `q = point / child_size` is in the high child when `floor(q) >= middle`,
+    /// i.e. `q >= middle` (`middle` is an integer), so no float-to-integer conversion is needed.
+    #[inline]
+    pub fn index(&self, point: Vec3) -> u32 {
+        let q = point / self.child_size;
+        let high = |q: f32, m: f64| (q as f64 >= m) as u32;
+        high(q.x, self.middle.x) | (high(q.y, self.middle.y) << 1) | (high(q.z, self.middle.z) << 2)
     }
 }
 
@@ -259,18 +293,29 @@ impl Octree {
     #[inline]
     pub fn leaf_in_base(&self, base: u32, point: Vec3) -> u32 {
         let mut node = self.bases[base as usize].root;
-        loop {
-            let n = &self.nodes[node as usize];
-            if n.is_leaf() {
-                return node;
-            }
-            let child_size = self.voxel_size / (1u32 << (n.depth + 1)) as f32;
-            let q = point / child_size;
-            let g = IVec3::new(floor_i32(q.x), floor_i32(q.y), floor_i32(q.z));
-            // clamp into the 2x2x2 block of this node's children (guards points on the far boundary by rounding)
-            let rel = (g - n.coord * 2).clamp(IVec3::ZERO, IVec3::ONE);
-            let idx = (rel.x | (rel.y << 1) | (rel.z << 2)) as u32;
-            node = n.first_child + idx;
+        while !self.nodes[node as usize].is_leaf() {
+            node = self.child_containing(node, point);
+        }
+        node
+    }
+
+    /// The child of the split node `node` that holds `point` (the point is assumed to lie in `node`; points on the
+    /// far boundary by rounding are clamped into it). [`Octree::leaf_in_base`] takes this step once per level.
+    #[inline]
+    pub fn child_containing(&self, node: u32, point: Vec3) -> u32 {
+        let locator = self.child_locator(node);
+        locator.first_child + locator.index(point)
+    }
+
+    /// The per-node constants of [`Octree::child_containing`] for the split node `node`, to locate many points.
+    #[inline]
+    pub fn child_locator(&self, node: u32) -> ChildLocator {
+        let n = &self.nodes[node as usize];
+        debug_assert!(!n.is_leaf(), "node {node} has no children");
+        ChildLocator {
+            child_size: self.voxel_size / (1u32 << (n.depth + 1)) as f32,
+            middle: (n.coord * 2 + IVec3::ONE).as_dvec3(),
+            first_child: n.first_child,
         }
     }
 

@@ -78,6 +78,45 @@ proptest! {
     }
 }
 
+/// The child of `node` that holds `point` by the floor-and-clamp rule of the numpy reference
+/// (`clip(floor(p / child_size) - 2 * coord, 0, 1)` per axis).
+fn child_by_floor(t: &Octree, node: u32, point: Vec3) -> u32 {
+    let n = &t.nodes()[node as usize];
+    let q = point / (t.voxel_size() / (1u32 << (n.depth + 1)) as f32);
+    let g = IVec3::new(q.x.floor() as i32, q.y.floor() as i32, q.z.floor() as i32);
+    let rel = (g - n.coord * 2).clamp(IVec3::ZERO, IVec3::ONE);
+    n.first_child + (rel.x | (rel.y << 1) | (rel.z << 2)) as u32
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// The comparison-based child locator agrees with floor-and-clamp at every level, near the origin and far from it
+    /// (where child coordinates no longer fit f32 integers exactly), for points inside and just outside the node.
+    #[test]
+    fn child_locator_matches_floor_and_clamp(
+        offsets in prop::collection::vec((-0.1f32..1.1, -0.1f32..1.1, -0.1f32..1.1), 1..40),
+        far in prop::sample::select(vec![0.0f32, 3.0e4, -1.2e5, 9.0e5]),
+    ) {
+        let s = 0.16;
+        let mut t = Octree::new(s, 6).unwrap();
+        let base_point = Vec3::new(far, -far, 0.5 * far);
+        let key = voxel_key(base_point, s).unwrap();
+        t.allocate_keys([key]);
+        let mut node = t.bases()[0].root;
+        for _ in 0..6 {
+            let kids = t.split(node).unwrap();
+            let size = t.node_size(node);
+            let origin = t.node_center(node) - Vec3::splat(0.5 * size);
+            for &(x, y, z) in &offsets {
+                let p = origin + Vec3::new(x, y, z) * size;
+                prop_assert_eq!(t.child_containing(node, p), child_by_floor(&t, node, p), "point {:?}", p);
+            }
+            node = kids[(offsets[0].0 > 0.5) as usize];
+        }
+    }
+}
+
 #[test]
 fn split_errors_and_leaf_counts() {
     let mut t = Octree::new(0.5, 1).unwrap();
