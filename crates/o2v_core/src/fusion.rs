@@ -604,7 +604,7 @@ impl VoxelMap {
         let order = &mut groups.order;
 
         // count each leaf's labels, split, regroup the points of split leaves into the children
-        let (s_count, n_masks, labels) = (self.config.num_scales, masks.confidence.len(), masks.label_maps);
+        let labels = LabelMaps::new(masks.label_maps, ncols, self.config.num_scales, masks.confidence.len());
         let (min_pixels, threshold, dim) = (
             self.config.split_min_pixels,
             self.config.split_threshold,
@@ -617,8 +617,11 @@ impl VoxelMap {
             let counted: Vec<LeafCount> = ranges
                 .par_iter()
                 .map_init(LabelCounter::default, |lc: &mut LabelCounter, r| {
-                    let (pairs, unlabeled) = lc.count(&order[r.start..r.end], labels, ncols, s_count, n_masks);
+                    let cols = &order[r.start..r.end];
+                    let pairs = lc.count(cols, &labels);
                     let split = octree.can_split(r.leaf) && disagree(&pairs, unit, dim, min_pixels, threshold);
+                    // every kept point lies in exactly one leaf of the first round
+                    let unlabeled = if first { labels.unlabeled(cols) } else { 0 };
                     LeafCount {
                         pairs,
                         split,
@@ -626,11 +629,8 @@ impl VoxelMap {
                     }
                 })
                 .collect();
-            if first {
-                // every kept point lies in exactly one leaf of the first round
-                stats.rejected_unlabeled = counted.iter().map(|c| c.unlabeled).sum();
-                first = false;
-            }
+            stats.rejected_unlabeled += counted.iter().map(|c| c.unlabeled).sum::<u64>();
+            first = false;
             let mut parents = Vec::new();
             for (r, c) in ranges.iter().zip(counted) {
                 if c.split {
@@ -843,70 +843,39 @@ struct LabelCounter {
     touched: Vec<u32>,
 }
 
+/// The `(S, N)` label maps of one integration, one row per scale.
+struct LabelMaps<'a> {
+    scales: Vec<&'a [i32]>,
+    /// Number of masks M (labels are -1 or < M).
+    masks: usize,
+}
+
+impl<'a> LabelMaps<'a> {
+    fn new(labels: &'a [i32], ncols: usize, s_count: usize, masks: usize) -> Self {
+        LabelMaps {
+            scales: (0..s_count).map(|s| &labels[s * ncols..(s + 1) * ncols]).collect(),
+            masks,
+        }
+    }
+
+    /// How many of the label columns `cols` have no label at any scale.
+    fn unlabeled(&self, cols: &[u32]) -> u64 {
+        let none = |c: u32| self.scales.iter().all(|lab| lab[c as usize] < 0);
+        cols.iter().filter(|&&c| none(c)).count() as u64
+    }
+}
+
 impl LabelCounter {
-    /// `(scale << 28 | mask, count)` of the labels of the label columns `cols`, ascending by key, and the number of
-    /// columns without any label.
-    fn count(
-        &mut self,
-        cols: &[u32],
-        labels: &[i32],
-        ncols: usize,
-        s_count: usize,
-        n_masks: usize,
-    ) -> (Vec<(u32, u32)>, u64) {
+    /// `(scale << 28 | mask, count)` of the labels of the label columns `cols`, ascending by key.
+    fn count(&mut self, cols: &[u32], labels: &LabelMaps) -> Vec<(u32, u32)> {
+        let (s_count, n_masks) = (labels.scales.len(), labels.masks);
         let table = s_count * n_masks;
-        let mut unlabeled = 0u64;
         self.touched.clear();
-        if table <= DENSE_LABELS {
-            if self.counts.len() < table {
-                self.counts.resize(table, 0);
-            }
-            // few labels for the table size: remember the entries touched (then sort them), else scan the table
-            let track = table > cols.len() * s_count;
-            for &c in cols {
-                let mut any = false;
-                for s in 0..s_count {
-                    let l = labels[s * ncols + c as usize];
-                    if l >= 0 {
-                        any = true;
-                        let i = s * n_masks + l as usize;
-                        let n = &mut self.counts[i];
-                        if track && *n == 0 {
-                            self.touched.push(i as u32);
-                        }
-                        *n += 1;
-                    }
-                }
-                unlabeled += !any as u64;
-            }
-            if track {
-                self.touched.sort_unstable();
-            } else {
-                let counts = &self.counts[..table];
-                self.touched
-                    .extend((0..table as u32).filter(|&i| counts[i as usize] > 0));
-            }
-            let pairs = self
-                .touched
-                .iter()
-                .map(|&i| {
-                    let i = i as usize;
-                    let n = std::mem::take(&mut self.counts[i]);
-                    ((((i / n_masks) as u32) << MASK_BITS) | (i % n_masks) as u32, n)
-                })
-                .collect();
-            (pairs, unlabeled)
-        } else {
-            for &c in cols {
-                let mut any = false;
-                for s in 0..s_count {
-                    let l = labels[s * ncols + c as usize];
-                    if l >= 0 {
-                        any = true;
-                        self.touched.push(((s as u32) << MASK_BITS) | l as u32);
-                    }
-                }
-                unlabeled += !any as u64;
+        if table > DENSE_LABELS {
+            for (s, lab) in labels.scales.iter().enumerate() {
+                let high = (s as u32) << MASK_BITS;
+                let present = cols.iter().map(|&c| lab[c as usize]).filter(|&l| l >= 0);
+                self.touched.extend(present.map(|l| high | l as u32));
             }
             self.touched.sort_unstable();
             let mut pairs: Vec<(u32, u32)> = Vec::new();
@@ -916,7 +885,42 @@ impl LabelCounter {
                     _ => pairs.push((k, 1)),
                 }
             }
-            (pairs, unlabeled)
+            return pairs;
+        }
+        if self.counts.len() < table {
+            self.counts.resize(table, 0);
+        }
+        // few labels for the table size: remember the entries touched (then sort them), else scan the table
+        let track = table > cols.len() * s_count;
+        for (s, lab) in labels.scales.iter().enumerate() {
+            let counts = &mut self.counts[s * n_masks..(s + 1) * n_masks];
+            for &c in cols {
+                let l = lab[c as usize];
+                if l >= 0 {
+                    let n = &mut counts[l as usize];
+                    if track && *n == 0 {
+                        self.touched.push((s * n_masks + l as usize) as u32);
+                    }
+                    *n += 1;
+                }
+            }
+        }
+        let key = |i: usize| (((i / n_masks) as u32) << MASK_BITS) | (i % n_masks) as u32;
+        if track {
+            self.touched.sort_unstable();
+            let counts = &mut self.counts;
+            self.touched
+                .iter()
+                .map(|&i| (key(i as usize), std::mem::take(&mut counts[i as usize])))
+                .collect()
+        } else {
+            let mut pairs = Vec::new();
+            for (i, n) in self.counts[..table].iter_mut().enumerate() {
+                if *n > 0 {
+                    pairs.push((key(i), std::mem::take(n)));
+                }
+            }
+            pairs
         }
     }
 }
@@ -956,6 +960,25 @@ mod tests {
     fn disjoint_ranges_reject_overlaps() {
         let mut data = [0u8; 4];
         disjoint_ranges(&mut data, &[(0, 3), (2, 4)]);
+    }
+
+    #[test]
+    fn label_counts_agree_for_every_table_strategy() {
+        // 2 scales x 5 columns, counted over columns 0, 1, 2, 4 with a table that is scanned (4 masks), tracked
+        // (40 masks) or too large to be dense (sorted)
+        let labels = [0, 3, 3, -1, 1, 2, -1, 2, 2, 0];
+        let cols = [0, 1, 2, 4];
+        let s1 = 1 << MASK_BITS;
+        let want = vec![(0, 1), (1, 1), (3, 2), (s1, 1), (s1 | 2, 2)];
+        let mut lc = LabelCounter::default();
+        for masks in [4, 40, DENSE_LABELS] {
+            let maps = LabelMaps::new(&labels, 5, 2, masks);
+            assert_eq!(lc.count(&cols, &maps), want, "{masks} masks");
+            assert!(lc.counts.iter().all(|&n| n == 0), "the dense table is left zeroed");
+            assert_eq!(maps.unlabeled(&[0, 1, 2, 3, 4]), 0);
+        }
+        let maps = LabelMaps::new(&[-1, -1, 0, -1], 2, 2, 1);
+        assert_eq!(maps.unlabeled(&[0, 1]), 1);
     }
 
     #[test]
