@@ -395,8 +395,12 @@ impl<'a> Projection<'a> {
 impl PointSource for Projection<'_> {
     #[inline]
     fn point(&self, col: u32) -> Vec3 {
-        let c = col as usize;
-        self.world(self.xs[c % self.width], self.ys[c / self.width], self.depth[c])
+        let w = self.width as u32; // fewer than 2^32 pixels: a 32-bit division
+        self.world(
+            self.xs[(col % w) as usize],
+            self.ys[(col / w) as usize],
+            self.depth[col as usize],
+        )
     }
 }
 
@@ -894,16 +898,28 @@ impl LabelCounter {
         let track = table > cols.len() * s_count;
         for (s, lab) in labels.scales.iter().enumerate() {
             let counts = &mut self.counts[s * n_masks..(s + 1) * n_masks];
-            for &c in cols {
-                let l = lab[c as usize];
+            let touched = &mut self.touched;
+            let mut add = |l: i32, k: u32| {
                 if l >= 0 {
                     let n = &mut counts[l as usize];
                     if track && *n == 0 {
-                        self.touched.push((s * n_masks + l as usize) as u32);
+                        touched.push((s * n_masks + l as usize) as u32);
                     }
-                    *n += 1;
+                    *n += k;
+                }
+            };
+            // neighbouring points mostly share a label: count runs in a register, not one increment per point
+            let (mut run, mut len) = (-1, 0);
+            for &c in cols {
+                let l = lab[c as usize];
+                if l == run {
+                    len += 1;
+                } else {
+                    add(run, len);
+                    (run, len) = (l, 1);
                 }
             }
+            add(run, len);
         }
         let key = |i: usize| (((i / n_masks) as u32) << MASK_BITS) | (i % n_masks) as u32;
         if track {
