@@ -604,11 +604,25 @@ impl VoxelMap {
         let before = self.octree.num_base_voxels();
         let mut groups = self.group_by_base(kept);
         stats.voxels_allocated = (self.octree.num_base_voxels() - before) as u64;
-        let mut ranges = leaf_ranges(&self.octree, &mut groups, src);
-        let order = &mut groups.order;
-
-        // count each leaf's labels, split, regroup the points of split leaves into the children
+        let ranges = leaf_ranges(&self.octree, &mut groups, src);
         let labels = LabelMaps::new(masks.label_maps, ncols, self.config.num_scales, masks.confidence.len());
+        let done = self.count_and_split(&mut groups.order, ranges, src, &labels, unit, stats);
+        let votes = leaf_votes(&done, masks.confidence, stats);
+        self.queues.apply_votes(&votes, unit, frame_index);
+    }
+
+    /// Count the labels of each leaf in `ranges` (of the grouped label columns `order`), split the leaves whose
+    /// masks disagree and regroup their points into the children, level by level; returns the final leaves with
+    /// their `(scale << 28 | mask, count)` pairs, in vote order. Counts splits and unlabeled points into `stats`.
+    fn count_and_split<P: PointSource + ?Sized>(
+        &mut self,
+        order: &mut [u32],
+        mut ranges: Vec<LeafRange>,
+        src: &P,
+        labels: &LabelMaps,
+        unit: &[f32],
+        stats: &mut IntegrationStats,
+    ) -> Vec<(u32, Vec<(u32, u32)>)> {
         let (min_pixels, threshold, dim) = (
             self.config.split_min_pixels,
             self.config.split_threshold,
@@ -618,11 +632,12 @@ impl VoxelMap {
         let mut first = true;
         loop {
             let octree = &self.octree;
+            let grouped: &[u32] = order;
             let counted: Vec<LeafCount> = ranges
                 .par_iter()
                 .map_init(LabelCounter::default, |lc: &mut LabelCounter, r| {
-                    let cols = &order[r.start..r.end];
-                    let pairs = lc.count(cols, &labels);
+                    let cols = &grouped[r.start..r.end];
+                    let pairs = lc.count(cols, labels);
                     let split = octree.can_split(r.leaf) && disagree(&pairs, unit, dim, min_pixels, threshold);
                     // every kept point lies in exactly one leaf of the first round
                     let unlabeled = if first { labels.unlabeled(cols) } else { 0 };
@@ -646,30 +661,11 @@ impl VoxelMap {
                 }
             }
             if parents.is_empty() {
-                break;
+                return done;
             }
             // parents ascend and split in that order, so their children's ids ascend too
             ranges = descend_ranges(&self.octree, order, &parents, src);
         }
-
-        let mut votes = Vec::new();
-        for (leaf, pairs) in &done {
-            for &(key, count) in pairs {
-                let mask = key & MASK_MASK;
-                let k = count as f32 * masks.confidence[mask as usize];
-                stats.pairs += 1;
-                if k > 0.0 {
-                    stats.votes += 1;
-                    votes.push(Vote {
-                        node: *leaf,
-                        scale: key >> MASK_BITS,
-                        feature: mask,
-                        k,
-                    });
-                }
-            }
-        }
-        self.queues.apply_votes(&votes, unit, frame_index);
     }
 
     /// Allocate the base voxels of the kept points (new ids in the order of their first point) and group the points'
@@ -717,6 +713,29 @@ impl VoxelMap {
         }
         BaseGroups { order, bases, starts }
     }
+}
+
+/// One vote per `(leaf, scale, mask)` pair of `done` with weight `count x confidence[mask]`, skipping zero weights
+/// (counted into `stats.pairs` and `stats.votes`).
+fn leaf_votes(done: &[(u32, Vec<(u32, u32)>)], confidence: &[f32], stats: &mut IntegrationStats) -> Vec<Vote> {
+    let mut votes = Vec::new();
+    for (leaf, pairs) in done {
+        for &(key, count) in pairs {
+            let mask = key & MASK_MASK;
+            let k = count as f32 * confidence[mask as usize];
+            stats.pairs += 1;
+            if k > 0.0 {
+                stats.votes += 1;
+                votes.push(Vote {
+                    node: *leaf,
+                    scale: key >> MASK_BITS,
+                    feature: mask,
+                    k,
+                });
+            }
+        }
+    }
+    votes
 }
 
 /// The leaves that hold the grouped points, ascending by id, each with its range of `groups.order` (reordered so that
