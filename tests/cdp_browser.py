@@ -10,6 +10,7 @@ import base64
 import json
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -32,8 +33,21 @@ def find_chromium() -> str | None:
     return None
 
 
+def _signal_group(process: subprocess.Popen[bytes], sig: signal.Signals) -> None:
+    """Send ``sig`` to the process group led by ``process`` (started with ``start_new_session``), if any is left."""
+    try:
+        os.killpg(process.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
 class HeadlessChromium:
-    """One headless Chromium with one page; use as a context manager."""
+    """One headless Chromium with one page; use as a context manager.
+
+    Chromium runs in its own process group (its zygote, GPU and renderer children included), which is killed on
+    exit, and its temporary profile folder is removed; both also when starting fails (no DevTools port, no page,
+    no connection), so a failed start leaves nothing behind.
+    """
 
     def __init__(self, binary: str, url: str, width: int = 1024, height: int = 640, timeout: float = 20.0) -> None:
         self.binary, self.url, self.timeout = binary, url, timeout
@@ -44,12 +58,21 @@ class HeadlessChromium:
         self._next_id = 0
 
     def __enter__(self) -> HeadlessChromium:
+        try:
+            self._start()
+        except BaseException:
+            self._cleanup()
+            raise
+        return self
+
+    def _start(self) -> None:
         from websockets.sync.client import connect
 
         args = [
             self.binary,
             "--headless",
             "--no-sandbox",  # CI runs as root
+            "--disable-dev-shm-usage",  # containers often have a 64 MB /dev/shm: use the temporary folder instead
             "--use-angle=swiftshader",
             "--enable-unsafe-swiftshader",
             "--no-first-run",
@@ -62,7 +85,9 @@ class HeadlessChromium:
             f"--window-size={self.size[0]},{self.size[1]}",
             self.url,
         ]
-        self._process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self._process = subprocess.Popen(
+            args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        )
         port_file = Path(self._profile) / "DevToolsActivePort"
         deadline = time.monotonic() + self.timeout
         while not (port_file.is_file() and port_file.read_text().strip()):
@@ -84,18 +109,27 @@ class HeadlessChromium:
         self._socket = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=self.timeout)
         width, height = self.size
         self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
-        return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._socket is not None:
-            self._socket.close()
-        if self._process is not None:
-            self._process.terminate()
+        self._cleanup()
+
+    def _cleanup(self) -> None:
+        """Close the socket, end Chromium's whole process group (SIGTERM, then SIGKILL), remove the profile."""
+        socket, self._socket = self._socket, None
+        if socket is not None:
             try:
-                self._process.wait(timeout=10)
+                socket.close()
+            except Exception:  # a broken connection must not keep the browser alive
+                pass
+        process, self._process = self._process, None
+        if process is not None:
+            _signal_group(process, signal.SIGTERM)
+            try:
+                process.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                self._process.kill()
-                self._process.wait()
+                pass
+            _signal_group(process, signal.SIGKILL)  # children that outlived the main process, or a stuck one
+            process.wait()
         shutil.rmtree(self._profile, ignore_errors=True)
 
     def call(self, method: str, timeout: float | None = None, **params: Any) -> dict[str, Any]:

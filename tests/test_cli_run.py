@@ -147,6 +147,26 @@ def test_export_mesh_points_instances(run_dir: Path, tmp_path: Path, scene: Path
     assert listed["query"] == name and scores == sorted(scores, reverse=True)
 
 
+def test_leaf_instances_in_chunks_match_the_dense_answer(run_dir: Path) -> None:
+    from o2vmap.commands.common import load_run_for_queries
+    from o2vmap.commands.export import leaf_instances
+
+    mapper, _ = load_run_for_queries(run_dir)
+    snap = mapper.leaf_snapshot()
+    table = mapper.map.instances()
+    dense = leaf_instances(mapper, snap.leaf_ids, snap.centers, chunk_elements=snap.leaf_ids.size * len(table["ids"]))
+    assert (dense >= 0).sum() > 0
+    for chunk in (1, 7 * len(table["ids"]) + 3):  # one leaf at a time; chunks that do not divide the leaves
+        assert np.array_equal(leaf_instances(mapper, snap.leaf_ids, snap.centers, chunk_elements=chunk), dense)
+    # every assigned instance's (margin-grown) box holds the leaf center
+    half = 0.5 * mapper.map.voxel_size
+    row = {int(i): k for k, i in enumerate(table["ids"])}
+    for leaf in np.flatnonzero(dense >= 0)[:50]:
+        k = row[int(dense[leaf])]
+        assert np.all(snap.centers[leaf] >= table["extent_min"][k] - half - 1e-6)
+        assert np.all(snap.centers[leaf] <= table["extent_max"][k] + half + 1e-6)
+
+
 def test_export_points_top_label(run_dir: Path, tmp_path: Path, scene: Path) -> None:
     objects = _objects(scene)
     name = _visible_class(scene)

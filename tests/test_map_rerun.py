@@ -39,6 +39,30 @@ def test_rerun_argument_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "--rerun-every" in capsys.readouterr().err
 
 
+def _camera_with_down(y_axis: list[float]) -> np.ndarray:
+    """A camera-to-world pose whose image-down (camera y) axis is ``y_axis``."""
+    y = np.asarray(y_axis, np.float64) / np.linalg.norm(y_axis)
+    z = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    z = z - y * (z @ y)
+    z /= np.linalg.norm(z)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    return pose
+
+
+def test_world_up_comes_from_the_run_poses_not_the_first_camera() -> None:
+    from o2vmap.viz.rerun_log import up_coordinates
+
+    tilted = _camera_with_down([0.0, -1.0, -0.3])  # looks down at the table: its image-up is mostly +y
+    level = [_camera_with_down([0.05 * i, 0.1, -1.0]) for i in range(5)]
+    poses = np.stack([tilted, *level])
+    assert up_coordinates(poses[:1])[1] == "RIGHT_HAND_Y_UP"  # the first camera alone would say y-up
+    up, name = up_coordinates(poses)
+    assert name == "RIGHT_HAND_Z_UP" and up.tolist() == [0.0, 0.0, 1.0]
+    assert up_coordinates(poses, max_frames=1)[1] == "RIGHT_HAND_Y_UP"  # only the first max_frames count
+    assert up_coordinates(np.zeros((0, 4, 4)))[1] == "RIGHT_HAND_Z_UP"
+
+
 def _columns(chunks: list, entity: str, column: str) -> list:
     """All values of one column of one entity over the recording's chunks, in frame order."""
     rows: list[tuple[int, object]] = []

@@ -223,6 +223,44 @@ def test_mapper_semantic_only_run_answers_queries() -> None:
     assert box_mask[:, -6:].all() and not box_mask[:, :6].any()
 
 
+def test_leaf_snapshot_reads_the_map_under_the_lock() -> None:
+    import threading
+
+    mapper = Mapper(_semantic_config(), segmenter=FixedSegmenter(_two_masks()), embedder=TableEmbedder(["mug", "bear"]))
+    mapper.add_frame(_wall_frame(0))
+    snap = mapper.leaf_snapshot(colors=True)
+    leaf_ids = np.asarray(mapper.map.leaf_ids())
+    centers, sizes, *_ = mapper.map.nodes()
+    assert snap.leaf_ids.dtype == np.int64 and np.array_equal(snap.leaf_ids, leaf_ids) and leaf_ids.size > 0
+    assert np.allclose(snap.centers, centers[leaf_ids]) and np.allclose(snap.sizes, sizes[leaf_ids])
+    assert snap.colors is None  # no field
+    assert list(snap.instances["ids"]) == [h["id"] for h in mapper.instances()] and len(snap.instances["ids"]) == 2
+    with pytest.raises(RuntimeError, match="field"):
+        mapper.field_colors(snap.centers)
+    # another thread holding the lock (e.g. integrating a frame) makes the snapshot wait
+    got: list[object] = []
+    with mapper._lock:
+        reader = threading.Thread(target=lambda: got.append(mapper.leaf_snapshot()))
+        reader.start()
+        reader.join(timeout=0.3)
+        assert reader.is_alive() and not got
+    reader.join(timeout=10)
+    assert len(got) == 1
+
+
+def test_leaf_snapshot_colors_come_from_the_field() -> None:
+    config = MapperConfig(semantic_every=100)
+    config.field.optim.first_frame_iters = 1
+    config.field.optim.iters_per_frame = 1
+    config.field.sampling.num_rays = 64
+    mapper = Mapper(config, segmenter=FixedSegmenter(_two_masks()), embedder=TableEmbedder(["mug", "bear"]))
+    mapper.add_frame(_wall_frame(0))
+    snap = mapper.leaf_snapshot(colors=True)
+    assert snap.colors is not None and snap.colors.shape == (snap.leaf_ids.size, 3) and snap.colors.dtype == np.uint8
+    assert np.array_equal(snap.colors, mapper.field_colors(snap.centers, chunk=7))  # chunking changes nothing
+    assert mapper.leaf_snapshot().colors is None  # not asked for
+
+
 def test_mapper_rejects_bad_inputs() -> None:
     seg, emb = FixedSegmenter(_two_masks()), TableEmbedder(["a", "b"])
     with pytest.raises(TypeError, match="config"):

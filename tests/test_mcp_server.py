@@ -1,6 +1,8 @@
 """``o2vmap serve-mcp``: a real MCP client session (official SDK, stdio) against the server on a tiny sim run.
 
 One session (the server process loads the run once) makes all calls in a module fixture; the tests check them.
+Each session is bounded (:data:`SESSION_TIMEOUT_S` in all, :data:`READ_TIMEOUT_S` per request) and the server's
+stderr goes to a file whose tail is in the failure message, so a stalled or crashed server fails with its reason.
 """
 
 from __future__ import annotations
@@ -9,8 +11,10 @@ import base64
 import json
 import os
 import sys
+import textwrap
+from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import cv2
 import numpy as np
@@ -27,6 +31,30 @@ from agent_run import FRAMES, build_run, known_object  # noqa: E402
 from o2vmap import cli  # noqa: E402
 
 TOOLS = {"list_objects", "query_objects", "locate", "render_view", "map_info"}
+SESSION_TIMEOUT_S = 180.0
+"""Longest a whole client session may take (server start and run loading included)."""
+READ_TIMEOUT_S = 120.0
+"""Longest wait for one reply of the server."""
+LOG_TAIL_LINES = 40
+"""Lines of the server's stderr quoted when a session fails."""
+NOISY_SERVER = textwrap.dedent(
+    """
+    import os, sys
+    from o2vmap.agent import mcp_server
+    from o2vmap.agent.tools import MapTools
+
+    quiet = MapTools.list_objects
+
+    def noisy(self):
+        os.write(1, b"C-level noise on fd 1\\n")  # what a C library printing to stdout does
+        print("Python noise on sys.stdout", flush=True)
+        return quiet(self)
+
+    MapTools.list_objects = noisy
+    mcp_server.serve(sys.argv[1])
+    """
+)
+"""A server (through :func:`o2vmap.agent.mcp_server.serve`) whose ``list_objects`` writes to fd 1 mid-session."""
 
 
 def _server_env() -> dict[str, str]:
@@ -36,33 +64,48 @@ def _server_env() -> dict[str, str]:
     return {"PYTHONPATH": os.pathsep.join(paths), "OMP_NUM_THREADS": "1"}
 
 
-async def _session(run_dir: Path, pose: list[list[float]], name: str) -> dict[str, Any]:
-    params = StdioServerParameters(
-        command=sys.executable, args=["-m", "o2vmap.cli", "serve-mcp", str(run_dir)], env=_server_env()
-    )
+def _run_session(
+    session: Callable[..., Awaitable[dict[str, Any]]], log_path: Path, args: list[str], *extra: Any
+) -> dict[str, Any]:
+    """Run ``session(params, errlog, *extra)`` against ``python args...``; fail with the server's stderr tail."""
+    params = StdioServerParameters(command=sys.executable, args=args, env=_server_env())
+
+    async def bounded() -> dict[str, Any]:
+        with anyio.fail_after(SESSION_TIMEOUT_S), log_path.open("w") as errlog:
+            return await session(params, errlog, *extra)
+
+    try:
+        return anyio.run(bounded)
+    except Exception as exc:  # a timeout, a dead server, a protocol error: say why, with the server's own words
+        lines = log_path.read_text(errors="replace").splitlines() if log_path.is_file() else []
+        tail = "\n".join(lines[-LOG_TAIL_LINES:]) or "(empty)"
+        pytest.fail(f"MCP session failed: {exc!r}\n--- server stderr, last {LOG_TAIL_LINES} lines ---\n{tail}")
+
+
+async def _session(params: StdioServerParameters, errlog: TextIO, pose: list[list[float]], name: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    with open(os.devnull, "w") as quiet:  # the server's log (stderr)
-        async with stdio_client(params, errlog=quiet) as streams, ClientSession(*streams) as session:
-            out["init"] = await session.initialize()
-            out["tools"] = (await session.list_tools()).tools
-            out["query"] = await session.call_tool("query_objects", {"text": name, "top_k": 3})
-            out["locate"] = await session.call_tool("locate", {"text": name})
-            object_id = out["locate"].structured_content["object_id"]
-            out["render_object"] = await session.call_tool(
-                "render_view", {"object_id": object_id, "width": 40, "height": 30}
-            )
-            out["render_pose"] = await session.call_tool("render_view", {"pose": pose, "query": name})
-            out["errors"] = {
-                "unknown id": await session.call_tool("render_view", {"object_id": 4242}),
-                "malformed pose": await session.call_tool("render_view", {"pose": [[1.0, 0.0], [0.0, 1.0]]}),
-                "non-rigid pose": await session.call_tool(
-                    "render_view", {"pose": np.diag([2.0, 1.0, 1.0, 1.0]).tolist()}
-                ),
-                "empty text": await session.call_tool("locate", {"text": "  "}),
-                "size": await session.call_tool("render_view", {"object_id": object_id, "width": 5}),
-                "wrong type": await session.call_tool("query_objects", {"text": name, "top_k": "many"}),
-            }
-            out["after_errors"] = await session.call_tool("map_info", {})
+    async with (
+        stdio_client(params, errlog=errlog) as streams,
+        ClientSession(*streams, read_timeout_seconds=READ_TIMEOUT_S) as session,
+    ):
+        out["init"] = await session.initialize()
+        out["tools"] = (await session.list_tools()).tools
+        out["query"] = await session.call_tool("query_objects", {"text": name, "top_k": 3})
+        out["locate"] = await session.call_tool("locate", {"text": name})
+        object_id = out["locate"].structured_content["object_id"]
+        out["render_object"] = await session.call_tool(
+            "render_view", {"object_id": object_id, "width": 40, "height": 30}
+        )
+        out["render_pose"] = await session.call_tool("render_view", {"pose": pose, "query": name})
+        out["errors"] = {
+            "unknown id": await session.call_tool("render_view", {"object_id": 4242}),
+            "malformed pose": await session.call_tool("render_view", {"pose": [[1.0, 0.0], [0.0, 1.0]]}),
+            "non-rigid pose": await session.call_tool("render_view", {"pose": np.diag([2.0, 1.0, 1.0, 1.0]).tolist()}),
+            "empty text": await session.call_tool("locate", {"text": "  "}),
+            "size": await session.call_tool("render_view", {"object_id": object_id, "width": 5}),
+            "wrong type": await session.call_tool("query_objects", {"text": name, "top_k": "many"}),
+        }
+        out["after_errors"] = await session.call_tool("map_info", {})
     return out
 
 
@@ -71,8 +114,10 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     scene, run_dir = build_run(tmp_path_factory)
     pose = np.array([float(x) for x in (scene / "poses.txt").read_text().splitlines()[3].split()]).reshape(4, 4)
     name, truth = known_object(scene)
-    results = anyio.run(_session, run_dir, pose.tolist(), name)
-    return results | {"name": name, "truth": truth}
+    args = ["-m", "o2vmap.cli", "serve-mcp", str(run_dir)]
+    log = tmp_path_factory.mktemp("mcp") / "server_stderr.txt"
+    results = _run_session(_session, log, args, pose.tolist(), name)
+    return results | {"name": name, "truth": truth, "run_dir": run_dir}
 
 
 def _png(result: Any) -> tuple[np.ndarray, dict[str, Any]]:
@@ -142,3 +187,29 @@ def test_the_server_survives_errors(session: dict[str, Any]) -> None:
 def test_missing_run_folder_fails_before_serving(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["serve-mcp", str(tmp_path / "nowhere")]) == 1
     assert "RUN_DIR" in capsys.readouterr().err
+
+
+async def _noisy_session(params: StdioServerParameters, errlog: TextIO) -> dict[str, Any]:
+    async with (
+        stdio_client(params, errlog=errlog) as streams,
+        ClientSession(*streams, read_timeout_seconds=READ_TIMEOUT_S) as session,
+    ):
+        await session.initialize()
+        first = await session.call_tool("list_objects", {})
+        second = await session.call_tool("list_objects", {})  # the stream is still in step after the noise
+        info = await session.call_tool("map_info", {})
+    return {"first": first, "second": second, "info": info}
+
+
+def test_writes_to_stdout_during_the_session_do_not_corrupt_the_protocol(
+    session: dict[str, Any], tmp_path: Path
+) -> None:
+    script, log = tmp_path / "noisy_server.py", tmp_path / "server_stderr.txt"
+    script.write_text(NOISY_SERVER)
+    answers = _run_session(_noisy_session, log, [str(script), str(session["run_dir"])])
+    for key in ("first", "second", "info"):
+        assert not answers[key].is_error, answers[key].content
+    assert answers["first"].structured_content == answers["second"].structured_content
+    assert answers["first"].structured_content["count"] == answers["info"].structured_content["instances"] > 0
+    errors = log.read_text()
+    assert errors.count("C-level noise on fd 1") == 2 and errors.count("Python noise on sys.stdout") == 2  # on stderr

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,22 @@ from o2vmap.semantic.render import (
     samples_from_voxels,
     segment_mask,
 )
+
+
+@dataclass(frozen=True)
+class LeafSnapshot:
+    """The map's leaf voxels and instance table at one moment (:meth:`Mapper.leaf_snapshot`)."""
+
+    leaf_ids: np.ndarray
+    """``(N,)`` int64 leaf node ids, ascending."""
+    centers: np.ndarray
+    """``(N, 3)`` float32 leaf voxel centers (world, meters)."""
+    sizes: np.ndarray
+    """``(N,)`` float32 leaf voxel sides (meters)."""
+    colors: np.ndarray | None
+    """``(N, 3)`` uint8 RGB of the field at each center; None when not asked for or without a field."""
+    instances: dict[str, np.ndarray]
+    """The core's instance table (``ids``, ``centroids``, ``extent_min``, ``extent_max``, ``point_counts``, ...)."""
 
 
 class Mapper:
@@ -402,6 +419,62 @@ class Mapper:
                 }
             )
         return out
+
+    def leaf_snapshot(self, *, colors: bool = False) -> LeafSnapshot:
+        """The leaf voxels (ids, centers, sizes), optionally their field colors, and the instance table, read together.
+
+        Everything is read under the mapper's lock, so the parts agree with each other even while frames are being
+        added from another thread (integration splits leaves and merges instances).
+
+        Args:
+            colors: Also evaluate the field's color at each leaf center (:meth:`field_colors`; None without a field).
+
+        Returns:
+            The snapshot.
+
+        Example:
+            >>> snap = mapper.leaf_snapshot(colors=True)  # doctest: +SKIP
+            >>> snap.centers.shape, snap.colors.dtype  # doctest: +SKIP
+            ((2319, 3), dtype('uint8'))
+        """
+        with self._lock:
+            leaf_ids = np.asarray(self.map.leaf_ids(), np.int64)
+            if leaf_ids.size:
+                all_centers, all_sizes, *_ = self.map.nodes()
+                centers = np.asarray(all_centers[leaf_ids], np.float32)
+                sizes = np.asarray(all_sizes[leaf_ids], np.float32)
+            else:
+                centers, sizes = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+            rgb = self.field_colors(centers) if colors and self.trainer is not None else None
+            return LeafSnapshot(leaf_ids, centers, sizes, rgb, dict(self.map.instances()))
+
+    def field_colors(self, points: np.ndarray, chunk: int = 65536) -> np.ndarray:
+        """The neural field's color at world points (chunked, no gradients, under the mapper's lock).
+
+        Args:
+            points: ``(N, 3)`` world points.
+            chunk: Points per field evaluation.
+
+        Returns:
+            ``(N, 3)`` RGB uint8 (black outside allocated voxels).
+
+        Raises:
+            RuntimeError: The field is disabled.
+            ValueError: ``chunk`` < 1.
+        """
+        if self.trainer is None:
+            raise RuntimeError("field_colors: the field is disabled (config.field.enabled = False)")
+        if chunk < 1:
+            raise ValueError(f"chunk: expected >= 1, got {chunk}")
+        import torch
+
+        p = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        out = np.zeros((p.shape[0], 3), np.float32)
+        with self._lock, torch.no_grad():
+            for start in range(0, p.shape[0], chunk):
+                _, color = self.trainer.field(torch.from_numpy(p[start : start + chunk]))
+                out[start : start + chunk] = color.cpu().numpy()
+        return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
 
     def summary(self) -> dict[str, Any]:
         """Run totals: frames, semantic frames, fps, seconds per stage, map sizes, whether features are simulated."""

@@ -11,7 +11,8 @@ MIN_SIDE = 8
 MAX_SIDE = 1024
 """Largest rendered image side, pixels."""
 MAX_PIXELS = 640 * 480
-"""Largest rendered image area, pixels (CPU rendering of 640x480 takes tens of seconds)."""
+"""Largest rendered image area, pixels. Rendering grows with the pixel count: a 640x480 color view of the 8-frame
+test map (2319 leaves) took 12 s on one CPU thread (320x240: 3.4 s; measured once on a 2-core CI-like machine)."""
 
 
 class ToolArgumentError(ValueError):

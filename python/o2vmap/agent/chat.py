@@ -5,6 +5,7 @@ Works with any server speaking ``POST {base_url}/chat/completions`` (OpenAI, vLL
 
 from __future__ import annotations
 
+import http.client
 import json
 import urllib.error
 import urllib.request
@@ -44,8 +45,9 @@ def chat_completion(
         ``choices[0].message.content``.
 
     Raises:
-        ChatEndpointError: Unreachable, timed out, HTTP error status, or not a chat completion (the message names
-            the URL and, for a timeout, the timeout).
+        ChatEndpointError: Unreachable, timed out, HTTP error status, a broken HTTP reply (e.g. cut short: an
+            ``http.client.IncompleteRead``), or not a chat completion (the message names the URL and, for a
+            timeout, the timeout).
     """
     url = base_url.rstrip("/") + "/chat/completions"
     body: dict[str, Any] = {"model": model, "messages": list(messages), "temperature": temperature}
@@ -59,7 +61,10 @@ def chat_completion(
         with urllib.request.urlopen(request, timeout=timeout_s) as response:
             raw = response.read()
     except urllib.error.HTTPError as exc:
-        detail = exc.read()[:REPLY_SNIPPET].decode("utf-8", "replace")
+        try:
+            detail = exc.read()[:REPLY_SNIPPET].decode("utf-8", "replace")
+        except (OSError, http.client.HTTPException):  # the error body itself was cut short
+            detail = "(no readable body)"
         raise ChatEndpointError(f"base_url: {url} answered HTTP {exc.code} {exc.reason}: {detail}") from exc
     except urllib.error.URLError as exc:
         if isinstance(exc.reason, TimeoutError):
@@ -69,6 +74,8 @@ def chat_completion(
         raise ChatEndpointError(_timeout_message(url, timeout_s)) from exc
     except OSError as exc:
         raise ChatEndpointError(f"base_url: connection to {url} failed: {exc} (timeout {timeout_s:g} s)") from exc
+    except http.client.HTTPException as exc:  # not an OSError: IncompleteRead, BadStatusLine, RemoteDisconnected...
+        raise ChatEndpointError(f"base_url: {url} sent a broken HTTP reply: {exc!r}") from exc
     return _message_text(raw, url)
 
 

@@ -124,7 +124,11 @@ def build_server(tools: MapTools, planner: Planner | None = None) -> MCPServer:
 def serve(run_dir: str | os.PathLike[str], planner_config: PlannerConfig | None = None) -> None:
     """Load a run folder once and serve it over stdio until the client disconnects.
 
-    Anything the loading prints goes to stderr (stdout carries the protocol).
+    Stdout carries the protocol, so nothing else may reach file descriptor 1. While loading, fd 1 and
+    ``sys.stdout`` point at stderr (:func:`_stdout_to_stderr`). While serving, the SDK's ``stdio_server`` (mcp 2.3.0,
+    the pinned version) does the same for the whole session: it writes the protocol to a private duplicate of the
+    original stdout and points fd 1 at stderr (and fd 0 at the null device) until the session ends, so a later
+    C-level or Python print goes to stderr too (``tests/test_mcp_server.py`` checks both, through this function).
 
     Raises:
         o2vmap.io.run_folder.RunFolderError: A missing, corrupt or other-version run folder.

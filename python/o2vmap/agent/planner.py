@@ -1,4 +1,4 @@
-"""Planner helper for LLM-grounded tree search: an LLM proposes candidate steps, the map ranks them.
+"""Grounded step ranking (one level of the paper's LLM-grounded tree search): LLM-proposed steps ranked by the map.
 
 Given a task, :class:`Planner` asks an OpenAI-compatible chat-completions endpoint (:class:`PlannerConfig`;
 nothing is sent unless ``base_url`` and ``model`` are set) for candidate next steps, each naming the physical
@@ -11,7 +11,10 @@ objects it needs, in the strict JSON format of :data:`SYSTEM_PROMPT`. Each key o
 - order: steps whose key objects are all present first, then steps with an absent object (or no key object),
   each group by descending score; ties keep the LLM's order.
 
-A tree search expands the best-ranked steps first and re-plans from there.
+This is one level only: the planner does not expand the ranked steps or re-plan from them (no search tree).
+
+The API key: none is sent unless ``api_key_env`` names an environment variable (``--api-key-env VAR``); then its
+value goes as a Bearer token to ``base_url``, and only there.
 """
 
 from __future__ import annotations
@@ -46,8 +49,10 @@ class PlannerConfig:
     """Root of an OpenAI-compatible API, e.g. ``http://127.0.0.1:8000/v1`` (``/chat/completions`` is appended)."""
     model: str | None = None
     """Model name sent with each request."""
-    api_key_env: str = "OPENAI_API_KEY"
-    """Environment variable holding the API key (sent as a Bearer token when set; local servers need none)."""
+    api_key_env: str | None = None
+    """Environment variable holding the API key, sent as a Bearer token to ``base_url``; None (the default): no key
+    is sent (local servers need none). Never read implicitly, so a key is not leaked to a server it was not meant
+    for."""
     timeout_s: float = 30.0
     """Seconds to wait for the connection and for the reply."""
     max_steps: int = 5
@@ -69,7 +74,8 @@ class PlannerConfig:
 
         Raises:
             PlannerNotConfiguredError: ``base_url`` or ``model`` is missing.
-            ValueError: A value out of range (the message names the field).
+            ValueError: A value out of range, or ``api_key_env`` names an unset or empty variable (the message
+                names the field).
         """
         if not self.configured:
             missing = [name for name in ("base_url", "model") if not (getattr(self, name) or "").strip()]
@@ -84,6 +90,17 @@ class PlannerConfig:
             raise ValueError(f"max_steps: expected >= 1, got {self.max_steps}")
         if self.max_objects < 1:
             raise ValueError(f"max_objects: expected >= 1, got {self.max_objects}")
+        if self.api_key_env is not None and not os.environ.get(self.api_key_env):
+            raise ValueError(
+                f"api_key_env: the environment variable {self.api_key_env!r} is not set (or empty); set it, or "
+                "leave the option out to send no key"
+            )
+
+    def api_key(self) -> str | None:
+        """The key to send: the value of ``api_key_env`` when it is given, else None (nothing is sent)."""
+        if self.api_key_env is None:
+            return None
+        return os.environ.get(self.api_key_env) or None
 
 
 class PlannerNotConfiguredError(ValueError):
@@ -219,7 +236,7 @@ class Planner:
         Raises:
             ToolArgumentError: Empty ``task``.
             PlannerNotConfiguredError: No ``base_url`` / ``model`` (nothing is sent).
-            ValueError: A config value out of range.
+            ValueError: A config value out of range, or an unset ``api_key_env`` variable.
             ChatEndpointError: Unreachable endpoint, timeout, HTTP error.
             PlanReplyError: A reply that is not the asked-for JSON.
         """
@@ -230,7 +247,7 @@ class Planner:
             str(config.base_url).strip(),
             str(config.model).strip(),
             build_messages(text, config),
-            api_key=os.environ.get(config.api_key_env) or None,
+            api_key=config.api_key(),
             timeout_s=float(config.timeout_s),
             temperature=float(config.temperature),
             json_mode=bool(config.json_mode),

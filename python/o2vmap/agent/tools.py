@@ -16,6 +16,7 @@ confidences; not measured here, where no CLIP weights are available).
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import threading
@@ -26,8 +27,10 @@ from typing import Any
 import numpy as np
 
 from o2vmap.agent.arguments import MAX_TOP_K, ToolArgumentError, check_int, check_size, check_text
-from o2vmap.agent.viewpoint import check_rigid_pose, object_view_pose
+from o2vmap.agent.viewpoint import check_rigid_pose, object_view_pose, view_intrinsics
 from o2vmap.datasets.intrinsics import Intrinsics
+
+_LOG = logging.getLogger(__name__)
 
 FOUND_RELEVANCY = 0.5
 """An instance answers a query (``found``) when its relevancy is above this (0.5 = no better than a negative)."""
@@ -68,6 +71,7 @@ class MapTools:
         *,
         intrinsics: Intrinsics | None = None,
         camera_poses: np.ndarray | None = None,
+        camera_frames: np.ndarray | None = None,
         run_info: Any = None,
     ) -> None:
         """Wrap a mapper.
@@ -76,11 +80,24 @@ class MapTools:
             mapper: A :class:`~o2vmap.mapper.Mapper` (mapping may have ended; it is only queried).
             intrinsics: Camera of rendered views (default: :data:`DEFAULT_CAMERA`).
             camera_poses: ``(N, 4, 4)`` recorded camera-to-world poses (object views look from their direction).
+            camera_frames: ``(N,)`` source frame numbers of ``camera_poses`` (object views then prefer the cameras
+                of the frames the object was seen in); None when unknown.
             run_info: The run folder's :class:`~o2vmap.io.run_folder.RunInfo`, reported by :meth:`map_info`.
+
+        Raises:
+            ValueError: ``camera_frames`` without ``camera_poses`` or of another length.
         """
         self.mapper = mapper
         self.intrinsics = intrinsics or DEFAULT_CAMERA
         self.camera_poses = None if camera_poses is None else np.asarray(camera_poses, np.float64).reshape(-1, 4, 4)
+        self.camera_frames = None if camera_frames is None else np.asarray(camera_frames, np.int64).reshape(-1)
+        if self.camera_frames is not None and (
+            self.camera_poses is None or len(self.camera_frames) != len(self.camera_poses)
+        ):
+            count = 0 if self.camera_poses is None else len(self.camera_poses)
+            raise ValueError(
+                f"camera_frames: expected one frame number per camera pose ({count}), got {len(self.camera_frames)}"
+            )
         self.run_info = run_info
         self._lock = threading.Lock()
 
@@ -88,8 +105,9 @@ class MapTools:
     def from_run(cls, run_dir: str | os.PathLike[str]) -> MapTools:
         """Load a run folder once (no segmentation model is built) with its camera and recorded poses.
 
-        Recorded poses come from the run's dataset (its frame selection) when the dataset is still where it was,
-        else from the field's keyframe window.
+        Recorded poses are those of the frames the run has mapped (:func:`o2vmap.commands.common.run_poses`: the
+        dataset's frame selection, cut at the run's position) when the dataset is still where it was, else the
+        field's keyframe window (logged), else none.
 
         Raises:
             o2vmap.io.run_folder.RunFolderError: A missing, corrupt or other-version run folder.
@@ -101,7 +119,8 @@ class MapTools:
         intrinsics = (
             Intrinsics(**{k: camera[k] for k in ("width", "height", "fx", "fy", "cx", "cy")}) if camera else None
         )
-        return cls(mapper, intrinsics=intrinsics, camera_poses=_recorded_poses(mapper, info), run_info=info)
+        poses, frames = _recorded_poses(mapper, info)
+        return cls(mapper, intrinsics=intrinsics, camera_poses=poses, camera_frames=frames, run_info=info)
 
     # ------------------------------------------------------------------ tools
 
@@ -228,11 +247,14 @@ class MapTools:
             pose: 4x4 camera-to-world pose (OpenCV camera: x right, y down, z forward), nested lists or 16
                 numbers row-major. Give this or ``object_id``.
             object_id: An instance id: the camera looks at its centroid from the direction of the closest recorded
-                camera that saw it, from a distance that frames its box
+                camera, among those of the frames the instance was seen in (``first_frame`` to ``last_frame``),
+                whose image contains the centroid (no occlusion test), from a distance that frames its box
                 (:func:`~o2vmap.agent.viewpoint.object_view_pose`).
             query: When given, render this text's relevance instead of color.
             width: Image width in pixels (default: the run camera's, at most 640x480 pixels in all).
-            height: Image height in pixels (default: from ``width`` and the camera's aspect ratio).
+            height: Image height in pixels (default: from ``width`` and the camera's aspect ratio). A size of
+                another aspect ratio than the camera's keeps its pixels square: one focal scale for both axes,
+                the centered crop (:func:`~o2vmap.agent.viewpoint.view_intrinsics`).
 
         Returns:
             The PNG and its description.
@@ -243,7 +265,7 @@ class MapTools:
                 neural field.
         """
         w, h = check_size(width, height, (self.intrinsics.width, self.intrinsics.height))
-        intrinsics = self.intrinsics.resized(w, h)
+        intrinsics = view_intrinsics(self.intrinsics, w, h)
         text = None if query is None else check_text(query, "query")
         if (pose is None) == (object_id is None):
             raise ToolArgumentError("pose, object_id: give exactly one (a 4x4 camera-to-world pose or an instance id)")
@@ -269,6 +291,7 @@ class MapTools:
                     w,
                     h,
                     self.camera_poses,
+                    self._seen_in(item),
                 )
             else:
                 try:
@@ -294,6 +317,12 @@ class MapTools:
             "reference_frame": reference,
         }
         return RenderedView(png=png.tobytes(), info=info)
+
+    def _seen_in(self, item: dict[str, Any]) -> np.ndarray | None:
+        """Which recorded cameras belong to the frames an instance was seen in (None when frames are unknown)."""
+        if self.camera_frames is None or "first_frame" not in item or "last_frame" not in item:
+            return None
+        return (self.camera_frames >= int(item["first_frame"])) & (self.camera_frames <= int(item["last_frame"]))
 
     def map_info(self) -> dict[str, Any]:
         """What the map holds and how it was made.
@@ -343,19 +372,21 @@ class MapTools:
         return out
 
 
-def _recorded_poses(mapper: Any, info: Any) -> np.ndarray | None:
-    """The run's camera poses: its dataset's (frame selection applied), else the field's keyframes, else None."""
-    from o2vmap.commands.common import open_run_dataset, parse_frames
+def _recorded_poses(mapper: Any, info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(poses, frame numbers)`` of the run's mapped frames, else ``(keyframe poses, None)``, else ``(None, None)``.
 
-    try:
-        dataset = open_run_dataset(info)
-        poses = dataset[parse_frames(info.run.get("dataset", {}).get("frames"))].poses
-        if len(poses):
-            return np.asarray(poses, np.float64)
-    except (ValueError, OSError, KeyError):
-        pass
-    keyframes = getattr(mapper.trainer, "keyframes", None) or []
-    return np.stack([np.asarray(k.pose, np.float64) for k in keyframes]) if keyframes else None
+    The mapped frames come from :func:`o2vmap.commands.common.run_poses` (which logs why when it finds none).
+    """
+    from o2vmap.commands.common import run_poses
+
+    poses, frames = run_poses(info)
+    if len(poses):
+        return poses, frames
+    keyframes = list(getattr(mapper.trainer, "keyframes", None) or [])
+    if not keyframes:
+        return None, None
+    _LOG.warning("object views use the %d poses of the field's keyframe window", len(keyframes))
+    return np.stack([np.asarray(k.pose, np.float64).reshape(4, 4) for k in keyframes]), None
 
 
 def _known_ids(items: list[dict[str, Any]]) -> str:

@@ -11,6 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from o2vmap.datasets.intrinsics import Intrinsics
+
 RIGID_TOLERANCE = 1e-3
 """Largest entry of ``|R^T R - I|`` and of ``|det R - 1|`` accepted for a rigid pose."""
 VIEW_MARGIN = 1.4
@@ -64,6 +66,41 @@ def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] =
     return pose
 
 
+def view_intrinsics(camera: Intrinsics, width: int, height: int) -> Intrinsics:
+    """The camera of a ``width`` x ``height`` view of a recorded camera: one focal scale, centered crop.
+
+    Both focal lengths are scaled by the same ``s = max(width / W, height / H)`` (``W x H``: the recorded camera),
+    so the ``fx / fy`` ratio is kept and round things stay round whatever the requested aspect ratio; the view is the
+    centered crop of the scaled camera image, so it never sees wider than the recorded camera on either axis. The
+    principal point is scaled with the pixel-centre convention and shifted by the crop, so a centered one stays
+    centered (``cx = (width - 1) / 2``).
+
+    Args:
+        camera: The recorded camera.
+        width: View width in pixels.
+        height: View height in pixels.
+
+    Returns:
+        The view's intrinsics.
+
+    Raises:
+        ValueError: A side < 1 (named).
+
+    Example:
+        >>> view = view_intrinsics(Intrinsics(320, 240, 277.0, 277.0, 159.5, 119.5), 320, 320)
+        >>> [round(v, 2) for v in (view.fx, view.fy, view.cx, view.cy)]  # 320x240 -> 320x320: s = 4/3
+        [369.33, 369.33, 159.5, 159.5]
+    """
+    for name, side in (("width", width), ("height", height)):
+        if int(side) < 1:
+            raise ValueError(f"{name}: expected a positive number of pixels, got {side}")
+    scale = max(width / camera.width, height / camera.height)
+    # scaled pixel-centre principal point, minus the offset of the centered crop
+    cx = (camera.cx + 0.5) * scale - 0.5 - 0.5 * (camera.width * scale - width)
+    cy = (camera.cy + 0.5) * scale - 0.5 - 0.5 * (camera.height * scale - height)
+    return Intrinsics(int(width), int(height), camera.fx * scale, camera.fy * scale, cx, cy)
+
+
 def check_rigid_pose(pose: object, name: str = "pose") -> np.ndarray:
     """A camera-to-world pose as float64 ``(4, 4)``, checked to be a finite rigid transform.
 
@@ -109,12 +146,15 @@ def object_view_pose(
     width: int,
     height: int,
     camera_poses: np.ndarray | None = None,
+    seen_in: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int | None]:
     """A camera pose that looks at an object's centroid and frames its box.
 
-    Direction: from the recorded camera that sees the centroid (in front of it and inside its image) and is closest
-    to it; when none sees it, the closest recorded camera; without recorded cameras, from above and to the side
-    (``-y`` and ``+z`` of the world, 45 degrees). The chosen camera's own image-up (``-y`` axis) stays up.
+    Direction: from the closest recorded camera whose image contains the centroid (in front of it and inside its
+    image; there is no occlusion test), preferring the cameras ``seen_in`` (the frames the object was seen in):
+    first those of ``seen_in`` that contain the centroid, then any that contains it, then the closest of
+    ``seen_in``, then the closest of all; without recorded cameras, from above and to the side (``-y`` and ``+z``
+    of the world, 45 degrees). The chosen camera's own image-up (``-y`` axis) stays up.
     Distance: the box's bounding sphere (radius at least :data:`MIN_OBJECT_RADIUS`) fits the narrower half field
     of view with :data:`VIEW_MARGIN`, and at least :data:`MIN_VIEW_DISTANCE`.
 
@@ -126,10 +166,14 @@ def object_view_pose(
         width: View width in pixels.
         height: View height in pixels.
         camera_poses: ``(N, 4, 4)`` recorded camera-to-world poses, or None.
+        seen_in: ``(N,)`` bool, the cameras of the frames the object was seen in; None: no preference.
 
     Returns:
         ``(pose, index)``: the float64 ``(4, 4)`` pose and the index of the recorded camera whose direction was
         used (None without recorded cameras).
+
+    Raises:
+        ValueError: ``seen_in`` has not one entry per camera pose.
     """
     center = _vector3(centroid, "centroid")
     diagonal = _vector3(extent_max, "extent_max") - _vector3(extent_min, "extent_min")
@@ -137,7 +181,7 @@ def object_view_pose(
     K = np.asarray(intrinsics_matrix, dtype=np.float64)
     half_fov = min(math.atan(0.5 * width / K[0, 0]), math.atan(0.5 * height / K[1, 1]))
     distance = max(VIEW_MARGIN * radius / math.sin(half_fov), MIN_VIEW_DISTANCE)
-    index = _reference_camera(center, K, width, height, camera_poses)
+    index = _reference_camera(center, K, width, height, camera_poses, seen_in)
     if index is None:
         direction = np.array([0.0, -1.0, 1.0]) / math.sqrt(2.0)
         up = np.array([0.0, 0.0, 1.0])
@@ -151,12 +195,20 @@ def object_view_pose(
 
 
 def _reference_camera(
-    center: np.ndarray, K: np.ndarray, width: int, height: int, camera_poses: np.ndarray | None
+    center: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    camera_poses: np.ndarray | None,
+    seen_in: np.ndarray | None = None,
 ) -> int | None:
-    """Index of the closest recorded camera that sees ``center`` (else the closest one; None without cameras)."""
+    """Index of the camera :func:`object_view_pose` looks from (None without cameras)."""
     if camera_poses is None or len(camera_poses) == 0:
         return None
     poses = np.asarray(camera_poses, dtype=np.float64).reshape(-1, 4, 4)
+    preferred = np.ones(len(poses), bool) if seen_in is None else np.asarray(seen_in, bool).reshape(-1)
+    if preferred.shape != (len(poses),):
+        raise ValueError(f"seen_in: expected {len(poses)} flags (one per camera pose), got {preferred.shape[0]}")
     distances = np.linalg.norm(poses[:, :3, 3] - center, axis=1)
     local = np.einsum("nji,nj->ni", poses[:, :3, :3], center - poses[:, :3, 3])  # R^T (c - t)
     z = local[:, 2]
@@ -164,8 +216,11 @@ def _reference_camera(
         u = K[0, 0] * local[:, 0] / z + K[0, 2]
         v = K[1, 1] * local[:, 1] / z + K[1, 2]
     sees = (z > 1e-6) & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
-    pool = np.flatnonzero(sees) if sees.any() else np.arange(len(poses))
-    return int(pool[np.argmin(distances[pool])])
+    for candidates in (sees & preferred, sees, preferred, np.ones(len(poses), bool)):
+        if candidates.any():
+            pool = np.flatnonzero(candidates)
+            return int(pool[np.argmin(distances[pool])])
+    return None  # unreachable: the last pool holds every camera
 
 
 def _vector3(values: Sequence[float], name: str) -> np.ndarray:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+_LOG = logging.getLogger(__name__)
 
 
 class NoSegmenter:
@@ -58,6 +61,42 @@ def open_run_dataset(info: Any) -> Any:
     if not path.is_dir():
         raise ValueError(f"{info.path}: its dataset {path} is gone (use --pose FILE)")
     return load(path, format=ds.get("format"))
+
+
+def run_poses(info: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Camera poses of the frames a run has mapped, read from its dataset (no image is read).
+
+    The run's frame selection (``run.dataset.frames``) is applied and cut at its ``position`` (the frames mapped so
+    far), so an interrupted or resumed run gives only frames that were mapped. This is the one place that reads
+    them (the agent tools and the viewer both use it); every way it can fail is handled here.
+
+    Args:
+        info: The run's :class:`o2vmap.io.run_folder.RunInfo`.
+
+    Returns:
+        ``(poses, frames)``: float64 ``(F, 4, 4)`` camera-to-world poses and int64 ``(F,)`` their source frame
+        numbers (the ``first_frame`` / ``last_frame`` of instances count in these). Both are empty, with a logged
+        warning saying why, when the run records no dataset, the dataset is gone or unreadable, or the manifest's
+        selection or position is malformed.
+    """
+    empty = np.zeros((0, 4, 4)), np.zeros(0, np.int64)
+    run = getattr(info, "run", None) or {}
+    try:
+        dataset = open_run_dataset(info)
+        ds = run.get("dataset") or {}
+        if not isinstance(ds, dict):
+            raise ValueError(f"{info.path}: manifest run.dataset is not an object: {ds!r}")
+        selected = dataset[parse_frames(ds.get("frames"))]
+        position = run.get("position", getattr(info, "frames_added", None))
+        count = len(selected) if position is None else int(position)
+        if count < 0:
+            raise ValueError(f"{info.path}: manifest run.position is negative: {count}")
+        poses = np.asarray(selected.poses, np.float64).reshape(-1, 4, 4)[:count]
+        frames = np.asarray(selected.indices, np.int64).reshape(-1)[:count]
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, OSError) as exc:
+        _LOG.warning("no recorded camera poses: %s", exc)
+        return empty
+    return poses, frames
 
 
 def parse_size(text: str | None, name: str) -> tuple[int, int] | None:

@@ -23,6 +23,10 @@ from typing import Any
 import numpy as np
 
 from o2vmap.commands.common import load_run_for_queries
+from o2vmap.viz.scene_data import relevance_at
+
+INSTANCE_CHUNK_ELEMENTS = 1 << 22
+"""Leaf x instance pairs tested at once by :func:`leaf_instances` (bounds its memory: ~40 MB of temporaries)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,14 +83,20 @@ def leaf_labels(
     table = np.zeros((len(labels), leaf_ids.shape[0]), np.float32)
     for c, name in enumerate(labels):  # per label, not per voxel
         ids, rel, _ = mapper.voxel_relevance(PROMPT_TEMPLATE.format(name))
-        table[c] = _lookup((np.asarray(ids, np.int64), np.asarray(rel, np.float32)), leaf_ids)
+        table[c] = relevance_at(ids, rel, leaf_ids)
     best = predict_labels(table).astype(np.int32) if labels else np.zeros(leaf_ids.shape[0], np.int32)
     score = table[best, np.arange(leaf_ids.shape[0])] if labels else np.zeros(leaf_ids.shape[0], np.float32)
     return np.where(seen, best, -1).astype(np.int32), np.where(seen, score, 0.0).astype(np.float32)
 
 
-def leaf_instances(mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """Instance id of each leaf (-1: none): among instances whose box holds the center, the closest feature."""
+def leaf_instances(
+    mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray, chunk_elements: int = INSTANCE_CHUNK_ELEMENTS
+) -> np.ndarray:
+    """Instance id of each leaf (-1: none): among instances whose box holds the center, the closest feature.
+
+    Vectorised over chunks of leaves, ``chunk_elements`` leaf x instance pairs at a time, so memory stays bounded
+    (200k leaves x 500 instances would otherwise be 0.5 GB of dense temporaries).
+    """
     table = mapper.map.instances()
     out = np.full(leaf_ids.shape[0], -1, np.int32)
     if len(table["ids"]) == 0 or leaf_ids.size == 0:
@@ -95,13 +105,18 @@ def leaf_instances(mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray) -> np
     leaf_feat = _rows(np.asarray(ids, np.int64), leaf_ids, feats).sum(axis=1)
     leaf_feat /= np.maximum(np.linalg.norm(leaf_feat, axis=1, keepdims=True), 1e-12)
     half = 0.5 * float(mapper.map.voxel_size)
-    lo, hi = table["extent_min"] - half, table["extent_max"] + half
-    inside = np.all((centers[:, None, :] >= lo[None]) & (centers[:, None, :] <= hi[None]), axis=2)  # (L, I)
-    cos = leaf_feat @ np.asarray(table["features"], np.float32).T
-    cos = np.where(inside, cos, -np.inf)
-    best = np.argmax(cos, axis=1)
-    hit = inside[np.arange(len(best)), best]
-    out[hit] = np.asarray(table["ids"])[best[hit]]
+    lo = np.asarray(table["extent_min"], np.float32) - half
+    hi = np.asarray(table["extent_max"], np.float32) + half
+    inst_feat = np.asarray(table["features"], np.float32).T  # (D, I)
+    inst_ids = np.asarray(table["ids"])
+    step = max(1, int(chunk_elements) // len(inst_ids))
+    for start in range(0, leaf_ids.shape[0], step):
+        c = np.asarray(centers[start : start + step], np.float32)
+        inside = np.all((c[:, None, :] >= lo[None]) & (c[:, None, :] <= hi[None]), axis=2)  # (chunk, I)
+        cos = np.where(inside, leaf_feat[start : start + step] @ inst_feat, -np.inf)
+        best = np.argmax(cos, axis=1)
+        hit = inside[np.arange(len(best)), best]
+        out[start : start + step][hit] = inst_ids[best[hit]]
     return out
 
 
@@ -127,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         props: dict[str, Any] = {"rgb": mesh.colors}
         if relevance is not None:
             leaf = mapper.map.leaf_of_points(np.ascontiguousarray(mesh.vertices, np.float32))
-            vertex_rel = _lookup(relevance, leaf)
+            vertex_rel = relevance_at(*relevance, leaf)
             props = {"rgb": colormap(vertex_rel), "relevance": vertex_rel}
         write_ply(args.mesh, mesh.vertices, props, faces=mesh.faces, comment="o2vmap field mesh")
         print(f"wrote {args.mesh} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
@@ -143,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
             props |= {"label": label, "label_relevance": label_rel}
             comments += [f"label {i} {name}" for i, name in enumerate(labels)]
         if relevance is not None:
-            point_rel = _lookup(relevance, leaf_ids)
+            point_rel = relevance_at(*relevance, leaf_ids)
             props |= {"rgb": colormap(point_rel), "relevance": point_rel}
         write_ply(args.points, centers, props, comment=comments)
         print(f"wrote {args.points} ({len(leaf_ids)} points{f', {len(labels)} labels' if labels else ''})")
@@ -169,15 +184,3 @@ def _rows(ids: np.ndarray, wanted: np.ndarray, values: np.ndarray) -> np.ndarray
     if wanted.size and (ids.size == 0 or np.any(ids[order][pos] != wanted)):
         raise KeyError("leaf ids without fused features (map inconsistent)")
     return values[order[pos]]
-
-
-def _lookup(relevance: tuple[np.ndarray, np.ndarray], leaves: np.ndarray) -> np.ndarray:
-    """Relevance of given leaf ids (0 for -1 / unknown leaves)."""
-    leaf_ids, rel = relevance
-    out = np.zeros(leaves.shape[0], np.float32)
-    if leaf_ids.size == 0:
-        return out
-    pos = np.clip(np.searchsorted(leaf_ids, leaves), 0, leaf_ids.size - 1)
-    ok = (leaves >= 0) & (leaf_ids[pos] == leaves)
-    out[ok] = rel[pos[ok]]
-    return out

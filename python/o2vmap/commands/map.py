@@ -209,6 +209,8 @@ def _map(
             "start %s: %d frames of %s (%s, frames %s), preset %s",
             *(out, len(frames), args.dataset, dataset.format, frames_text or "all", args.preset),
         )
+    if rerun is not None:
+        rerun.set_up(frames.poses)  # the selection's poses (no image is read), not the first camera alone
     progress = _Progress(len(frames), position, args.quiet)
     pending: list[dict[str, Any]] = []
     session_start, session_frames = time.perf_counter(), 0

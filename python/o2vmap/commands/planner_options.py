@@ -26,7 +26,8 @@ def add_planner_options(parser: argparse.ArgumentParser, prefix: str = "") -> No
         f"--{prefix}api-key-env",
         default=defaults.api_key_env,
         metavar="VAR",
-        help=f"environment variable with the API key, sent when set (default {defaults.api_key_env})",
+        help="environment variable with the API key, sent as a Bearer token to the endpoint (default: no key is "
+        "sent; e.g. OPENAI_API_KEY for api.openai.com)",
     )
     parser.add_argument(
         f"--{prefix}timeout",

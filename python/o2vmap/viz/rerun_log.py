@@ -2,7 +2,7 @@
 
 Entities (timeline ``frame``: the position of the frame in the run's selection)::
 
-    world                      view coordinates (up axis estimated from the first camera), static
+    world                      view coordinates (up axis from the run's camera poses: :meth:`RerunLogger.set_up`), static
     world/camera               camera-to-world transform of each frame
     world/camera/image         pinhole intrinsics (OpenCV camera: x right, y down, z forward)
     world/camera/image/rgb     the color image
@@ -20,13 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from o2vmap.viz.scene_data import estimate_up, leaf_points, map_colors
+from o2vmap.viz.scene_data import estimate_up, height_colors
 
 RERUN_EXTRA = "pip install 'o2vmap[rerun]'"
 """How to install rerun (named in the error when it is missing)."""
 APPLICATION_ID = "o2vmap"
 """The rerun application id of mapping runs."""
 
+UP_FRAMES = 100
+"""Camera poses averaged for the world's up axis (the first ones of the run, or all when fewer)."""
 _UP_COORDINATES = {
     (0, 1.0): "RIGHT_HAND_X_UP",
     (0, -1.0): "RIGHT_HAND_X_DOWN",
@@ -35,6 +37,23 @@ _UP_COORDINATES = {
     (2, 1.0): "RIGHT_HAND_Z_UP",
     (2, -1.0): "RIGHT_HAND_Z_DOWN",
 }
+
+
+def up_coordinates(poses: Any, max_frames: int = UP_FRAMES) -> tuple[np.ndarray, str]:
+    """The world's up axis from camera poses and the name of its rerun ``ViewCoordinates``.
+
+    Args:
+        poses: ``(F, 4, 4)`` camera-to-world poses (OpenCV camera); the first ``max_frames`` are averaged
+            (:func:`o2vmap.viz.scene_data.estimate_up`), so one tilted first camera does not decide.
+        max_frames: Most poses used.
+
+    Returns:
+        ``(up, name)``: a unit axis vector (+z without poses) and e.g. ``"RIGHT_HAND_Z_UP"``.
+    """
+    p = np.asarray(poses, np.float64).reshape(-1, 4, 4)[: max(1, int(max_frames))]
+    up = estimate_up(p)
+    axis = int(np.argmax(np.abs(up)))
+    return up, _UP_COORDINATES[(axis, float(np.sign(up[axis])))]
 
 
 def import_rerun(option: str) -> Any:
@@ -96,9 +115,24 @@ class RerunLogger:
             self.rec.save(str(self.save_path))
         if recording_name:
             self.rec.send_recording_name(recording_name)
+        self._up = np.array([0.0, 0.0, 1.0])
         self._world_logged = False
         self._last_map_position = -1
         self._closed = False
+
+    def set_up(self, poses: Any) -> None:
+        """Log the world's up axis from the run's camera poses (:func:`up_coordinates`), once, before any frame.
+
+        Without this call the first logged frame's pose alone decides.
+
+        Args:
+            poses: ``(F, 4, 4)`` camera-to-world poses of the run's frames (e.g. its dataset's selection).
+        """
+        if self._world_logged:
+            return
+        self._up, name = up_coordinates(poses)
+        self.rec.log("world", getattr(self._rr.ViewCoordinates, name), static=True)
+        self._world_logged = True
 
     def log_frame(self, position: int, frame: Any, mapper: Any, stats: dict[str, Any]) -> None:
         """Log one mapped frame: images, camera, stats, and the map every ``map_every`` frames.
@@ -112,11 +146,7 @@ class RerunLogger:
         rr, rec = self._rr, self.rec
         rec.set_time("frame", sequence=int(position))
         if not self._world_logged:
-            up = estimate_up(np.asarray(frame.pose)[None])
-            axis = int(np.argmax(np.abs(up)))
-            sign = float(np.sign(up[axis]))
-            rec.log("world", getattr(rr.ViewCoordinates, _UP_COORDINATES[(axis, sign)]), static=True)
-            self._world_logged = True
+            self.set_up(np.asarray(frame.pose)[None])
         pose = np.asarray(frame.pose, np.float64)
         rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         rec.log(
@@ -139,16 +169,19 @@ class RerunLogger:
             self.log_map(position, mapper)
 
     def log_map(self, position: int, mapper: Any) -> None:
-        """Log the map's leaf points (field colors) and instance boxes at ``position`` (once per position)."""
+        """Log the map's leaf points and instance boxes at ``position`` (once per position).
+
+        Points, colors (the field's; gray by height without a field) and boxes come from one
+        :meth:`o2vmap.mapper.Mapper.leaf_snapshot`, so they agree even while another thread maps.
+        """
         if position == self._last_map_position:
             return
         rr, rec = self._rr, self.rec
         rec.set_time("frame", sequence=int(position))
-        with mapper._lock:
-            _, centers, sizes = leaf_points(mapper.map)
-            table = mapper.map.instances()
-        colors, _ = map_colors(mapper, centers, np.array([0.0, 0.0, 1.0]))
-        rec.log("world/map/points", rr.Points3D(centers, colors=colors, radii=0.5 * sizes))
+        snap = mapper.leaf_snapshot(colors=True)
+        centers, table = snap.centers, snap.instances
+        colors = snap.colors if snap.colors is not None else height_colors(centers, self._up)
+        rec.log("world/map/points", rr.Points3D(centers, colors=colors, radii=0.5 * snap.sizes))
         lo = np.asarray(table["extent_min"], np.float32).reshape(-1, 3)
         hi = np.asarray(table["extent_max"], np.float32).reshape(-1, 3)
         labels = [f"#{int(i)}" for i in np.asarray(table["ids"]).tolist()]

@@ -7,16 +7,14 @@ Nothing here imports viser, so the viewer's logic is testable without a browser.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from o2vmap.commands.common import run_poses
 from o2vmap.io.ply import colormap
-
-_LOG = logging.getLogger(__name__)
 
 # the 12 edges of a box as pairs of corner indices; corner k takes the upper bound on axis j where bit j of k is set
 _EDGES = np.array(
@@ -113,6 +111,9 @@ def box_edges(box_min: npt.ArrayLike, box_max: npt.ArrayLike) -> npt.NDArray[np.
 def relevance_at(leaf_ids: npt.ArrayLike, relevance: npt.ArrayLike, leaves: npt.ArrayLike) -> npt.NDArray[np.float32]:
     """Relevance of given leaves from a ``(leaf_ids, relevance)`` table (0 for -1 and unknown leaves).
 
+    The one lookup of a :meth:`~o2vmap.mapper.Mapper.voxel_relevance` answer by leaf id (the viewer's points and
+    mesh, ``o2vmap export``'s points and mesh vertices); vectorised (sort, then binary search).
+
     Args:
         leaf_ids: ``(L,)`` leaf ids of the table (any order).
         relevance: ``(L,)`` their relevance.
@@ -122,7 +123,7 @@ def relevance_at(leaf_ids: npt.ArrayLike, relevance: npt.ArrayLike, leaves: npt.
         ``(M,)`` float32.
     """
     ids, rel = np.asarray(leaf_ids, np.int64), np.asarray(relevance, np.float32)
-    want = np.asarray(leaves, np.int64)
+    want = np.asarray(leaves, np.int64).reshape(-1)
     out = np.zeros(want.shape[0], np.float32)
     if ids.size == 0 or want.size == 0:
         return out
@@ -161,28 +162,6 @@ def height_colors(points: npt.ArrayLike, up: npt.ArrayLike) -> npt.NDArray[np.ui
     return np.repeat(gray[:, None], 3, axis=1)
 
 
-def field_colors(trainer: Any, points: npt.ArrayLike, chunk: int = 65536) -> npt.NDArray[np.uint8]:
-    """The neural field's color at world points (chunked, no gradients).
-
-    Args:
-        trainer: A :class:`o2vmap.field.trainer.FieldTrainer` (its ``field`` is evaluated).
-        points: ``(N, 3)`` world points.
-        chunk: Points per field evaluation.
-
-    Returns:
-        ``(N, 3)`` RGB uint8 (black outside allocated voxels).
-    """
-    import torch
-
-    p = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
-    out = np.zeros((p.shape[0], 3), np.float32)
-    with torch.no_grad():
-        for s in range(0, p.shape[0], max(1, int(chunk))):
-            _, color = trainer.field(torch.from_numpy(p[s : s + chunk]))
-            out[s : s + chunk] = color.cpu().numpy()
-    return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
-
-
 def estimate_up(poses: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """World up from OpenCV camera poses (mean of the cameras' -y axes), snapped to the nearest +-axis.
 
@@ -205,27 +184,6 @@ def estimate_up(poses: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return out
 
 
-def run_poses(info: Any) -> npt.NDArray[np.float64]:
-    """Camera poses of the frames a run has mapped, read from its dataset (no image is read).
-
-    Args:
-        info: The run's :class:`o2vmap.io.run_folder.RunInfo`.
-
-    Returns:
-        ``(F, 4, 4)``; empty (with a logged warning) when the dataset is no longer where the run says.
-    """
-    from o2vmap.commands.common import open_run_dataset, parse_frames
-
-    try:
-        dataset = open_run_dataset(info)
-    except (ValueError, OSError) as exc:
-        _LOG.warning("no camera trajectory: %s", exc)
-        return np.zeros((0, 4, 4))
-    ds = info.run.get("dataset", {})
-    poses = np.asarray(dataset[parse_frames(ds.get("frames"))].poses, np.float64).reshape(-1, 4, 4)
-    return poses[: int(info.run.get("position", info.frames_added))]
-
-
 def leaf_points(voxel_map: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """The leaf voxels of a core map: ``(leaf_ids (N,) ascending, centers (N, 3), sizes (N,))``."""
     leaf_ids = np.asarray(voxel_map.leaf_ids(), np.int64)
@@ -242,7 +200,7 @@ def map_colors(mapper: Any, points: npt.ArrayLike, up: npt.ArrayLike) -> tuple[n
         ``((N, 3) RGB uint8, "field" or "height")``.
     """
     if mapper.trainer is not None:
-        return field_colors(mapper.trainer, points), "field"
+        return mapper.field_colors(points), "field"
     return height_colors(points, up), "height"
 
 
@@ -259,7 +217,7 @@ def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -
     """
     vmap = mapper.map
     leaf_ids, centers, sizes = leaf_points(vmap)
-    poses = run_poses(info) if info is not None else np.zeros((0, 4, 4))
+    poses = run_poses(info)[0] if info is not None else np.zeros((0, 4, 4))
     up = estimate_up(poses)
     colors, source = map_colors(mapper, centers, up)
     table = vmap.instances()

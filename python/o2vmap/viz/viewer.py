@@ -1,8 +1,10 @@
 """The viser web viewer of a run: map points and mesh, instance boxes, camera trajectory, and a text query box.
 
 Typing a query recolors the points (and mesh) by relevance, lists the best instances (id, score, centroid) in a
-markdown panel and highlights the top instance's box. The arrays come from :mod:`o2vmap.viz.scene_data`; this module
-only wires them to viser (the only module that imports it).
+markdown panel and highlights the top instance's box. The query runs :data:`QUERY_DELAY_S` after the last keystroke
+(not on every one), and the mesh, whose vertex colors can only be changed by sending it again, is re-sent only while
+it is shown. The arrays come from :mod:`o2vmap.viz.scene_data`; this module only wires them to viser (the only module
+that imports it).
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from o2vmap.viz.scene_data import QueryView, SceneData, box_edges, hits_markdown
 _BOX_COLOR = (150, 150, 150)
 _TOP_COLOR = (255, 40, 200)
 _CAMERA_COLOR = (40, 90, 220)
+QUERY_DELAY_S = 0.3
+"""Seconds after the last keystroke in the query box before the query runs."""
 
 
 class MapViewer:
@@ -41,6 +45,7 @@ class MapViewer:
         top_k: int = 5,
         max_cameras: int = 24,
         title: str = "o2vmap",
+        query_delay: float = QUERY_DELAY_S,
     ) -> None:
         """Start the server and add the scene and the GUI.
 
@@ -52,9 +57,10 @@ class MapViewer:
             top_k: Instances listed per query.
             max_cameras: At most this many camera frustums along the trajectory (evenly spaced).
             title: First line of the GUI panel.
+            query_delay: Seconds after the last keystroke before a typed query runs (0: at once).
 
         Raises:
-            ValueError: ``top_k`` < 1 or ``max_cameras`` < 0 (the message names it).
+            ValueError: ``top_k`` < 1, ``max_cameras`` < 0 or ``query_delay`` < 0 (the message names it).
         """
         import viser
 
@@ -62,16 +68,27 @@ class MapViewer:
             raise ValueError(f"top_k: expected >= 1, got {top_k}")
         if max_cameras < 0:
             raise ValueError(f"max_cameras: expected >= 0, got {max_cameras}")
+        if not query_delay >= 0:
+            raise ValueError(f"query_delay: expected >= 0 seconds, got {query_delay}")
         self.mapper = mapper
         self.scene = scene
         self.top_k = int(top_k)
+        self.query_delay = float(query_delay)
         self.view: QueryView | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the shown query, the point colors and the mesh handle
         self._shown: str = ""
+        self._timer: threading.Timer | None = None
+        self._timer_lock = threading.Lock()
+        self._mesh_colors: np.ndarray | None = scene.mesh_colors  # what the mesh should show
+        self._mesh_stale = False  # the mesh was hidden when its colors changed: re-send it when shown
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        self.server.scene.set_up_direction(tuple(float(x) for x in scene.up))
-        self._add_scene(int(max_cameras))
-        self._add_gui(title)
+        try:
+            self.server.scene.set_up_direction(tuple(float(x) for x in scene.up))
+            self._add_scene(int(max_cameras))
+            self._add_gui(title)
+        except BaseException:
+            self.server.stop()  # a half-built viewer must not keep serving
+            raise
 
     @property
     def url(self) -> str:
@@ -180,7 +197,7 @@ class MapViewer:
 
         @self.query_box.on_update
         def _(_: Any) -> None:
-            self._on_query_text()
+            self._schedule_query()
 
         @show_points.on_update
         def _(_: Any) -> None:
@@ -188,8 +205,8 @@ class MapViewer:
 
         @show_mesh.on_update
         def _(_: Any) -> None:
-            if self._mesh is not None:
-                self._mesh.visible = show_mesh.value
+            with self._lock:  # _show_locked may be swapping the mesh handle
+                self._set_mesh_visible_locked(bool(show_mesh.value))
 
         @show_boxes.on_update
         def _(_: Any) -> None:
@@ -205,6 +222,15 @@ class MapViewer:
         def _(_: Any) -> None:
             self.query_box.value = ""
             self.clear_query()
+
+    def _schedule_query(self) -> None:
+        """(Re)start the delay after a keystroke: only the text standing :attr:`query_delay` seconds is queried."""
+        with self._timer_lock:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer = threading.Timer(self.query_delay, self._on_query_text)
+            self._timer.daemon = True
+            self._timer.start()
 
     def _on_query_text(self) -> None:
         """Answer the box's current text; serialised, so the last text typed is what stays shown."""
@@ -240,8 +266,8 @@ class MapViewer:
     def _show_locked(self, text: str) -> QueryView:
         view = query_view(self.mapper, self.scene, text, self.top_k)
         self._points.colors = view.point_colors
-        if self._mesh is not None and view.mesh_colors is not None:
-            self._mesh = self._add_mesh(view.mesh_colors)
+        if view.mesh_colors is not None:
+            self._set_mesh_colors_locked(view.mesh_colors)
         self._highlight(view)
         self.results.content = hits_markdown(view)
         self.view, self._shown = view, text
@@ -249,11 +275,30 @@ class MapViewer:
 
     def _clear_locked(self) -> None:
         self._points.colors = self.scene.colors
-        if self._mesh is not None:
-            self._mesh = self._add_mesh(self.scene.mesh_colors)
+        self._set_mesh_colors_locked(self.scene.mesh_colors)
         self._highlight(None)
         self.results.content = hits_markdown(None)
         self.view, self._shown = None, ""
+
+    def _set_mesh_colors_locked(self, colors: np.ndarray | None) -> None:
+        """Recolor the mesh: re-send it now when it is shown, else when it is next shown."""
+        if self._mesh is None:
+            return
+        self._mesh_colors = colors
+        if self._mesh.visible:
+            self._mesh = self._add_mesh(colors)
+            self._mesh_stale = False
+        else:
+            self._mesh_stale = True
+
+    def _set_mesh_visible_locked(self, visible: bool) -> None:
+        if self._mesh is None:
+            return
+        if visible and self._mesh_stale:
+            self._mesh.visible = True  # _add_mesh keeps the visibility of the handle it replaces
+            self._mesh = self._add_mesh(self._mesh_colors)
+            self._mesh_stale = False
+        self._mesh.visible = visible
 
     def _highlight(self, view: QueryView | None) -> None:
         for handle in (self._top_box, self._top_label):
@@ -285,5 +330,9 @@ class MapViewer:
             self.stop()
 
     def stop(self) -> None:
-        """Stop the server."""
+        """Stop the server (a typed query still waiting for its delay is dropped)."""
+        with self._timer_lock:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
         self.server.stop()
