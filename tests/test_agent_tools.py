@@ -6,9 +6,12 @@ Features are SIMULATED from ground truth (oracle embedder); the known object is 
 from __future__ import annotations
 
 import json
+import logging
 import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -18,7 +21,15 @@ pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip instal
 
 from agent_run import FRAMES, HEIGHT, WIDTH, build_run, known_object  # noqa: E402
 from o2vmap.agent.arguments import MAX_PIXELS, ToolArgumentError  # noqa: E402
-from o2vmap.agent.tools import FOUND_RELEVANCY, MapTools, relevancy_confidence  # noqa: E402
+from o2vmap.agent.tools import (  # noqa: E402
+    DEFAULT_CAMERA,
+    FOUND_RELEVANCY,
+    MapTools,
+    _recorded_poses,
+    relevancy_confidence,
+)
+from o2vmap.agent.viewpoint import look_at  # noqa: E402
+from o2vmap.commands.common import run_poses  # noqa: E402
 from o2vmap.io.run_folder import read_run_info  # noqa: E402
 
 
@@ -105,6 +116,8 @@ def test_render_view_of_an_object(tools: MapTools, run: tuple[Path, Path]) -> No
     info = _json_roundtrip(view.info)
     assert info["mode"] == "color" and info["object_id"] == ident and (info["width"], info["height"]) == (40, 30)
     assert 0 <= info["reference_frame"] < FRAMES
+    seen = next(o for o in tools.list_objects()["objects"] if o["id"] == ident)
+    assert seen["first_frame"] <= tools.camera_frames[info["reference_frame"]] <= seen["last_frame"]
     pose = np.array(info["pose"])
     centroid = np.array(tools.locate(name)["position"])
     to_object = centroid - pose[:3, 3]
@@ -173,6 +186,132 @@ def test_map_info(tools: MapTools, run: tuple[Path, Path]) -> None:
     assert info["config"]["voxel_size"] == saved.manifest["config"]["core"]["voxel_size"]
     assert (info["camera"]["width"], info["camera"]["height"]) == (WIDTH, HEIGHT)
     assert info["recorded_poses"] == FRAMES and info["run"]["generation"] == saved.generation
+
+
+class _SphereMapper:
+    """A mapper whose "field" is a white sphere on black, ray cast exactly (``trainer.render``'s signature)."""
+
+    def __init__(self, center: tuple[float, float, float] = (0.0, 0.0, 0.0), radius: float = 0.3) -> None:
+        self.center, self.radius = np.asarray(center, np.float64), float(radius)
+        self.trainer = self
+
+    def render(self, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> SimpleNamespace:
+        u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ pose[:3, :3].T
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        offset = pose[:3, 3] - self.center
+        b = rays @ offset
+        hit = b**2 - (offset @ offset - self.radius**2) >= 0.0
+        return SimpleNamespace(color=np.repeat(hit[..., None], 3, axis=-1).astype(np.float32))
+
+    def instances(self) -> list[dict[str, Any]]:
+        c, r = self.center, self.radius
+        box = {"extent_min": (c - r).tolist(), "extent_max": (c + r).tolist(), "point_count": 1, "observations": 1}
+        return [{"id": 0, "centroid": c.tolist(), "first_frame": 0, "last_frame": 0} | box]
+
+
+def _extent(image: np.ndarray) -> tuple[int, int]:
+    """Pixel width and height of the white region of a rendered view."""
+    rows, cols = np.nonzero(image[..., 0] > 127)
+    assert rows.size, "nothing rendered"
+    assert 0 < cols.min() and cols.max() < image.shape[1] - 1 and 0 < rows.min() and rows.max() < image.shape[0] - 1
+    return int(cols.max() - cols.min() + 1), int(rows.max() - rows.min() + 1)
+
+
+@pytest.mark.parametrize("size", [(64, 32), (32, 64), (48, 48), (80, 60)])
+def test_a_sphere_renders_round_at_any_requested_size(size: tuple[int, int]) -> None:
+    tools = MapTools(_SphereMapper(), intrinsics=DEFAULT_CAMERA)  # a 320x240 camera
+    pose = look_at((0.0, -2.5, 0.0), (0.0, 0.0, 0.0))
+    for view in (
+        tools.render_view(pose=pose.tolist(), width=size[0], height=size[1]),
+        tools.render_view(object_id=0, width=size[0], height=size[1]),  # the object view frames it
+    ):
+        image = _png(view.png)
+        assert image.shape[:2] == (size[1], size[0])
+        width, height = _extent(image)
+        assert abs(width - height) <= 1, (size, width, height)  # round, not stretched
+
+
+class _OverlapMapper:
+    """A mapper that detects calls running at the same time (it has no lock of its own)."""
+
+    def __init__(self) -> None:
+        self.trainer = None
+        self.active = 0
+        self.overlaps = 0
+        self.calls = 0
+        self._guard = threading.Lock()
+
+    def query(self, text: str, top_k: int) -> list[Any]:
+        with self._guard:
+            self.active += 1
+            self.calls += 1
+            overlapping = self.active > 1
+        time.sleep(0.01)  # long enough for any unserialised caller to get in
+        with self._guard:
+            self.overlaps += overlapping or self.active > 1
+            self.active -= 1
+        return []
+
+    def instances(self) -> list[dict[str, Any]]:
+        return []
+
+
+def _hammer(call: Any, threads: int = 4, calls: int = 5) -> None:
+    """``call()`` from ``threads`` threads at once, ``calls`` times each."""
+    start = threading.Barrier(threads)
+
+    def worker() -> None:
+        start.wait()
+        for _ in range(calls):
+            call()
+
+    workers = [threading.Thread(target=worker) for _ in range(threads)]
+    for worker_thread in workers:
+        worker_thread.start()
+    for worker_thread in workers:
+        worker_thread.join()
+
+
+def test_tool_calls_never_overlap_on_the_mapper() -> None:
+    unguarded = _OverlapMapper()
+    _hammer(lambda: unguarded.query("mug", 1))
+    assert unguarded.overlaps > 0  # the detector sees overlapping callers
+    mapper = _OverlapMapper()
+    tools = MapTools(mapper)
+    _hammer(lambda: (tools.locate("mug"), tools.query_objects("mug", top_k=2)))
+    assert mapper.calls == 40 and mapper.overlaps == 0
+
+
+def test_recorded_poses_stop_at_the_run_position(run: tuple[Path, Path], caplog: pytest.LogCaptureFixture) -> None:
+    info = read_run_info(run[1])
+    recorded = np.loadtxt(run[0] / "poses.txt").reshape(-1, 4, 4)
+    poses, frames = run_poses(info)
+    assert np.allclose(poses, recorded) and frames.tolist() == list(range(FRAMES))
+    interrupted = SimpleNamespace(path=info.path, run=info.run | {"position": 3}, frames_added=3)
+    poses, frames = run_poses(interrupted)  # an interrupted run: only the frames it mapped
+    assert np.allclose(poses, recorded[:3]) and frames.tolist() == [0, 1, 2]
+    every_other = info.run | {"position": 2, "dataset": info.run["dataset"] | {"frames": "1::2"}}
+    poses, frames = run_poses(SimpleNamespace(path=info.path, run=every_other, frames_added=2))
+    assert np.allclose(poses, recorded[[1, 3]]) and frames.tolist() == [1, 3]
+    broken = {
+        "no dataset": {"dataset": None},
+        "not an object": {"dataset": "elsewhere"},
+        "gone": {"dataset": {"path": str(run[0] / "nowhere")}},
+        "bad selection": {"dataset": info.run["dataset"] | {"frames": "a:b"}},
+        "bad position": {"dataset": info.run["dataset"], "position": "x"},
+    }
+    keyframes = SimpleNamespace(trainer=SimpleNamespace(keyframes=[SimpleNamespace(pose=recorded[5])]))
+    for case, run_info in broken.items():
+        caplog.clear()
+        bad = SimpleNamespace(path=info.path, run=run_info, frames_added=1)
+        with caplog.at_level(logging.WARNING):
+            poses, frames = run_poses(bad)
+        assert poses.shape == (0, 4, 4) and frames.shape == (0,), case
+        assert "no recorded camera poses" in caplog.text, case
+        fallback, numbers = _recorded_poses(keyframes, bad)  # the tools fall back to the field's keyframes
+        assert np.allclose(fallback, recorded[5:6]) and numbers is None, case
+        assert _recorded_poses(SimpleNamespace(trainer=None), bad) == (None, None), case
 
 
 def test_concurrent_calls_give_the_same_answer(tools: MapTools, run: tuple[Path, Path]) -> None:

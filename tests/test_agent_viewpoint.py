@@ -13,7 +13,9 @@ from o2vmap.agent.viewpoint import (
     check_rigid_pose,
     look_at,
     object_view_pose,
+    view_intrinsics,
 )
+from o2vmap.datasets.intrinsics import Intrinsics
 
 K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
 W, H = 64, 48
@@ -97,3 +99,40 @@ def test_object_view_without_cameras_and_for_a_point() -> None:
     check_rigid_pose(pose)
     assert np.isclose(np.linalg.norm(pose[:3, 3] - center), MIN_VIEW_DISTANCE)
     assert pose[2, 3] > center[2] and np.dot(pose[:3, 1], (0.0, 0.0, 1.0)) < 0  # from above, upright
+
+
+def test_object_view_prefers_the_cameras_of_the_frames_it_was_seen_in() -> None:
+    center = np.array([0.3, -0.2, 0.8])
+    lo, hi = center - 0.1, center + 0.1
+    near = look_at((-1.0, -0.5, 1.2), center)  # closest, sees it, but outside the object's frames
+    far = look_at((3.0, 0.0, 1.5), center)  # sees it, one of the object's frames
+    away = look_at(center + (0.3, 0.0, 0.0), center + (1.3, 0.0, 0.0))  # one of its frames, looks away
+    poses = np.stack([near, far, away])
+    assert object_view_pose(center, lo, hi, K, W, H, poses)[1] == 0  # no preference: the closest that sees it
+    assert object_view_pose(center, lo, hi, K, W, H, poses, np.array([False, True, True]))[1] == 1
+    # none of its frames sees it: the closest camera that does; no camera sees it: the closest of its frames
+    assert object_view_pose(center, lo, hi, K, W, H, poses, np.array([False, False, True]))[1] == 0
+    blind = np.stack([away, look_at((0.0, 5.0, 0.0), (0.0, 9.0, 0.0))])
+    assert object_view_pose(center, lo, hi, K, W, H, blind, np.array([False, True]))[1] == 1
+    with pytest.raises(ValueError, match="seen_in"):
+        object_view_pose(center, lo, hi, K, W, H, poses, np.array([True, False]))
+
+
+@pytest.mark.parametrize("size", [(320, 240), (320, 320), (64, 32), (40, 300), (17, 9), (1024, 8)])
+def test_view_intrinsics_keep_square_pixels_and_the_center(size: tuple[int, int]) -> None:
+    camera = Intrinsics(320, 240, 277.0, 270.0, 159.5, 119.5)  # slightly non-square pixels: their ratio is kept
+    view = view_intrinsics(camera, *size)
+    assert (view.width, view.height) == size
+    assert view.fx / view.fy == pytest.approx(camera.fx / camera.fy, rel=1e-12)
+    assert (view.cx, view.cy) == pytest.approx(((size[0] - 1) / 2, (size[1] - 1) / 2))
+    # a centered crop of the camera: never wider than the camera's field of view on either axis, equal on one
+    ratios = (view.width / view.fx / (camera.width / camera.fx), view.height / view.fy / (camera.height / camera.fy))
+    assert max(ratios) == pytest.approx(1.0) and min(ratios) <= 1.0 + 1e-12
+    with pytest.raises(ValueError, match="^height"):
+        view_intrinsics(camera, 10, 0)
+
+
+def test_view_intrinsics_keep_an_off_center_principal_point_in_place() -> None:
+    camera = Intrinsics(320, 240, 277.0, 277.0, 150.0, 125.0)
+    view = view_intrinsics(camera, 160, 120)  # same aspect: a plain scale by 1/2
+    assert (view.fx, view.cx, view.cy) == pytest.approx((138.5, (150.0 + 0.5) / 2 - 0.5, (125.0 + 0.5) / 2 - 0.5))

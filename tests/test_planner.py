@@ -134,6 +134,27 @@ def test_plan_sends_the_task_and_ranks_steps_by_the_map(
     assert plan["task"] == task and plan["model"] == "test-model"
 
 
+def test_no_api_key_is_sent_unless_its_variable_is_named(
+    endpoint: FakeEndpoint, tools: MapTools, run: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    name, _ = known_object(run[0])
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-must-not-leak")
+    default = PlannerConfig(base_url=endpoint.url, model="m")
+    assert default.api_key_env is None and default.api_key() is None
+    endpoint.answer(_steps(name))
+    Planner(default, tools).plan(f"tidy up the {name}")
+    assert "Authorization" not in endpoint.requests[-1]["headers"]  # the environment's key stays home
+    named = PlannerConfig(base_url=endpoint.url, model="m", api_key_env="OPENAI_API_KEY")
+    endpoint.answer(_steps(name))
+    Planner(named, tools).plan(f"tidy up the {name}")
+    assert endpoint.requests[-1]["headers"]["Authorization"] == "Bearer sk-must-not-leak"
+    unset = PlannerConfig(base_url=endpoint.url, model="m", api_key_env="O2V_TEST_UNSET_KEY")
+    monkeypatch.delenv("O2V_TEST_UNSET_KEY", raising=False)
+    with pytest.raises(ValueError, match="^api_key_env: .*O2V_TEST_UNSET_KEY"):
+        Planner(unset, tools).plan("anything")
+    assert len(endpoint.requests) == 2  # refused before sending
+
+
 def test_reply_parsing_accepts_fences_prose_and_variants() -> None:
     fenced = (
         'Here is the plan:\n```json\n{"steps": [{"step": " Open the fridge ", "objects": ["fridge", "Fridge "]}]}\n```'
@@ -188,6 +209,33 @@ def test_unreachable_endpoint_is_a_clear_error() -> None:
         Planner(config, tools=None).propose("get milk")
 
 
+def test_reply_cut_short_is_a_clear_error() -> None:
+    with socket.socket() as server:  # promises 1000 bytes, sends 10, hangs up: http.client.IncompleteRead
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+
+        def answer() -> None:
+            connection, _ = server.accept()
+            with connection:
+                request = b""
+                while b"\r\n\r\n" not in request:  # read the whole request, or closing would reset the connection
+                    request += connection.recv(65536)
+                head, body = request.split(b"\r\n\r\n", 1)
+                length = int(
+                    next(h.split(b":")[1] for h in head.split(b"\r\n") if h.lower().startswith(b"content-length"))
+                )
+                while len(body) < length:
+                    body += connection.recv(65536)
+                connection.sendall(b'HTTP/1.1 200 OK\r\nContent-Length: 1000\r\n\r\n{"choices"')
+
+        thread = threading.Thread(target=answer, daemon=True)
+        thread.start()
+        config = PlannerConfig(base_url=f"http://127.0.0.1:{server.getsockname()[1]}/v1", model="m", timeout_s=5)
+        with pytest.raises(ChatEndpointError, match=r"^base_url: .* sent a broken HTTP reply: IncompleteRead"):
+            Planner(config, tools=None).propose("get milk")
+        thread.join(timeout=5)
+
+
 def test_silent_endpoint_times_out() -> None:
     with socket.socket() as silent:  # accepts connections (backlog) but never answers
         silent.bind(("127.0.0.1", 0))
@@ -227,7 +275,10 @@ def test_serve_mcp_planner_options() -> None:
     args = parser.parse_args(["--planner-base-url", "http://h/v1", "--planner-model", "m", "--planner-timeout", "2"])
     config = planner_config_from_args(args, prefix="planner-")
     assert (config.base_url, config.model, config.timeout_s, config.configured) == ("http://h/v1", "m", 2.0, True)
+    assert config.api_key_env is None  # no key unless named
     assert not planner_config_from_args(parser.parse_args([]), prefix="planner-").configured
+    named = parser.parse_args(["--planner-api-key-env", "MY_KEY"])
+    assert planner_config_from_args(named, prefix="planner-").api_key_env == "MY_KEY"
 
 
 @pytest.mark.parametrize(

@@ -4,7 +4,8 @@ The browser test starts ``o2vmap view RUN --port 0`` as a process, opens the pag
 the DevTools protocol, WebGL on SwiftShader), types a query into the GUI's text box and reads the reported top
 instance from the page's text: it must be the instance whose centroid is nearest the queried object's true position
 (the center of its ground-truth box). A screenshot is saved under ``$O2V_TEST_ARTIFACTS`` (default: the test's tmp
-folder) and its path printed.
+folder) and its path printed. With ``O2V_REQUIRE_BROWSER=1`` (set by ``.ci/run``) a missing Chromium fails the test
+instead of skipping it, so CI cannot pass without running it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -27,10 +29,13 @@ pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip instal
 pytest.importorskip("viser", reason="the viewer needs viser (pip install 'o2vmap[viewer]')")
 
 import o2vmap  # noqa: E402
+from agent_run import FRAMES, build_run  # noqa: E402
 from cdp_browser import HeadlessChromium, find_chromium  # noqa: E402
-from o2vmap import cli  # noqa: E402
 from o2vmap.commands.common import load_run_for_queries  # noqa: E402
-from test_cli_run import FRAMES, HEIGHT, WIDTH, _map_args, _objects, _visible_class  # noqa: E402
+from test_cli_run import _objects, _visible_class  # noqa: E402
+
+REQUIRE_BROWSER = "O2V_REQUIRE_BROWSER"
+"""Environment variable: when "1", a missing Chromium fails the browser test (CI sets it) instead of skipping it."""
 
 FOCUS_QUERY_BOX = """(() => {
   const label = [...document.querySelectorAll('label')].find((e) => e.textContent.trim() === 'Query');
@@ -46,16 +51,12 @@ FOCUS_QUERY_BOX = """(() => {
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from o2vmap.datasets.sim import make_scene
-
-    return make_scene(tmp_path_factory.mktemp("scene") / "tabletop", "tabletop", FRAMES, 0, WIDTH, HEIGHT)
+    return build_run(tmp_path_factory)[0]  # the run shared with the agent tests: mapped once per session
 
 
 @pytest.fixture(scope="module")
-def run_dir(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("runs") / "full"
-    assert cli.main(_map_args(scene, out)) == 0
-    return out
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_run(tmp_path_factory)[1]
 
 
 def _expected_top(scene: Path, run_dir: Path, name: str) -> int:
@@ -98,23 +99,125 @@ def test_scene_data_and_query_view(run_dir: Path, scene: Path) -> None:
 
 
 def test_viewer_in_process(run_dir: Path, scene: Path) -> None:
-    from o2vmap.viz.scene_data import build_scene_data, hits_markdown
+    from o2vmap.viz.scene_data import build_scene_data, hits_markdown, relevance_at, relevance_colors
     from o2vmap.viz.viewer import MapViewer
 
     mapper, info = load_run_for_queries(run_dir)
-    viewer = MapViewer(mapper, build_scene_data(mapper, info, with_mesh=False), port=0, top_k=2)
+    scene_data = build_scene_data(mapper, info, with_mesh=False)
+    viewer = MapViewer(mapper, scene_data, port=0, top_k=2)
     try:
-        assert re.fullmatch(r"http://127\.0\.0\.1:\d+", viewer.url)
+        assert re.fullmatch(r"http://127\.0\.0\.1:[1-9]\d*", viewer.url)  # a real port, not 0
         name = _visible_class(scene)
         view = viewer.show_query(name)
         expected = _expected_top(scene, run_dir, name)
         assert view.top.id == expected and len(view.hits) == 2
         assert f"Top instance: **{expected}**" in viewer.results.content
-        assert np.array_equal(viewer._points.colors, view.point_colors)
+        # the points shown are colored by the query's own relevance (recomputed here from the mapper) ...
+        leaf_ids, rel, _ = mapper.voxel_relevance(name)
+        shown = np.asarray(viewer._points.colors)
+        assert np.array_equal(shown, relevance_colors(relevance_at(leaf_ids, rel, scene_data.leaf_ids)))
+        # ... so the top instance's box is redder than the rest of the map (JET: red = relevant)
+        lo, hi = np.asarray(view.top.extent_min), np.asarray(view.top.extent_max)
+        inside = np.all((scene_data.points >= lo) & (scene_data.points <= hi), axis=1)
+        redness = shown[:, 0].astype(float) - shown[:, 2]
+        assert inside.any() and redness[inside].mean() > redness[~inside].mean() + 50
         viewer.clear_query()
         assert viewer.results.content == hits_markdown(None) and viewer.view is None
+        assert np.array_equal(np.asarray(viewer._points.colors), scene_data.colors)  # the field's colors again
     finally:
         viewer.stop()
+
+
+class _CountingMapper:
+    """Forwards to a mapper and counts the queries (the viewer's text box should not query on every keystroke)."""
+
+    def __init__(self, mapper: Any) -> None:
+        self._mapper = mapper
+        self.texts: list[str] = []
+
+    def query(self, text: str, top_k: int = 5) -> Any:
+        self.texts.append(text)
+        return self._mapper.query(text, top_k=top_k)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._mapper, name)
+
+
+def test_typing_queries_once_after_the_last_keystroke(run_dir: Path, scene: Path) -> None:
+    from o2vmap.viz.scene_data import build_scene_data
+    from o2vmap.viz.viewer import MapViewer
+
+    mapper, info = load_run_for_queries(run_dir)
+    counting = _CountingMapper(mapper)
+    viewer = MapViewer(counting, build_scene_data(mapper, info), port=0, query_delay=0.3)
+    try:
+        name = _visible_class(scene)
+        meshes: list[Any] = []
+        original = viewer._add_mesh
+        viewer._add_mesh = lambda colors: meshes.append(colors) or original(colors)  # type: ignore[method-assign]
+        for end in range(1, len(name) + 1):  # keystrokes, 20 ms apart
+            viewer.query_box.value = name[:end]
+            time.sleep(0.02)
+        deadline = time.monotonic() + 30
+        while viewer.view is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # nothing else is still on its way
+        assert counting.texts == [name] and viewer.view is not None and viewer.view.text == name
+        assert len(meshes) == 1  # the mesh was re-sent once, for the one query
+        # the mesh hidden: a query recolors it only when it is shown again
+        with viewer._lock:  # what the "Mesh" checkbox does
+            viewer._set_mesh_visible_locked(False)
+        viewer.show_query("table")
+        assert len(meshes) == 1
+        with viewer._lock:
+            viewer._set_mesh_visible_locked(True)
+        assert len(meshes) == 2 and viewer._mesh.visible
+    finally:
+        viewer.stop()
+
+
+def test_a_viewer_that_fails_to_build_stops_its_server(run_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import viser
+
+    from o2vmap.viz.scene_data import build_scene_data
+    from o2vmap.viz.viewer import MapViewer
+
+    mapper, info = load_run_for_queries(run_dir)
+    stopped: list[bool] = []
+    original_stop = viser.ViserServer.stop
+    monkeypatch.setattr(viser.ViserServer, "stop", lambda self: stopped.append(True) or original_stop(self))
+
+    def broken(self: Any, title: str) -> None:
+        raise RuntimeError("GUI failed")
+
+    monkeypatch.setattr(MapViewer, "_add_gui", broken)
+    with pytest.raises(RuntimeError, match="GUI failed"):
+        MapViewer(mapper, build_scene_data(mapper, info, with_mesh=False), port=0)
+    assert stopped == [True]
+
+
+def _alive(pid: int) -> bool:
+    """True while process ``pid`` runs (a zombie waiting to be reaped counts as ended)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def test_a_failed_browser_start_leaves_nothing_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    fake = tmp_path / "fake-chromium"  # starts a child, never opens DevTools
+    pids = tmp_path / "pids"
+    fake.write_text(f'#!/bin/sh\nsleep 300 &\necho $$ $! > "{pids}"\nwait\n')
+    fake.chmod(0o755)
+    browser = HeadlessChromium(str(fake), "about:blank", timeout=1.0)
+    profile = Path(browser._profile)
+    with pytest.raises(TimeoutError, match="DevTools"):
+        with browser:
+            pass
+    started = [int(p) for p in pids.read_text().split()]
+    assert len(started) == 2 and not any(_alive(pid) for pid in started)  # the browser and its child
+    assert not profile.exists()
 
 
 class _ViewerProcess:
@@ -161,10 +264,29 @@ class _ViewerProcess:
             self.process.wait()
 
 
-def test_browser_query_reports_the_object(run_dir: Path, scene: Path, tmp_path: Path) -> None:
+def _chromium_or_skip() -> str:
+    """The Chromium binary; else skip the test, or fail it when ``O2V_REQUIRE_BROWSER=1``."""
     chromium = find_chromium()
     if chromium is None:
-        pytest.skip("no Chromium found (bash scripts/install_browser.sh installs Debian's; or set O2V_CHROMIUM)")
+        why = "no Chromium found (bash scripts/install_browser.sh installs Debian's; or set O2V_CHROMIUM)"
+        if os.environ.get(REQUIRE_BROWSER) == "1":
+            pytest.fail(f"{why}; {REQUIRE_BROWSER}=1 requires the browser test to run")
+        pytest.skip(why)
+    return chromium
+
+
+def test_a_missing_browser_fails_when_required(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("O2V_CHROMIUM", str(tmp_path / "no-such-chromium"))
+    monkeypatch.delenv(REQUIRE_BROWSER, raising=False)
+    with pytest.raises(pytest.skip.Exception):
+        _chromium_or_skip()
+    monkeypatch.setenv(REQUIRE_BROWSER, "1")
+    with pytest.raises(pytest.fail.Exception, match=f"{REQUIRE_BROWSER}=1"):
+        _chromium_or_skip()
+
+
+def test_browser_query_reports_the_object(run_dir: Path, scene: Path, tmp_path: Path) -> None:
+    chromium = _chromium_or_skip()
     name = _visible_class(scene)
     expected = _expected_top(scene, run_dir, name)
     start = time.monotonic()
