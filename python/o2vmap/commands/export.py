@@ -27,6 +27,8 @@ from o2vmap.viz.scene_data import relevance_at
 
 INSTANCE_CHUNK_ELEMENTS = 1 << 22
 """Leaf x instance pairs tested at once by :func:`leaf_instances` (bounds its memory: ~40 MB of temporaries)."""
+TIE_TOLERANCE = 1e-5
+"""Cosines this close to a leaf's best count as tied; the first instance (table order) of a tie wins."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -95,7 +97,9 @@ def leaf_instances(
     """Instance id of each leaf (-1: none): among instances whose box holds the center, the closest feature.
 
     Vectorised over chunks of leaves, ``chunk_elements`` leaf x instance pairs at a time, so memory stays bounded
-    (200k leaves x 500 instances would otherwise be 0.5 GB of dense temporaries).
+    (200k leaves x 500 instances would otherwise be 0.5 GB of dense temporaries). Instances with equal features
+    (e.g. two tables) tie; the first of a tie (within :data:`TIE_TOLERANCE`) wins, so the answer does not depend on
+    the chunking (matrix products of other shapes round differently in the last bits).
     """
     table = mapper.map.instances()
     out = np.full(leaf_ids.shape[0], -1, np.int32)
@@ -114,7 +118,7 @@ def leaf_instances(
         c = np.asarray(centers[start : start + step], np.float32)
         inside = np.all((c[:, None, :] >= lo[None]) & (c[:, None, :] <= hi[None]), axis=2)  # (chunk, I)
         cos = np.where(inside, leaf_feat[start : start + step] @ inst_feat, -np.inf)
-        best = np.argmax(cos, axis=1)
+        best = np.argmax(cos >= cos.max(axis=1, keepdims=True) - TIE_TOLERANCE, axis=1)  # first of a tie
         hit = inside[np.arange(len(best)), best]
         out[start : start + step][hit] = inst_ids[best[hit]]
     return out

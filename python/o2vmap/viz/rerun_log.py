@@ -2,7 +2,7 @@
 
 Entities (timeline ``frame``: the position of the frame in the run's selection)::
 
-    world                      view coordinates (up axis from the run's camera poses: :meth:`RerunLogger.set_up`), static
+    world                      view coordinates (up axis from the run's poses, :meth:`RerunLogger.set_up`), static
     world/camera               camera-to-world transform of each frame
     world/camera/image         pinhole intrinsics (OpenCV camera: x right, y down, z forward)
     world/camera/image/rgb     the color image

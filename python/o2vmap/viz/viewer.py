@@ -292,6 +292,7 @@ class MapViewer:
             self._mesh_stale = True
 
     def _set_mesh_visible_locked(self, visible: bool) -> None:
+        """Show or hide the mesh (the "Mesh" checkbox); showing it re-sends it when its colors changed meanwhile."""
         if self._mesh is None:
             return
         if visible and self._mesh_stale:
