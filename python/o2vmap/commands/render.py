@@ -51,7 +51,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.run_dir}: the run records no intrinsics")
     intr = Intrinsics(**{k: ri[k] for k in ("width", "height", "fx", "fy", "cx", "cy")})
     if size is not None:
-        intr = intr.resized(*size)
+        from o2vmap.agent.viewpoint import view_intrinsics
+
+        intr = view_intrinsics(intr, *size)  # one focal scale (no stretching), centered crop
     if args.query is not None:
         rel = mapper.render_relevance(args.query, pose, intr)
         if args.raw:
