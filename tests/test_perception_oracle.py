@@ -23,6 +23,23 @@ def test_oracle_features_follow_ground_truth() -> None:
     text = emb.encode_text(["cup", "chair"])
     assert (feats[:2] @ text.T).argmax(1).tolist() == [0, 1]
     np.testing.assert_allclose(feats[0], text[0], atol=1e-5)  # fully visible, no noise: exactly the class
+    # background pixels count as the class "background" (as a real embedder features floor and wall masks)
+    np.testing.assert_allclose(feats[2], emb.encode_text(["background"])[0], atol=1e-5)
+    assert conf.tolist() == pytest.approx([1.0, 1.0, 1.0])
+    # without the background phrase: background-only masks cast no vote
+    silent = make_embedder("oracle", noise=0.0, background_phrase=None)
+    _, conf = silent.encode_masks(np.zeros((20, 30, 3), np.uint8), ms, instances=inst, classes={1: "cup", 2: "chair"})
     assert conf.tolist() == pytest.approx([1.0, 1.0, 0.0])
+    # a mask half on the cup, half on background: an even mix of the two
+    half = np.zeros((1, 20, 30), bool)
+    half[:, :, 5:15] = True
+    half[:, :, 10:] = False
+    half[:, :10, 20:30] = True
+    f, c = emb.encode_masks(
+        np.zeros((20, 30, 3), np.uint8), MaskSet.from_masks(half), instances=inst, classes={1: "cup", 2: "chair"}
+    )
+    bg = emb.encode_text(["background"])[0]
+    assert c.tolist() == pytest.approx([1.0])
+    assert abs(float(f[0] @ text[0]) - float(f[0] @ bg)) < 0.05 + 0.5 * abs(float(text[0] @ bg))
     with pytest.raises(ValueError, match="instances"):
         emb.encode_masks(np.zeros((20, 30, 3), np.uint8), ms)

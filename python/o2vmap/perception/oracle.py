@@ -2,8 +2,10 @@
 
 A mask's feature is the mix of the sentence embeddings of the ground-truth classes under it, weighted by their
 pixel share in the mask, plus Gaussian noise scaled by how little of the dominant object is visible in the
-mask (``noise * (1 - visible share)``), then normalised. Text queries use the same sentence model, so a query
-for a class scores highest on masks of that class.
+mask (``noise * (1 - visible share)``), then normalised. Pixels of no named class count as the class
+``config.background_phrase`` ("background"), as a real embedder gives floor and wall masks features of their
+own (None: they get no share and background-only masks cast no vote). Text queries use the same sentence model,
+so a query for a class scores highest on masks of that class.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ class OracleEmbedder(Embedder):
 
         Returns:
             ``(features, confidence)``; confidence is the mask score (clipped) times the share of the mask's
-            pixels that belong to some instance. Masks on background only get a zero-confidence noise feature.
+            pixels that belong to a named class or, with ``background_phrase``, to the background (then 1).
+            Without ``background_phrase``, masks on background only get a zero-confidence noise feature.
 
         Raises:
             ValueError: If ``instances`` or ``classes`` is missing or does not match.
@@ -83,13 +86,21 @@ class OracleEmbedder(Embedder):
         areas = counts.sum(1)
         share = counts[:, 1:] / np.maximum(areas[:, None], 1)  # (M, C) pixel share of each class
         feats = share @ class_emb if names else np.zeros((len(mask_set), self.dim))
+        if self.config.background_phrase is not None:
+            background = self.sentences.encode([self.config.class_template.format(self.config.background_phrase)])
+            bg_share = counts[:, :1] / np.maximum(areas[:, None], 1)
+            feats = feats + bg_share * background[0]
+            share = np.concatenate([share, bg_share], axis=1)
         # visibility: fraction of the dominant instance that the mask holds
         visible = np.zeros(len(mask_set))
         flat_inst = np.clip(inst, 0, None).reshape(-1)
-        for k, m in enumerate(flat):
+        with_background = self.config.background_phrase is not None
+        for k, m in enumerate(flat):  # per mask, not per pixel
             ids_in, n_in = np.unique(flat_inst[m], return_counts=True)
             fg = ids_in > 0
-            if fg.any():
+            if with_background and ids_in[np.argmax(n_in)] == 0:
+                visible[k] = 1.0  # mostly background: the "background" feature is fully seen
+            elif fg.any():
                 j = np.argmax(np.where(fg, n_in, -1))
                 visible[k] = n_in[j] / max(inst_total[ids_in[j]], 1)
         noise = self.rng.normal(size=feats.shape) * (self.config.noise * (1.0 - visible))[:, None]
