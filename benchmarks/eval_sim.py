@@ -82,7 +82,13 @@ def main() -> int:
     parser.add_argument("--embedders", default="oracle,conse", help="comma-separated embedders")
     parser.add_argument("--segmenter", default="mobilesam", help="segmenter name")
     parser.add_argument("--points-per-side", type=int, default=8, help="MobileSAM point grid side")
-    parser.add_argument("--semantic-every", type=int, default=5, help="perception every n-th mapped frame")
+    parser.add_argument(
+        "--semantic-every",
+        type=int,
+        default=2,
+        help="perception every n-th mapped frame (default 2 = --eval-every: the map perceives the frames the 2d "
+        "baseline is scored on)",
+    )
     parser.add_argument("--eval-every", type=int, default=2, help="evaluate every n-th frame")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--cache", default="/tmp/o2vmap_eval_sim", help="folder of rendered scenes")
