@@ -47,7 +47,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=_frames, default=slice(None), help="frames to map, A:B:S (default all)")
     parser.add_argument("--eval-every", type=int, default=1, help="evaluate every n-th mapped frame (default 1)")
     parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
-    parser.add_argument("--semantic-every", type=int, default=None, help="perception every n-th frame (preset's)")
+    parser.add_argument(
+        "--semantic-every",
+        type=int,
+        default=None,
+        help="the 3D methods run perception every n-th frame (default: --eval-every, so the maps perceive the frames "
+        "the 2d baseline is scored on)",
+    )
     parser.add_argument("--field", action="store_true", help="train the neural field too (slower)")
     parser.add_argument(
         "--rule",
@@ -86,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames,
         eval_every=args.eval_every,
         preset=args.preset,
-        semantic_every=args.semantic_every,
+        semantic_every=args.eval_every if args.semantic_every is None else args.semantic_every,
         field_enabled=args.field,
         rule=args.rule,
         threshold=args.threshold,
