@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import torch
 
 from o2vmap.field.config import MeshConfig
 from o2vmap.field.model import NeuralField
+from o2vmap.io.ply import write_ply as write_ply_table
 
 
 @dataclass
@@ -107,34 +107,8 @@ def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> Path:
         raise ValueError(f"mesh.faces: expected shape (F, 3), got {f.shape}")
     if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
         raise ValueError("mesh.faces: vertex index out of range")
-    vert = np.empty(v.shape[0], dtype=[("p", "<f4", 3), ("c", "u1", 3)])
-    vert["p"] = v
-    vert["c"] = c
-    face = np.empty(f.shape[0], dtype=[("n", "u1"), ("i", "<i4", 3)])
-    face["n"] = 3
-    face["i"] = f
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment o2vmap neural field mesh\n"
-        f"element vertex {v.shape[0]}\nproperty float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        f"element face {f.shape[0]}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(header.encode("ascii"))
-            fh.write(vert.tobytes())
-            fh.write(face.tobytes())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    # the layout of o2vmap.io.ply.write_ply: float x y z, uchar red green blue, uchar-int face lists
+    return write_ply_table(path, v, {"rgb": c}, faces=f, comment="o2vmap neural field mesh")
 
 
 def read_ply(path: str | os.PathLike[str]) -> Mesh:
