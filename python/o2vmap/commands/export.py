@@ -92,20 +92,25 @@ def leaf_labels(
 
 
 def leaf_instances(
-    mapper: Any, leaf_ids: np.ndarray, centers: np.ndarray, chunk_elements: int = INSTANCE_CHUNK_ELEMENTS
+    mapper: Any,
+    leaf_ids: np.ndarray,
+    centers: np.ndarray,
+    chunk_elements: int = INSTANCE_CHUNK_ELEMENTS,
+    fused: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Instance id of each leaf (-1: none): among instances whose box holds the center, the closest feature.
 
     Vectorised over chunks of leaves, ``chunk_elements`` leaf x instance pairs at a time, so memory stays bounded
     (200k leaves x 500 instances would otherwise be 0.5 GB of dense temporaries). Instances with equal features
     (e.g. two tables) tie; the first of a tie (within :data:`TIE_TOLERANCE`) wins, so the answer does not depend on
-    the chunking (matrix products of other shapes round differently in the last bits).
+    the chunking (matrix products of other shapes round differently in the last bits). ``fused``: the map's
+    ``fused_features()`` when the caller already has them (they are read once otherwise).
     """
     table = mapper.map.instances()
     out = np.full(leaf_ids.shape[0], -1, np.int32)
     if len(table["ids"]) == 0 or leaf_ids.size == 0:
         return out
-    ids, feats, _ = mapper.map.fused_features()
+    ids, feats, _ = mapper.map.fused_features() if fused is None else fused
     leaf_feat = _rows(np.asarray(ids, np.int64), leaf_ids, feats).sum(axis=1)
     leaf_feat /= np.maximum(np.linalg.norm(leaf_feat, axis=1, keepdims=True), 1e-12)
     half = 0.5 * float(mapper.map.voxel_size)
@@ -153,9 +158,9 @@ def run(args: argparse.Namespace) -> int:
     if args.points is not None:
         leaf_ids = np.asarray(mapper.map.leaf_ids(), np.int64)
         centers = mapper.map.nodes()[0][leaf_ids] if leaf_ids.size else np.zeros((0, 3), np.float32)
-        f_ids, _, observed = mapper.map.fused_features()
-        seen = _rows(np.asarray(f_ids, np.int64), leaf_ids, observed.any(axis=1))
-        props = {"instance": leaf_instances(mapper, leaf_ids, centers), "observed": seen}
+        fused = mapper.map.fused_features()  # (L, S, D): read once, used for instances and the observed mask
+        seen = _rows(np.asarray(fused[0], np.int64), leaf_ids, fused[2].any(axis=1))
+        props = {"instance": leaf_instances(mapper, leaf_ids, centers, fused=fused), "observed": seen}
         comments = ["o2vmap leaf voxel centers"]
         if labels:
             label, label_rel = leaf_labels(mapper, leaf_ids, labels, seen)
