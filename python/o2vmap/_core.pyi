@@ -25,6 +25,61 @@ def set_num_threads(n: int) -> None:
 def num_threads() -> int:
     """The number of worker threads the core uses."""
 
+def hash_grid_corners(
+    points: npt.NDArray[np.float32], cell_sizes: list[float], table_size: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    """Spatial-hash corners of ``points`` (P, 3) on every level (cell edges ``cell_sizes`` in meters).
+
+    Row of corner ``c`` (offset ``(c >> 2 & 1, c >> 1 & 1, c & 1)`` cells) on level ``l``:
+    ``l * table_size + (x * 1 + y * 2654435761 + z * 805459861) mod table_size`` over the integer corner
+    coordinates (wrapping int64 arithmetic); weights are trilinear (``frac`` computed in float64).
+
+    Returns:
+        ``(rows (U,) int64 distinct ascending, local (P, L, 8) int64 indices into rows, weights (P, L, 8)
+        float32)``.
+
+    Raises:
+        ValueError: ``table_size`` not a power of two, no or non-positive cell sizes, non-finite points.
+    """
+
+def scatter_weighted_rows(
+    local: npt.NDArray[np.int64], weights: npt.NDArray[np.float32], grad: npt.NDArray[np.float32], num_rows: int
+) -> npt.NDArray[np.float32]:
+    """Backward of the per-level weighted corner sums.
+
+    Args:
+        local: ``(P, L, 8)`` row indices in ``[0, num_rows)``.
+        weights: ``(P, L, 8)`` corner weights.
+        grad: ``(P, L, F)`` gradient of each point's per-level feature.
+        num_rows: Rows of the result.
+
+    Returns:
+        ``(num_rows, F)`` with ``out[local[p, l, c]] += weights[p, l, c] * grad[p, l]``.
+    """
+
+def row_adam_step(
+    values: npt.NDArray[np.float32],
+    exp_avg: npt.NDArray[np.float32],
+    exp_avg_sq: npt.NDArray[np.float32],
+    steps: npt.NDArray[np.int64],
+    rows: npt.NDArray[np.int64],
+    grads: npt.NDArray[np.float32],
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+    advance: bool,
+) -> None:
+    """One lazy-Adam update, in place, of ``rows`` (U,) of ``values`` (N, W) with ``grads`` (U, W).
+
+    ``exp_avg`` / ``exp_avg_sq`` (N, W) are the moments and ``steps`` (N,) the per-row step counts
+    (incremented first when ``advance``; pass False for further tables that share the counts). Rows must be
+    distinct. The update is torch Adam's (no weight decay) with each row's own step count.
+
+    Raises:
+        ValueError: Shapes disagree, a row is out of range or repeated, a used step count is not positive.
+    """
+
 class VoxelMap:
     """Sparse voxel octree with shared corners, language feature queues and a retrieval map.
 

@@ -198,6 +198,7 @@ class MapperConfig:
     def from_dict(cls, data: dict[str, Any]) -> MapperConfig:
         """Rebuild a config written by :meth:`to_dict` (unknown keys raise TypeError naming them)."""
         from o2vmap.field.config import (
+            ColorGridConfig,
             DecoderConfig,
             EncodingConfig,
             MeshConfig,
@@ -213,6 +214,7 @@ class MapperConfig:
             "tables": TableConfig,
             "encoding": EncodingConfig,
             "decoder": DecoderConfig,
+            "color_grid": ColorGridConfig,
             "sampling": SamplingConfig,
             "render": RenderConfig,
             "optim": OptimConfig,

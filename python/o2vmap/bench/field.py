@@ -58,6 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iters", type=int, default=None, help="Adam steps per frame (default: the preset)")
     parser.add_argument("--rays", type=int, default=None, help="rays per step (default: the preset)")
     parser.add_argument("--device", default="cpu", help="torch device")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="KEY=VALUE",
+        help="override a field setting, dotted below FieldConfig (e.g. --set color_grid.levels=3); repeatable",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch and core threads (1: the machine is shared)")
     parser.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF peer")
     parser.add_argument(
@@ -169,12 +177,28 @@ def _tsdf_depths(
     return out, colors, seconds
 
 
+def field_config(device: str, overrides: list[str]) -> Any:
+    """The default field settings on ``device`` with ``KEY=VALUE`` overrides (keys dotted below FieldConfig).
+
+    Raises:
+        ValueError: An unknown key or an invalid value (the message names it).
+    """
+    from o2vmap.field import FieldConfig
+    from o2vmap.io.config_file import build_config
+
+    if not overrides:
+        return FieldConfig(device=device)
+    cfg = build_config(None, None, [f"field.{item}" for item in overrides]).field
+    cfg.device = device
+    return cfg
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark; returns the exit code."""
     import torch
 
     from o2vmap import _core
-    from o2vmap.field import FieldConfig, FieldTrainer
+    from o2vmap.field import FieldTrainer
 
     root = Path(args.data)
     if not root.is_dir():
@@ -183,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--stride, --frames, --eval-scale: expected positive integers")
     torch.set_num_threads(max(1, args.threads))
     _core.set_num_threads(max(1, args.threads))
-    cfg = FieldConfig(device=args.device)
+    cfg = field_config(args.device, args.overrides)
     if args.iters is not None:
         cfg.optim.iters_per_frame = args.iters
     if args.rays is not None:

@@ -46,6 +46,26 @@ class EncodingConfig:
 
 
 @dataclass
+class ColorGridConfig:
+    """Optional multi-resolution hash grid of color features finer than the voxel corners (f_c reads both)."""
+
+    levels: int = 0
+    """Number of resolutions (0: no grid, f_c reads the corner features and the encoding only)."""
+    cell: float = 0.08
+    """Cell edge (meters) of the coarsest level."""
+    scale: float = 2.0
+    """Each level's cells are this many times smaller than the previous level's."""
+    features: int = 4
+    """Feature values per level (f_c's input grows by levels x features)."""
+    table_size: int = 2**17
+    """Rows per level (a power of two); cells hash into them."""
+    init: float = 1e-4
+    """Rows start uniform in [-init, init] (near zero: an untrained cell adds next to nothing)."""
+    lr: float = 0.02
+    """Learning rate of the grid rows (row-subset Adam on the rows each step touches)."""
+
+
+@dataclass
 class DecoderConfig:
     """ConvONet / NICE-SLAM style MLP decoders f_d (occupancy) and f_c (color)."""
 
@@ -164,6 +184,8 @@ class FieldConfig:
     """Positional encoding."""
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     """Decoder MLPs."""
+    color_grid: ColorGridConfig = field(default_factory=ColorGridConfig)
+    """Fine color features (hash grid) read by f_c."""
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     """Training rays and samples."""
     render: RenderConfig = field(default_factory=RenderConfig)

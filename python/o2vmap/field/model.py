@@ -10,6 +10,7 @@ import torch
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.decoders import ColorDecoder, OccupancyDecoder
 from o2vmap.field.encoding import make_encoding
+from o2vmap.field.hashgrid import ColorHashGrid
 from o2vmap.field.tables import CornerTables, TableRows
 
 
@@ -24,6 +25,7 @@ class NeuralField(torch.nn.Module):
         encoding: Positional encoding of p.
         occupancy: f_d.
         color: f_c.
+        color_grid: The fine color hash grid f_c also reads (None when ``config.color_grid.levels == 0``).
     """
 
     def __init__(self, voxel_map: object, config: FieldConfig | None = None) -> None:
@@ -40,10 +42,14 @@ class NeuralField(torch.nn.Module):
         self.tables = CornerTables(self.config.tables, self.device, self.config.seed)
         self.encoding = make_encoding(self.config.encoding, self.config.seed + 17)
         in_dim = self.config.tables.feature_dim + self.encoding.out_dim
+        self.color_grid: ColorHashGrid | None = None
+        if self.config.color_grid.levels > 0:
+            self.color_grid = ColorHashGrid(self.config.color_grid, self.device, self.config.seed + 29)
         with torch.random.fork_rng(devices=[]):  # seeded decoder init without touching the global RNG
             torch.manual_seed(self.config.seed + 1)
             self.occupancy = OccupancyDecoder(in_dim, self.config.decoder)
             color_in = in_dim + (self.config.tables.feature_dim if self.config.decoder.color_uses_geometry else 0)
+            color_in += 0 if self.color_grid is None else self.color_grid.out_dim
             self.color = ColorDecoder(color_in, self.config.decoder)
         self.to(self.device)
 
@@ -80,7 +86,8 @@ class NeuralField(torch.nn.Module):
         n = points.shape[0]
         if n == 0:
             z = points.new_zeros(0, self.tables.feature_dim)
-            return EncodedPoints(n, torch.zeros(0, dtype=torch.long, device=self.device), z, z, z[:, :0])
+            empty = torch.zeros(0, dtype=torch.long, device=self.device)
+            return EncodedPoints(n, empty, z, z, z[:, :0], points=points)
         self.sync_tables()
         ids, weights, valid = self.lookup(points)
         idx = torch.nonzero(valid, as_tuple=True)[0]
@@ -91,7 +98,8 @@ class NeuralField(torch.nn.Module):
             geo, colf = self.tables.interpolate_rows(rows, weights)
         else:
             geo, colf = self.tables.interpolate(ids, weights)
-        return EncodedPoints(n, idx, geo, colf, self.encoding(points[idx]), rows)
+        pts = points[idx]
+        return EncodedPoints(n, idx, geo, colf, self.encoding(pts), rows, pts, track_rows)
 
     def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
         """Occupancy ``(P,)`` in [0, 1] of encoded points (0 outside allocated voxels)."""
@@ -109,13 +117,18 @@ class NeuralField(torch.nn.Module):
                 ray weight is negligible).
         """
         col = enc.color.new_zeros(enc.num_points, 3)
-        idx, cf, pe = enc.index, enc.color, enc.encoding
+        idx, cf, pe, pts = enc.index, enc.color, enc.encoding, enc.points
         if self.config.decoder.color_uses_geometry:
             cf = torch.cat([cf, enc.geometry], dim=-1)
         if subset is not None:
-            idx, cf, pe = idx[subset], cf[subset], pe[subset]
+            idx, cf, pe, pts = idx[subset], cf[subset], pe[subset], pts[subset]
         if idx.numel() == 0:
             return col
+        if self.color_grid is not None:
+            corners = self.color_grid.lookup(pts)
+            gathered = self.color_grid.gather(corners) if enc.track_rows else None
+            enc.grid_rows = gathered
+            cf = torch.cat([cf, self.color_grid.interpolate(corners, gathered)], dim=-1)
         return col.index_put((idx,), self.color.decode(cf, pe))
 
     def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
@@ -150,3 +163,9 @@ class EncodedPoints:
     """``(V, E)`` positional encodings."""
     rows: TableRows | None = None
     """The gathered table rows the features came from (``encode(..., track_rows=True)``), else None."""
+    points: torch.Tensor | None = None
+    """``(V, 3)`` the points inside allocated voxels (world coordinates, on the field's device)."""
+    track_rows: bool = False
+    """Whether the features come from gathered row copies (row-subset optimisation)."""
+    grid_rows: TableRows | None = None
+    """The color hash grid rows :meth:`NeuralField.decode_color` gathered (with ``track_rows``), else None."""

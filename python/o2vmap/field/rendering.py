@@ -46,6 +46,8 @@ class RayRender:
     """``(R, S)`` sample positions along the rays."""
     rows: TableRows | None = None
     """The gathered table rows (``render_samples(..., track_rows=True)``), else None."""
+    grid_rows: TableRows | None = None
+    """The gathered color hash grid rows (``track_rows=True`` and a grid), else None."""
 
 
 def render_samples(
@@ -107,6 +109,7 @@ def render_samples(
         weights=w,
         t=t,
         rows=enc.rows,
+        grid_rows=enc.grid_rows,
     )
 
 

@@ -14,6 +14,11 @@ from typing import Any
 import numpy as np
 import torch
 
+try:  # the core's fast path of RowAdam.step (CPU, float32); the torch code of RowAdam is its reference
+    from o2vmap._core import row_adam_step as _core_row_adam
+except ImportError:  # an extension built before it existed
+    _core_row_adam = None
+
 
 def _group_by_row(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Positions of ``ids`` (flattened) sorted by id (stable), and each row's start offset in that order."""
@@ -115,19 +120,24 @@ class RowAdam:
         True
     """
 
-    def __init__(self, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+    def __init__(
+        self, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, fast: bool = True
+    ) -> None:
         """Set the hyper-parameters.
 
         Args:
             lr: Learning rate.
             betas: Adam's (beta1, beta2).
             eps: Adam's epsilon (added to the bias-corrected root of the second moment).
+            fast: Step CPU float32 tables in the core (``o2vmap._core.row_adam_step``, one pass over the rows
+                instead of a dozen torch index operations); False: always the torch code (the reference).
         """
         if lr <= 0:
             raise ValueError(f"lr: expected > 0, got {lr}")
         self.lr = float(lr)
         self.betas = (float(betas[0]), float(betas[1]))
         self.eps = float(eps)
+        self.fast = bool(fast)
         self.exp_avg: list[torch.Tensor] = []
         self.exp_avg_sq: list[torch.Tensor] = []
         self.steps: torch.Tensor | None = None
@@ -194,6 +204,8 @@ class RowAdam:
         self._ensure(params)
         if rows.numel() == 0:
             return
+        if self._core_step(params, rows, grads):
+            return
         b1, b2 = self.betas
         step = self.steps[rows] + 1
         self.steps[rows] = step
@@ -209,3 +221,33 @@ class RowAdam:
             v_all[rows] = v
             denom = (v.sqrt() / bc2_sqrt).add_(self.eps)
             p[rows] = p[rows] - self.lr / bc1 * m / denom
+
+    def _core_step(self, params: list[torch.Tensor], rows: torch.Tensor, grads: list[torch.Tensor]) -> bool:
+        """Run the step in the core when every tensor is a CPU float32 one; False when it cannot."""
+        tensors = [*params, *grads, *self.exp_avg, *self.exp_avg_sq]
+        if not self.fast or _core_row_adam is None or rows.device.type != "cpu":
+            return False
+        if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
+            return False
+        if any(not p.is_contiguous() for p in params):
+            return False
+        for p, g in zip(params, grads, strict=True):
+            if g.shape != (rows.shape[0], p.shape[1]):
+                raise ValueError(f"grads: expected shape {(rows.shape[0], p.shape[1])}, got {tuple(g.shape)}")
+        rows_np = np.ascontiguousarray(rows.to(torch.int64).numpy())
+        b1, b2 = self.betas
+        for i, (p, g, m, v) in enumerate(zip(params, grads, self.exp_avg, self.exp_avg_sq, strict=True)):
+            _core_row_adam(
+                p.detach().numpy(),
+                m.numpy(),
+                v.numpy(),
+                self.steps.numpy(),
+                rows_np,
+                np.ascontiguousarray(g.detach().numpy()),
+                self.lr,
+                b1,
+                b2,
+                self.eps,
+                i == 0,
+            )
+        return True

@@ -164,11 +164,14 @@ class TableRows:
     values: torch.Tensor
     """``(U, 2 feature_dim)`` leaf copy ``[phi_d | phi_c]`` of those rows (requires grad)."""
 
+    def grad(self) -> torch.Tensor:
+        """The gradient of :attr:`values` after backward (zeros when nothing reached them)."""
+        g = self.values.grad
+        return torch.zeros_like(self.values) if g is None else g
+
     def grads(self, feature_dim: int) -> list[torch.Tensor]:
         """``[d phi_d, d phi_c]`` of the rows after backward (zeros when nothing reached them)."""
-        g = self.values.grad
-        if g is None:
-            g = torch.zeros_like(self.values)
+        g = self.grad()
         return [g[:, :feature_dim], g[:, feature_dim:]]
 
 

@@ -99,8 +99,12 @@ class FieldTrainer:
         self.voxel_map = voxel_map
         self.field = NeuralField(voxel_map, self.config)
         oc = self.config.optim
-        decoder_params = [p for n, p in self.field.named_parameters() if not n.startswith("tables.")]
+        decoder_params = [p for n, p in self.field.named_parameters() if not n.startswith(("tables.", "color_grid."))]
         self.table_optimizer: RowAdam | None = None
+        self.grid_optimizer: RowAdam | None = None
+        """Row-subset Adam of the color hash grid (None without a grid)."""
+        if self.field.color_grid is not None:
+            self.grid_optimizer = RowAdam(self.config.color_grid.lr)
         if oc.row_adam:
             # tables: Adam on the rows each step touches; decoders: torch Adam
             self.table_optimizer = RowAdam(oc.lr_tables)
@@ -290,7 +294,7 @@ class FieldTrainer:
             torch.from_numpy(t),
             torch.from_numpy(valid),
             color_min_weight=sc.color_min_weight,
-            track_rows=self.table_optimizer is not None,
+            track_rows=self.table_optimizer is not None or self.grid_optimizer is not None,
         )
         dev = self.field.device
         loss, parts = mapping_loss(
@@ -308,4 +312,7 @@ class FieldTrainer:
             self.table_optimizer.step(
                 [tables.geometry, tables.color], out.rows.rows, out.rows.grads(tables.feature_dim)
             )
+        grid = self.field.color_grid
+        if self.grid_optimizer is not None and grid is not None and out.grid_rows is not None:
+            self.grid_optimizer.step([grid.table], out.grid_rows.rows, [out.grid_rows.grad()])
         return parts

@@ -289,6 +289,7 @@ def _trainer_state(trainer: Any) -> dict[str, Any]:
         "field": trainer.field.state_dict(),
         "optimizer": trainer.optimizer.state_dict(),
         "table_optimizer": None if trainer.table_optimizer is None else trainer.table_optimizer.state_dict(),
+        "grid_optimizer": None if trainer.grid_optimizer is None else trainer.grid_optimizer.state_dict(),
         "table_capacity": int(trainer.field.tables.capacity),
         "frames_seen": int(trainer.frames_seen),
         "total_iterations": int(trainer.total_iterations),
@@ -315,6 +316,11 @@ def _load_trainer_state(trainer: Any, state: dict[str, Any]) -> None:
         raise ValueError("field state: the saved table optimiser does not match optim.row_adam of the config")
     if saved_rows is not None:
         trainer.table_optimizer.load_state_dict(saved_rows)
+    saved_grid = state.get("grid_optimizer")
+    if (saved_grid is None) != (trainer.grid_optimizer is None):
+        raise ValueError("field state: the saved color grid optimiser does not match color_grid.levels of the config")
+    if saved_grid is not None:
+        trainer.grid_optimizer.load_state_dict(saved_grid)
     trainer.frames_seen = int(state["frames_seen"])
     trainer.total_iterations = int(state["total_iterations"])
     # runs saved before the background color existed have no sums: the trainer then renders gray 0.5

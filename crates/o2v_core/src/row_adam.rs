@@ -1,0 +1,192 @@
+//! Adam over selected rows of a table (lazy Adam): the field's optimiser fast path for its feature tables.
+//!
+//! Each row is its own Adam with its own step count: a step updates the given rows' moments and values and
+//! leaves every other row untouched. Plain reference: `o2vmap.field.rows.RowAdam` with `fast=False` (torch),
+//! compared in `tests/test_field_rows.py`.
+
+use crate::error::{O2vError, Result};
+
+/// Adam's hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamParams {
+    /// Learning rate.
+    pub lr: f32,
+    /// Decay of the first moment.
+    pub beta1: f32,
+    /// Decay of the second moment.
+    pub beta2: f32,
+    /// Added to the bias-corrected root of the second moment.
+    pub eps: f32,
+}
+
+/// A row-major `(N, width)` table with its Adam moments and per-row step counts, all borrowed mutably.
+#[derive(Debug)]
+pub struct RowAdamTable<'a> {
+    /// The values, `N * width`.
+    pub values: &'a mut [f32],
+    /// First moments, `N * width`.
+    pub exp_avg: &'a mut [f32],
+    /// Second moments, `N * width`.
+    pub exp_avg_sq: &'a mut [f32],
+    /// Row width.
+    pub width: usize,
+}
+
+/// One Adam update of `rows` of `table` with `grads` (`rows.len() x width`, row-major).
+///
+/// With `advance`, each row's count in `steps` is first incremented; otherwise the stored count is used (to
+/// update several tables that share the step counts: advance on the first one only). The update is
+/// `m = b1 m + (1 - b1) g`, `v = b2 v + (1 - b2) g^2`,
+/// `x -= lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)` with `t` the row's step count.
+///
+/// # Errors
+/// [`O2vError::InvalidArgument`] when lengths disagree, a row is out of range or repeated, or a step count is
+/// not positive when used.
+///
+/// # Example
+/// ```
+/// use o2v_core::row_adam::{row_adam_step, AdamParams, RowAdamTable};
+/// let (mut x, mut m, mut v, mut steps) = (vec![0.0f32; 4], vec![0.0f32; 4], vec![0.0f32; 4], vec![0i64; 2]);
+/// let table = RowAdamTable { values: &mut x, exp_avg: &mut m, exp_avg_sq: &mut v, width: 2 };
+/// let p = AdamParams { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8 };
+/// row_adam_step(table, &mut steps, &[1], &[1.0, -1.0], p, true).unwrap();
+/// assert_eq!(steps, vec![0, 1]);
+/// assert!((x[2] + 0.1).abs() < 1e-6 && (x[3] - 0.1).abs() < 1e-6 && x[0] == 0.0);
+/// ```
+pub fn row_adam_step(
+    table: RowAdamTable<'_>,
+    steps: &mut [i64],
+    rows: &[i64],
+    grads: &[f32],
+    p: AdamParams,
+    advance: bool,
+) -> Result<()> {
+    let w = table.width;
+    let n = steps.len();
+    if w == 0 || table.values.len() != n * w || table.exp_avg.len() != n * w || table.exp_avg_sq.len() != n * w {
+        return Err(O2vError::invalid(
+            "params",
+            format!(
+                "expected values and moments of {n} rows x width {w}, got {}, {}, {} values",
+                table.values.len(),
+                table.exp_avg.len(),
+                table.exp_avg_sq.len()
+            ),
+        ));
+    }
+    if grads.len() != rows.len() * w {
+        return Err(O2vError::invalid(
+            "grads",
+            format!("expected {} rows x {w} values, got {}", rows.len(), grads.len()),
+        ));
+    }
+    let mut seen = vec![0u64; n.div_ceil(64)];
+    for &r in rows {
+        if r < 0 || r as usize >= n {
+            return Err(O2vError::invalid(
+                "rows",
+                format!("row {r} is out of range for {n} rows"),
+            ));
+        }
+        let (word, bit) = (r as usize / 64, r as usize % 64);
+        if seen[word] >> bit & 1 == 1 {
+            return Err(O2vError::invalid("rows", format!("row {r} is given twice")));
+        }
+        seen[word] |= 1 << bit;
+    }
+    let (b1, b2) = (f64::from(p.beta1), f64::from(p.beta2));
+    // bias corrections of the last step count seen (neighbouring rows mostly share one)
+    let mut cached: (i64, f32, f32) = (0, 0.0, 0.0);
+    for (k, &r) in rows.iter().enumerate() {
+        let r = r as usize;
+        if advance {
+            steps[r] += 1;
+        }
+        let t = steps[r];
+        if t <= 0 {
+            return Err(O2vError::invalid(
+                "steps",
+                format!("row {r} has step count {t} (advance on the first table)"),
+            ));
+        }
+        if cached.0 != t {
+            let te = t.min(i64::from(i32::MAX)) as i32;
+            cached = (t, p.lr / (1.0 - b1.powi(te)) as f32, (1.0 - b2.powi(te)).sqrt() as f32);
+        }
+        let (step, bc2_sqrt) = (cached.1, cached.2);
+        let g = &grads[k * w..][..w];
+        let x = &mut table.values[r * w..][..w];
+        let m = &mut table.exp_avg[r * w..][..w];
+        let v = &mut table.exp_avg_sq[r * w..][..w];
+        for j in 0..w {
+            m[j] += (1.0 - p.beta1) * (g[j] - m[j]);
+            v[j] = p.beta2 * v[j] + (1.0 - p.beta2) * g[j] * g[j];
+            x[j] -= step * m[j] / (v[j].sqrt() / bc2_sqrt + p.eps);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: AdamParams = AdamParams {
+        lr: 0.05,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+    };
+
+    #[test]
+    fn a_row_stepped_twice_matches_two_plain_adam_steps() {
+        let (mut x, mut m, mut v, mut steps) = (vec![1.0f32, 2.0, 3.0, 4.0], vec![0.0; 4], vec![0.0; 4], vec![0; 2]);
+        let gs = [[0.5f32, -0.25], [1.5, 2.0]];
+        for g in gs {
+            let t = RowAdamTable {
+                values: &mut x,
+                exp_avg: &mut m,
+                exp_avg_sq: &mut v,
+                width: 2,
+            };
+            row_adam_step(t, &mut steps, &[0], &g, P, true).unwrap();
+        }
+        // plain Adam on row 0 alone, in f64
+        let mut want = [1.0f64, 2.0];
+        let (mut mm, mut vv) = ([0.0f64; 2], [0.0f64; 2]);
+        for (i, g) in gs.iter().enumerate() {
+            let t = (i + 1) as i32;
+            for j in 0..2 {
+                let gj = f64::from(g[j]);
+                mm[j] = 0.9 * mm[j] + 0.1 * gj;
+                vv[j] = 0.999 * vv[j] + 0.001 * gj * gj;
+                let mh = mm[j] / (1.0 - 0.9f64.powi(t));
+                let vh = vv[j] / (1.0 - 0.999f64.powi(t));
+                want[j] -= 0.05 * mh / (vh.sqrt() + 1e-8);
+            }
+        }
+        assert!((f64::from(x[0]) - want[0]).abs() < 1e-5 && (f64::from(x[1]) - want[1]).abs() < 1e-5);
+        assert_eq!(&x[2..], &[3.0, 4.0], "row 1 untouched");
+        assert_eq!(steps, vec![2, 0]);
+    }
+
+    #[test]
+    fn bad_rows_and_shapes_are_named() {
+        let (mut x, mut m, mut v, mut steps) = (vec![0.0f32; 4], vec![0.0; 4], vec![0.0; 4], vec![0; 2]);
+        let mut call = |rows: &[i64], grads: &[f32], advance: bool| {
+            let t = RowAdamTable {
+                values: &mut x,
+                exp_avg: &mut m,
+                exp_avg_sq: &mut v,
+                width: 2,
+            };
+            row_adam_step(t, &mut steps, rows, grads, P, advance)
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(call(&[2], &[0.0; 2], true).contains("out of range"));
+        assert!(call(&[1, 1], &[0.0; 4], true).contains("twice"));
+        assert!(call(&[1], &[0.0; 3], true).contains("grads"));
+        assert!(call(&[0], &[0.0; 2], false).contains("step count"));
+    }
+}
