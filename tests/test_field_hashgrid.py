@@ -163,3 +163,48 @@ def test_trainer_steps_only_the_grid_rows_it_touched() -> None:
     # the two halves render their colors (the grid helps f_c; red left, blue right)
     assert view.color[:, :8, 0].mean() > view.color[:, :8, 2].mean() + 0.2
     assert view.color[:, -8:, 2].mean() > view.color[:, -8:, 0].mean() + 0.2
+
+
+def _grid_trainer(levels: int = 2, voxel_map: object | None = None) -> object:
+    from o2vmap.field.trainer import FieldTrainer
+
+    cfg = FieldConfig()
+    cfg.color_grid.levels = levels
+    cfg.color_grid.table_size = 2**12
+    cfg.sampling.num_rays = 128
+    return FieldTrainer(voxel_map or _core.VoxelMap(voxel_size=0.16), cfg)
+
+
+def _frame(shift: float) -> dict[str, object]:
+    h, w = 24, 32
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:, : w // 2] = (200, 40, 40)
+    pose = np.eye(4)
+    pose[0, 3] = shift
+    K = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    return {"rgb": rgb, "depth": np.full((h, w), 1.5, np.float32), "pose": pose, "K": K, "iterations": 3}
+
+
+def test_saved_field_state_restores_the_grid_and_its_optimiser() -> None:
+    from o2vmap.io.run_folder import _load_trainer_state, _trainer_state
+
+    first = _grid_trainer()
+    first.step(**_frame(0.0))
+    state = _trainer_state(first)
+    assert state["grid_optimizer"] is not None
+    # the run folder saves the voxel map beside the field state
+    second = _grid_trainer(voxel_map=_core.VoxelMap.from_bytes(first.voxel_map.to_bytes()))
+    _load_trainer_state(second, state)
+    assert torch.equal(first.field.color_grid.table, second.field.color_grid.table)
+    a, b = first.grid_optimizer, second.grid_optimizer
+    assert torch.equal(a.steps, b.steps) and int(a.steps.sum()) > 0
+    assert torch.equal(a.exp_avg[0], b.exp_avg[0]) and torch.equal(a.exp_avg_sq[0], b.exp_avg_sq[0])
+    second.step(**_frame(0.05))  # and it goes on training
+    assert bool(torch.isfinite(second.field.color_grid.table).all())
+    assert int(b.steps.sum()) > int(a.steps.sum())
+    plain = _grid_trainer(levels=0)
+    plain.step(**_frame(0.0))
+    mixed = _trainer_state(plain) | {"field": _grid_trainer().field.state_dict()}
+    with pytest.raises(ValueError, match="color grid"):
+        # a run saved without a grid does not load into a config with one
+        _load_trainer_state(_grid_trainer(), mixed)

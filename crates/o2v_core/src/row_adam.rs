@@ -5,6 +5,7 @@
 //! compared in `tests/test_field_rows.py`.
 
 use crate::error::{O2vError, Result};
+use rayon::prelude::*;
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -94,11 +95,58 @@ pub fn row_adam_step(
         }
         seen[word] |= 1 << bit;
     }
+    if rows.windows(2).all(|w| w[0] < w[1]) && rows.len() >= PARALLEL_ROWS {
+        // ascending rows: split the table at row boundaries and step the pieces in parallel
+        let pieces = rayon::current_num_threads().max(1) * 4;
+        let per = rows.len().div_ceil(pieces);
+        let mut jobs = Vec::with_capacity(pieces);
+        let (mut values, mut m, mut v, mut st) = (table.values, table.exp_avg, table.exp_avg_sq, steps);
+        let mut first = 0usize; // first table row held by the remaining slices
+        for (chunk, grad_chunk) in rows.chunks(per).zip(grads.chunks(per * w)) {
+            let end = chunk[chunk.len() - 1] as usize + 1;
+            let take = end - first;
+            let (x0, x1) = std::mem::take(&mut values).split_at_mut(take * w);
+            let (m0, m1) = std::mem::take(&mut m).split_at_mut(take * w);
+            let (v0, v1) = std::mem::take(&mut v).split_at_mut(take * w);
+            let (s0, s1) = std::mem::take(&mut st).split_at_mut(take);
+            (values, m, v, st) = (x1, m1, v1, s1);
+            let piece = RowAdamTable {
+                values: x0,
+                exp_avg: m0,
+                exp_avg_sq: v0,
+                width: w,
+            };
+            jobs.push((piece, s0, chunk, grad_chunk, first));
+            first = end;
+        }
+        return jobs
+            .into_par_iter()
+            .map(|(piece, s, chunk, g, base)| step_rows(piece, s, chunk, g, base, p, advance))
+            .collect::<Result<Vec<()>>>()
+            .map(|_| ());
+    }
+    step_rows(table, steps, rows, grads, 0, p, advance)
+}
+
+/// Rows at or above which a step of ascending rows runs in parallel pieces.
+const PARALLEL_ROWS: usize = 8192;
+
+/// The sequential update of `rows` (global ids) of a table slice whose first row is `base`.
+fn step_rows(
+    table: RowAdamTable<'_>,
+    steps: &mut [i64],
+    rows: &[i64],
+    grads: &[f32],
+    base: usize,
+    p: AdamParams,
+    advance: bool,
+) -> Result<()> {
+    let w = table.width;
     let (b1, b2) = (f64::from(p.beta1), f64::from(p.beta2));
     // bias corrections of the last step count seen (neighbouring rows mostly share one)
     let mut cached: (i64, f32, f32) = (0, 0.0, 0.0);
     for (k, &r) in rows.iter().enumerate() {
-        let r = r as usize;
+        let r = r as usize - base;
         if advance {
             steps[r] += 1;
         }
@@ -106,7 +154,7 @@ pub fn row_adam_step(
         if t <= 0 {
             return Err(O2vError::invalid(
                 "steps",
-                format!("row {r} has step count {t} (advance on the first table)"),
+                format!("row {} has step count {t} (advance on the first table)", r + base),
             ));
         }
         if cached.0 != t {
@@ -188,5 +236,31 @@ mod tests {
         assert!(call(&[1, 1], &[0.0; 4], true).contains("twice"));
         assert!(call(&[1], &[0.0; 3], true).contains("grads"));
         assert!(call(&[0], &[0.0; 2], false).contains("step count"));
+    }
+
+    #[test]
+    fn parallel_pieces_equal_the_sequential_update() {
+        // ascending rows above the parallel threshold vs the same rows given in descending order (sequential)
+        let (n, w) = (40_000usize, 3usize);
+        let rows: Vec<i64> = (0..n as i64).filter(|r| r % 3 != 1).collect();
+        let grads: Vec<f32> = (0..rows.len() * w).map(|i| ((i * 7919) % 13) as f32 - 6.0).collect();
+        let run = |order: &[usize]| {
+            let (mut x, mut m, mut v, mut st) = (vec![0.5f32; n * w], vec![0.0; n * w], vec![0.0; n * w], vec![0; n]);
+            let r: Vec<i64> = order.iter().map(|&k| rows[k]).collect();
+            let g: Vec<f32> = order.iter().flat_map(|&k| grads[k * w..][..w].to_vec()).collect();
+            for _ in 0..2 {
+                let t = RowAdamTable {
+                    values: &mut x,
+                    exp_avg: &mut m,
+                    exp_avg_sq: &mut v,
+                    width: w,
+                };
+                row_adam_step(t, &mut st, &r, &g, P, true).unwrap();
+            }
+            (x, st)
+        };
+        let ascending: Vec<usize> = (0..rows.len()).collect();
+        let descending: Vec<usize> = ascending.iter().rev().copied().collect();
+        assert_eq!(run(&ascending), run(&descending));
     }
 }

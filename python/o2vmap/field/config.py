@@ -5,11 +5,14 @@ Every setting is a dataclass field with a docstring. The defaults are the **CPU 
 8 near-surface samples each; the tables are stepped by a row-subset Adam (only the corners a step touches, lr 0.1),
 the decoders by Adam (lr 0.01); the color decoder also reads phi_d. Held-out views render in two passes (32 coarse
 samples, then the training sample distribution around the coarse depth) and are normalised by the accumulated
-weight. Measured on the 7-Scenes kitchen stream (640x480, every 2nd of 100 frames) on the shared 2-core
-development machine with one torch thread: ~58 ms of CPU time per Adam step including per-frame work (best of
-three interleaved runs; 76 ms before the row-subset Adam, the radix-grouped table backward and the split decoder
-input layers), and ``o2vmap bench field`` measured 1.9 mapped frames per second of CPU time but only 1.2 per
-second of wall time, because the cores are shared: the 2 FPS wall-clock bar is not met there.
+weight. ``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110)
+measured on an Intel 2-core development machine with one torch thread 2.32 mapped frames per second and
+19.6 dB held-out PSNR; on an AMD EPYC (Zen 3) 2-core machine 1.6 frames per second with one thread and
+1.9-2.4 with two, 19.4 / 18.9 / 20.1 dB for seeds 0 / 1 / 2.
+The color hash grid (``color_grid``, off by default) adds finer color: ``levels = 2, cell = 0.04,
+features = 8`` (4 and 2 cm cells) raised the held-out PSNR of that benchmark to 20.4 / 20.2 / 20.3 dB
+(seeds 0 / 1 / 2) and cost ~30% of the mapping rate on the AMD machine (1.3-1.6 frames per second with two
+threads).
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
