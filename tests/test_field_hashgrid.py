@@ -208,3 +208,22 @@ def test_saved_field_state_restores_the_grid_and_its_optimiser() -> None:
     with pytest.raises(ValueError, match="color grid"):
         # a run saved without a grid does not load into a config with one
         _load_trainer_state(_grid_trainer(), mixed)
+
+
+def test_grid_with_plain_adam_tables_still_trains_the_tables() -> None:
+    # optim.row_adam = False: the corner tables take torch Adam on their full gradient while the grid keeps
+    # its row-subset Adam (the grid's rows must not switch the tables to gathered copies)
+    from o2vmap.field.trainer import FieldTrainer
+
+    cfg = FieldConfig()
+    cfg.color_grid.levels = 1
+    cfg.color_grid.table_size = 2**10
+    cfg.optim.row_adam = False
+    cfg.sampling.num_rays = 128
+    trainer = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+    frame = _frame(0.0)
+    trainer.step(**frame | {"iterations": 1})
+    before = trainer.field.tables.color.detach().clone()
+    trainer.step(**frame)
+    assert not torch.equal(before, trainer.field.tables.color.detach())
+    assert int(trainer.grid_optimizer.steps.sum()) > 0

@@ -68,7 +68,7 @@ class NeuralField(torch.nn.Module):
             torch.from_numpy(valid).to(dev),
         )
 
-    def encode(self, points: torch.Tensor, track_rows: bool = False) -> EncodedPoints:
+    def encode(self, points: torch.Tensor, track_rows: bool = False, track_grid: bool = False) -> EncodedPoints:
         """Look up and interpolate the corner features of ``(P, 3)`` world points and encode them.
 
         Args:
@@ -76,6 +76,9 @@ class NeuralField(torch.nn.Module):
             track_rows: Interpolate from a gathered copy of the touched table rows (``EncodedPoints.rows``)
                 instead of the tables, so that an optimiser can update just those rows
                 (:class:`o2vmap.field.rows.RowAdam`); the tables then get no gradient.
+            track_grid: Make :meth:`decode_color` read the color hash grid from a gathered copy of the rows it
+                touches (``EncodedPoints.grid_rows``), for a row-subset step of the grid; the grid table then
+                gets no gradient.
 
         Returns:
             The points inside allocated voxels with their features and encodings.
@@ -87,7 +90,7 @@ class NeuralField(torch.nn.Module):
         if n == 0:
             z = points.new_zeros(0, self.tables.feature_dim)
             empty = torch.zeros(0, dtype=torch.long, device=self.device)
-            return EncodedPoints(n, empty, z, z, z[:, :0], points=points)
+            return EncodedPoints(n, empty, z, z, z[:, :0], points=points, track_grid=track_grid)
         self.sync_tables()
         ids, weights, valid = self.lookup(points)
         idx = torch.nonzero(valid, as_tuple=True)[0]
@@ -99,7 +102,7 @@ class NeuralField(torch.nn.Module):
         else:
             geo, colf = self.tables.interpolate(ids, weights)
         pts = points[idx]
-        return EncodedPoints(n, idx, geo, colf, self.encoding(pts), rows, pts, track_rows)
+        return EncodedPoints(n, idx, geo, colf, self.encoding(pts), rows, pts, track_grid)
 
     def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
         """Occupancy ``(P,)`` in [0, 1] of encoded points (0 outside allocated voxels)."""
@@ -126,7 +129,7 @@ class NeuralField(torch.nn.Module):
             return col
         if self.color_grid is not None:
             corners = self.color_grid.lookup(pts)
-            gathered = self.color_grid.gather(corners) if enc.track_rows else None
+            gathered = self.color_grid.gather(corners) if enc.track_grid else None
             enc.grid_rows = gathered
             cf = torch.cat([cf, self.color_grid.interpolate(corners, gathered)], dim=-1)
         return col.index_put((idx,), self.color.decode(cf, pe))
@@ -165,7 +168,8 @@ class EncodedPoints:
     """The gathered table rows the features came from (``encode(..., track_rows=True)``), else None."""
     points: torch.Tensor | None = None
     """``(V, 3)`` the points inside allocated voxels (world coordinates, on the field's device)."""
-    track_rows: bool = False
-    """Whether the features come from gathered row copies (row-subset optimisation)."""
+    track_grid: bool = False
+    """Whether :meth:`NeuralField.decode_color` gathers the color grid rows it reads (``encode(...,
+    track_grid=True)``)."""
     grid_rows: TableRows | None = None
-    """The color hash grid rows :meth:`NeuralField.decode_color` gathered (with ``track_rows``), else None."""
+    """The color hash grid rows :meth:`NeuralField.decode_color` gathered (with ``track_grid``), else None."""

@@ -47,7 +47,7 @@ class RayRender:
     rows: TableRows | None = None
     """The gathered table rows (``render_samples(..., track_rows=True)``), else None."""
     grid_rows: TableRows | None = None
-    """The gathered color hash grid rows (``track_rows=True`` and a grid), else None."""
+    """The gathered color hash grid rows (``render_samples(..., track_grid=True)`` with a grid), else None."""
 
 
 def render_samples(
@@ -59,6 +59,7 @@ def render_samples(
     need_color: bool = True,
     color_min_weight: float = 0.0,
     track_rows: bool = False,
+    track_grid: bool = False,
 ) -> RayRender:
     """Render rays from given samples, one batched field pass over all valid samples.
 
@@ -73,6 +74,7 @@ def render_samples(
             as color 0 (their share of I is below ``color_min_weight`` each). 0 = every valid sample.
         track_rows: Differentiate through a gathered copy of the touched table rows (``RayRender.rows``)
             instead of the tables (see :meth:`NeuralField.encode`).
+        track_grid: The same for the color hash grid rows (``RayRender.grid_rows``).
 
     Returns:
         The rendered depth, color, accumulation and weights.
@@ -90,7 +92,7 @@ def render_samples(
         )
     idx = torch.nonzero(valid.reshape(-1), as_tuple=True)[0]
     pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3)[idx]
-    enc = field.encode(pts, track_rows=track_rows)
+    enc = field.encode(pts, track_rows=track_rows, track_grid=track_grid)
     occ_v = field.decode_occupancy(enc)
     occ = t.new_zeros(r * s).index_put((idx,), occ_v).reshape(r, s)
     w = ray_weights(occ)

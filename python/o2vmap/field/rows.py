@@ -229,7 +229,7 @@ class RowAdam:
             return False
         if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
             return False
-        if any(not p.is_contiguous() for p in params):
+        if any(not t.is_contiguous() for t in [*params, *self.exp_avg, *self.exp_avg_sq, self.steps]):
             return False
         for p, g in zip(params, grads, strict=True):
             if g.shape != (rows.shape[0], p.shape[1]):

@@ -294,7 +294,8 @@ class FieldTrainer:
             torch.from_numpy(t),
             torch.from_numpy(valid),
             color_min_weight=sc.color_min_weight,
-            track_rows=self.table_optimizer is not None or self.grid_optimizer is not None,
+            track_rows=self.table_optimizer is not None,
+            track_grid=self.grid_optimizer is not None,
         )
         dev = self.field.device
         loss, parts = mapping_loss(
