@@ -9,8 +9,8 @@ weight. ``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 fram
 measured on an Intel 2-core development machine with one torch thread 2.32 mapped frames per second and
 19.6 dB held-out PSNR; on an AMD EPYC (Zen 3) 2-core machine 1.6 frames per second with one thread and
 1.9-2.4 with two, 19.4 / 18.9 / 20.1 dB for seeds 0 / 1 / 2.
-The color hash grid (``color_grid``, off by default) adds finer color: ``levels = 2, cell = 0.04,
-features = 8`` (4 and 2 cm cells) raised the held-out PSNR of that benchmark to 20.4 / 20.2 / 20.3 dB
+The color hash grid (``color_grid``, off by default) adds finer color: ``levels = 2`` (with the default
+``cell = 0.04, features = 8``: 4 and 2 cm cells) raised the held-out PSNR of that benchmark to 20.4 / 20.2 / 20.3 dB
 (seeds 0 / 1 / 2) and cost ~30% of the mapping rate on the AMD machine (1.3-1.6 frames per second with two
 threads).
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
@@ -54,11 +54,11 @@ class ColorGridConfig:
 
     levels: int = 0
     """Number of resolutions (0: no grid, f_c reads the corner features and the encoding only)."""
-    cell: float = 0.08
-    """Cell edge (meters) of the coarsest level."""
+    cell: float = 0.04
+    """Cell edge (meters) of the coarsest level (the corner features already hold 16 / 8 cm detail)."""
     scale: float = 2.0
     """Each level's cells are this many times smaller than the previous level's."""
-    features: int = 4
+    features: int = 8
     """Feature values per level (f_c's input grows by levels x features)."""
     table_size: int = 2**17
     """Rows per level (a power of two); cells hash into them."""

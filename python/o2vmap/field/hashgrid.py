@@ -108,7 +108,7 @@ class ColorHashGrid(torch.nn.Module):
         """The distinct rows the points' corners touch, the corners renumbered into them, and the weights.
 
         On the CPU this is one call of the core (``o2vmap._core.hash_grid_corners``); elsewhere
-        :meth:`corners` plus a renumbering on the device (same rows, possibly in another order).
+        :meth:`corners` plus a renumbering on the device (the same rows, also ascending).
 
         Args:
             points: ``(P, 3)`` float world points.
