@@ -185,26 +185,33 @@ def _frame(shift: float) -> dict[str, object]:
     return {"rgb": rgb, "depth": np.full((h, w), 1.5, np.float32), "pose": pose, "K": K, "iterations": 3}
 
 
-def test_saved_field_state_restores_the_grid_and_its_optimiser() -> None:
+def test_saved_field_state_with_a_grid_continues_identically() -> None:
+    import io
+
+    from o2vmap.io.atomic import torch_bytes
     from o2vmap.io.run_folder import _load_trainer_state, _trainer_state
+
+    def saved(trainer: object) -> dict[str, object]:
+        # through bytes, as the run folder does (an in-memory state dict shares the live moment tensors)
+        return torch.load(io.BytesIO(torch_bytes(_trainer_state(trainer))), weights_only=True)
 
     first = _grid_trainer()
     first.step(**_frame(0.0))
-    state = _trainer_state(first)
+    state = saved(first)
     assert state["grid_optimizer"] is not None
     # the run folder saves the voxel map beside the field state
     second = _grid_trainer(voxel_map=_core.VoxelMap.from_bytes(first.voxel_map.to_bytes()))
     _load_trainer_state(second, state)
+    for trainer in (first, second):
+        trainer.step(**_frame(0.05))
     assert torch.equal(first.field.color_grid.table, second.field.color_grid.table)
-    a, b = first.grid_optimizer, second.grid_optimizer
-    assert torch.equal(a.steps, b.steps) and int(a.steps.sum()) > 0
-    assert torch.equal(a.exp_avg[0], b.exp_avg[0]) and torch.equal(a.exp_avg_sq[0], b.exp_avg_sq[0])
-    second.step(**_frame(0.05))  # and it goes on training
-    assert bool(torch.isfinite(second.field.color_grid.table).all())
-    assert int(b.steps.sum()) > int(a.steps.sum())
+    assert torch.equal(first.grid_optimizer.steps, second.grid_optimizer.steps)
+    assert torch.equal(first.grid_optimizer.exp_avg_sq[0], second.grid_optimizer.exp_avg_sq[0])
+    for a, b in zip(first.field.parameters(), second.field.parameters(), strict=True):
+        assert torch.equal(a, b)
     plain = _grid_trainer(levels=0)
     plain.step(**_frame(0.0))
-    mixed = _trainer_state(plain) | {"field": _grid_trainer().field.state_dict()}
+    mixed = saved(plain) | {"field": _grid_trainer().field.state_dict()}
     with pytest.raises(ValueError, match="color grid"):
         # a run saved without a grid does not load into a config with one
         _load_trainer_state(_grid_trainer(), mixed)
