@@ -359,3 +359,17 @@ def test_background_perception_gives_the_same_map() -> None:
         maps.append((centers[order], feats[order], observed[order]))
     for a, b in zip(*maps, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_backend_options_of_another_backend_give_a_clear_error() -> None:
+    # the cpu preset's MobileSAM options stay behind when only the segmenter name is changed
+    config = MapperConfig.preset("cpu")
+    config.perception.segmenter = "gt"
+    with pytest.raises(ValueError, match=r"perception\.segmenter_options: \['device', 'points_per_side'\]"):
+        Mapper(config)
+    config = MapperConfig.preset("cpu")
+    config.perception.segmenter = "gt"
+    config.perception.segmenter_options = {}
+    config.perception.embedder_options = {"no_such_option": 1}
+    with pytest.raises(ValueError, match=r"perception\.embedder_options: \['no_such_option'\]"):
+        Mapper(config)

@@ -105,11 +105,25 @@ class Mapper:
         if segmenter is None:
             from o2vmap.perception import make_segmenter
 
-            segmenter = make_segmenter(pc.segmenter, **pc.segmenter_options)
+            try:
+                segmenter = make_segmenter(pc.segmenter, **pc.segmenter_options)
+            except TypeError as exc:  # options of another backend (e.g. a preset's, after --set segmenter=...)
+                raise ValueError(
+                    f"perception.segmenter_options: {sorted(pc.segmenter_options)} do not fit the "
+                    f"{pc.segmenter!r} segmenter ({exc}); set perception.segmenter_options to its own options "
+                    "(e.g. {})"
+                ) from exc
         if embedder is None:
             from o2vmap.perception import make_embedder
 
-            embedder = make_embedder(pc.embedder, **pc.embedder_options)
+            try:
+                embedder = make_embedder(pc.embedder, **pc.embedder_options)
+            except TypeError as exc:
+                raise ValueError(
+                    f"perception.embedder_options: {sorted(pc.embedder_options)} do not fit the "
+                    f"{pc.embedder!r} embedder ({exc}); set perception.embedder_options to its own options "
+                    "(e.g. {})"
+                ) from exc
         self.segmenter = segmenter
         self.embedder = embedder
         self.classes = {int(k): str(v) for k, v in (classes or {}).items()}
