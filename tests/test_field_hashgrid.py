@@ -9,8 +9,8 @@ import torch
 from o2vmap import _core
 from o2vmap.field import hashgrid
 from o2vmap.field.config import ColorGridConfig, FieldConfig
-from o2vmap.field.hashgrid import ColorHashGrid, GridCorners, grid_row_sum
-from o2vmap.field.rows import RowAdam, touched_rows
+from o2vmap.field.hashgrid import ColorHashGrid, grid_row_sum
+from o2vmap.field.rows import RowAdam
 
 
 def _points(n: int = 500, seed: int = 0) -> torch.Tensor:
@@ -18,20 +18,16 @@ def _points(n: int = 500, seed: int = 0) -> torch.Tensor:
     return (torch.rand(n, 3, generator=gen) * 4.0 - 2.0).to(torch.float32)
 
 
-def _torch_corners(grid: ColorHashGrid, points: torch.Tensor) -> GridCorners:
-    """The reference path of :meth:`ColorHashGrid.lookup` (torch corners + renumbering)."""
-    rows, weights = grid.corners(points)
-    uniq, local = touched_rows(rows.reshape(rows.shape[0], -1), int(grid.table.shape[0]))
-    return GridCorners(uniq, local.reshape(rows.shape), weights)
-
-
-def test_core_corners_equal_the_torch_reference() -> None:
+def test_core_corners_equal_the_torch_reference(monkeypatch: pytest.MonkeyPatch) -> None:
     grid = ColorHashGrid(ColorGridConfig(levels=3, cell=0.08, table_size=2**10))
     pts = _points()
     fast = grid.lookup(pts)
-    ref = _torch_corners(grid, pts)
-    # the same table row at every (point, level, corner), the same weights
+    monkeypatch.setattr(hashgrid, "_core_hash", None)  # the torch path (other devices)
+    ref = grid.lookup(pts)
+    # the same table row at every (point, level, corner), the same weights; the torch rows come from
+    # ColorHashGrid.corners, the plain per-corner formula
     assert torch.equal(fast.rows[fast.local], ref.rows[ref.local])
+    assert torch.equal(ref.rows[ref.local], grid.corners(pts)[0])
     torch.testing.assert_close(fast.weights, ref.weights, atol=1e-6, rtol=0)
     assert torch.equal(fast.rows, torch.unique(fast.rows))  # distinct and ascending
     assert fast.local.shape == (500, 3, 8)

@@ -115,6 +115,12 @@ def test_row_adam_grows_with_the_tables():
         RowAdam(lr=0.0)
     with pytest.raises(ValueError, match="grads"):
         opt.step([bigger], torch.tensor([1]), [])
+    for fast in (True, False):  # a wrongly shaped gradient is refused before any step count moves
+        other = RowAdam(lr=0.1, fast=fast)
+        other.step([bigger], torch.tensor([1]), [torch.ones(1, 2)])
+        with pytest.raises(ValueError, match="grads: expected shape"):
+            other.step([bigger], torch.tensor([1, 6]), [torch.ones(2, 3)])
+        assert other.steps.tolist() == [0, 1, 0, 0, 0, 0, 0, 0]
 
 
 @pytest.mark.parametrize("skips", [(2,), (), (1, 3)])

@@ -204,6 +204,9 @@ class RowAdam:
         self._ensure(params)
         if rows.numel() == 0:
             return
+        for p, g in zip(params, grads, strict=True):
+            if g.shape != (rows.shape[0], p.shape[1]):
+                raise ValueError(f"grads: expected shape {(rows.shape[0], p.shape[1])}, got {tuple(g.shape)}")
         if self._core_step(params, rows, grads):
             return
         b1, b2 = self.betas
@@ -213,8 +216,6 @@ class RowAdam:
         bc1 = (1.0 - b1**sf).to(params[0].dtype)[:, None]
         bc2_sqrt = (1.0 - b2**sf).sqrt().to(params[0].dtype)[:, None]
         for p, g, m_all, v_all in zip(params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
-            if g.shape != (rows.shape[0], p.shape[1]):
-                raise ValueError(f"grads: expected shape {(rows.shape[0], p.shape[1])}, got {tuple(g.shape)}")
             m = m_all[rows].lerp_(g, 1.0 - b1)
             v = v_all[rows].mul_(b2).addcmul_(g, g, value=1.0 - b2)
             m_all[rows] = m
@@ -231,9 +232,6 @@ class RowAdam:
             return False
         if any(not t.is_contiguous() for t in [*params, *self.exp_avg, *self.exp_avg_sq, self.steps]):
             return False
-        for p, g in zip(params, grads, strict=True):
-            if g.shape != (rows.shape[0], p.shape[1]):
-                raise ValueError(f"grads: expected shape {(rows.shape[0], p.shape[1])}, got {tuple(g.shape)}")
         rows_np = np.ascontiguousarray(rows.to(torch.int64).numpy())
         b1, b2 = self.betas
         for i, (p, g, m, v) in enumerate(zip(params, grads, self.exp_avg, self.exp_avg_sq, strict=True)):
