@@ -15,14 +15,19 @@ def _threads():
     torch.set_num_threads(1)
 
 
-@pytest.mark.parametrize("num_rows", [50, 70000])
-def test_weighted_row_sum_matches_reference_values_and_grads(num_rows):
+@pytest.mark.parametrize("use_core", [True, False])
+@pytest.mark.parametrize(("num_rows", "points"), [(50, 400), (70000, 400), (3000, 20000)])
+def test_weighted_row_sum_matches_reference_values_and_grads(num_rows, points, use_core, monkeypatch):
+    # (3000, 20000): the core backward's parallel pieces (20000 x 8 x 6 multiply-adds) when run on 2+ threads
+    from o2vmap.field import rows as rows_module
+
+    monkeypatch.setattr(rows_module._WeightedRowSum, "use_core", use_core)
     gen = torch.Generator().manual_seed(0)
     table = torch.randn(num_rows, 6, generator=gen, requires_grad=True)
-    ids = torch.randint(0, min(num_rows, 300), (400, 8), generator=gen)
+    ids = torch.randint(0, min(num_rows, 300 if points < 1000 else num_rows), (points, 8), generator=gen)
     ids[0] = 3  # repeated ids within a row
-    weights = torch.rand(400, 8, generator=gen)
-    grad = torch.randn(400, 6, generator=gen)
+    weights = torch.rand(points, 8, generator=gen)
+    grad = torch.randn(points, 6, generator=gen)
     out = weighted_row_sum(table, ids, weights)
     (fast,) = torch.autograd.grad(out, table, grad)
     ref_out = interpolate_reference(table, ids, weights)

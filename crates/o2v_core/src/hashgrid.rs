@@ -12,6 +12,7 @@
 
 use crate::error::{O2vError, Result};
 use glam::Vec3;
+use rayon::prelude::*;
 
 /// Per-axis multipliers of the spatial hash (Instant-NGP's primes).
 pub const HASH_PRIMES: [i64; 3] = [1, 2_654_435_761, 805_459_861];
@@ -165,7 +166,47 @@ pub fn scatter_weighted_rows(
             format!("row {bad} is out of range for {num_rows} rows"),
         ));
     }
-    let mut out = vec![0f32; num_rows * features];
+    let cells = grad.len() / features;
+    let pieces = rayon::current_num_threads().max(1);
+    if pieces == 1 || cells * 8 * features < PARALLEL_SCATTER_WORK {
+        let mut out = vec![0f32; num_rows * features];
+        scatter_cells(&mut out, local, weights, grad, features);
+        return Ok(out);
+    }
+    // parallel: each piece of cells sums into its own buffer, the buffers are added in piece order (the result
+    // depends on the thread count only through that fixed split, not on scheduling)
+    let per = cells.div_ceil(pieces);
+    let mut buffers: Vec<Vec<f32>> = (0..cells.div_ceil(per))
+        .into_par_iter()
+        .map(|i| {
+            let (c0, c1) = (i * per, ((i + 1) * per).min(cells));
+            let mut out = vec![0f32; num_rows * features];
+            scatter_cells(
+                &mut out,
+                &local[c0 * 8..c1 * 8],
+                &weights[c0 * 8..c1 * 8],
+                &grad[c0 * features..c1 * features],
+                features,
+            );
+            out
+        })
+        .collect();
+    let mut out = buffers.remove(0);
+    out.par_chunks_mut(features * 1024).enumerate().for_each(|(i, dst)| {
+        for b in &buffers {
+            for (d, s) in dst.iter_mut().zip(&b[i * features * 1024..]) {
+                *d += s;
+            }
+        }
+    });
+    Ok(out)
+}
+
+/// Multiply-adds (corners x features) at or above which [`scatter_weighted_rows`] runs in parallel pieces.
+const PARALLEL_SCATTER_WORK: usize = 1 << 20;
+
+/// The sequential scatter of [`scatter_weighted_rows`] into `out`.
+fn scatter_cells(out: &mut [f32], local: &[u32], weights: &[f32], grad: &[f32], features: usize) {
     for (cell, g) in grad.chunks_exact(features).enumerate() {
         let base = cell * 8;
         for k in base..base + 8 {
@@ -176,7 +217,6 @@ pub fn scatter_weighted_rows(
             }
         }
     }
-    Ok(out)
 }
 
 #[cfg(test)]
@@ -241,6 +281,32 @@ mod tests {
         }
         for (r, want) in rec.iter().zip([0.37, -0.81, 1.13]) {
             assert!((r - want).abs() < 1e-5, "{r} vs {want}");
+        }
+    }
+
+    #[test]
+    fn parallel_scatter_equals_a_plain_f64_sum() {
+        // above the parallel threshold, on 1 and on 3 threads, against the formula summed in f64
+        let (cells, features, num_rows) = (9000usize, 16usize, 700usize);
+        let local: Vec<u32> = (0..cells * 8).map(|i| ((i * 7919 + i / 8) % num_rows) as u32).collect();
+        let weights: Vec<f32> = (0..cells * 8).map(|i| ((i * 31) % 17) as f32 / 17.0).collect();
+        let grad: Vec<f32> = (0..cells * features).map(|i| ((i * 13) % 11) as f32 - 5.0).collect();
+        assert!(cells * 8 * features >= PARALLEL_SCATTER_WORK);
+        let mut want = vec![0f64; num_rows * features];
+        for i in 0..cells * 8 {
+            for f in 0..features {
+                want[local[i] as usize * features + f] += weights[i] as f64 * grad[i / 8 * features + f] as f64;
+            }
+        }
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let got = pool.install(|| scatter_weighted_rows(&local, &weights, &grad, num_rows, features).unwrap());
+            for (g, w) in got.iter().zip(&want) {
+                assert!(
+                    (*g as f64 - w).abs() <= 1e-3 * (1.0 + w.abs()),
+                    "{threads} threads: {g} vs {w}"
+                );
+            }
         }
     }
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from o2vmap.field.config import DecoderConfig
+from o2vmap.field.fused_mlp import fused_mlp
 
 
 class MLPDecoder(torch.nn.Module):
@@ -46,10 +47,11 @@ class MLPDecoder(torch.nn.Module):
         return self.output(h)
 
     def forward_parts(self, feature: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward` of ``cat([feature, encoding])`` without concatenating.
+        """:meth:`forward` of ``cat([feature, encoding])`` without concatenating, in one autograd node.
 
-        The input and skip layers apply their weight's column blocks to each part separately, so no
-        ``(P, in_dim)`` copies are made and no gradient is computed for ``encoding`` (a fixed function of p).
+        The input and skip layers apply their weight's column blocks to each part, accumulated in one buffer
+        (:func:`o2vmap.field.fused_mlp.fused_mlp`, a hand-written backward); no ``(P, in_dim)`` copies are made
+        and no gradient is computed for ``encoding`` (a fixed function of p).
 
         Args:
             feature: ``(P, F)`` interpolated feature (differentiated).
@@ -58,22 +60,21 @@ class MLPDecoder(torch.nn.Module):
         Returns:
             ``(P, out_dim)`` logits, equal to ``forward(cat([feature, encoding], -1))``.
         """
-        nf = feature.shape[1]
-        enc = encoding.detach()
-        h = feature
-        for i, layer in enumerate(self.layers):
-            w = layer.weight
-            if i == 0 or i in self.skips:
-                lead = 0 if i == 0 else h.shape[1]
-                out = torch.nn.functional.linear(feature, w[:, lead : lead + nf], layer.bias)
-                if enc.shape[1]:
-                    out = out + torch.nn.functional.linear(enc, w[:, lead + nf :])
-                if i:
-                    out = out + torch.nn.functional.linear(h, w[:, :lead])
-                h = torch.relu_(out)
-            else:
-                h = torch.relu_(layer(h))
-        return self.output(h)
+        expected = self.layers[0].weight.shape[1]
+        if (
+            feature.ndim != 2
+            or encoding.ndim != 2
+            or feature.shape[0] != encoding.shape[0]
+            or feature.shape[1] + encoding.shape[1] != expected
+        ):
+            raise ValueError(
+                f"feature, encoding: expected (P, F) and (P, {expected} - F), got {tuple(feature.shape)} and "
+                f"{tuple(encoding.shape)}"
+            )
+        layers = [*self.layers, self.output]
+        return fused_mlp(
+            feature, encoding, [layer.weight for layer in layers], [layer.bias for layer in layers], self.skips
+        )
 
 
 class OccupancyDecoder(MLPDecoder):

@@ -120,13 +120,13 @@ class NeuralField(torch.nn.Module):
                 ray weight is negligible).
         """
         col = enc.color.new_zeros(enc.num_points, 3)
-        idx, cf, pe, pts = enc.index, enc.color, enc.encoding, enc.points
-        if self.config.decoder.color_uses_geometry:
-            cf = torch.cat([cf, enc.geometry], dim=-1)
-        if subset is not None:
-            idx, cf, pe, pts = idx[subset], cf[subset], pe[subset], pts[subset]
+        idx, cf, geo, pe, pts = enc.index, enc.color, enc.geometry, enc.encoding, enc.points
+        if subset is not None:  # select before concatenating: no full-size copy
+            idx, cf, geo, pe, pts = idx[subset], cf[subset], geo[subset], pe[subset], pts[subset]
         if idx.numel() == 0:
             return col
+        if self.config.decoder.color_uses_geometry:
+            cf = torch.cat([cf, geo], dim=-1)
         if self.color_grid is not None:
             corners = self.color_grid.lookup(pts)
             gathered = self.color_grid.gather(corners) if enc.track_grid else None

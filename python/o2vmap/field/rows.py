@@ -14,10 +14,11 @@ from typing import Any
 import numpy as np
 import torch
 
-try:  # the core's fast path of RowAdam.step (CPU, float32); the torch code of RowAdam is its reference
+try:  # the core's fast paths (CPU, float32): RowAdam.step and the row sums' backward; torch code is their reference
     from o2vmap._core import row_adam_step as _core_row_adam
-except ImportError:  # an extension built before it existed
-    _core_row_adam = None
+    from o2vmap._core import scatter_weighted_rows as _core_scatter
+except ImportError:  # an extension built before they existed
+    _core_row_adam = _core_scatter = None
 
 
 def _group_by_row(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,11 +38,15 @@ def _group_by_row(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch
 class _WeightedRowSum(torch.autograd.Function):
     """``out[p] = sum_k weights[p, k] * table[ids[p, k]]``.
 
-    Forward and backward are both ``embedding_bag`` sums: the backward groups the (point, corner) pairs by
-    row (a radix sort of the ids) and sums ``weights * grad`` of each row's points, which is several times
-    cheaper than ``embedding_bag``'s own backward (a comparison sort plus dense accumulation) or
-    ``index_add_``.
+    The forward is an ``embedding_bag`` sum. The backward, for CPU float32 with 8 rows per point, is the core's
+    ``scatter_weighted_rows`` (one pass adding ``weights * grad`` into each row, in parallel pieces); otherwise
+    it groups the (point, corner) pairs by row (a radix sort of the ids) and sums ``weights * grad`` of each
+    row's points with ``embedding_bag``, several times cheaper than ``embedding_bag``'s own backward (a
+    comparison sort plus dense accumulation) or ``index_add_``.
     """
+
+    use_core = True
+    """Class switch of the core backward (tests set it False to compare with the torch path)."""
 
     @staticmethod
     def forward(ctx: object, table: torch.Tensor, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -56,10 +61,26 @@ class _WeightedRowSum(torch.autograd.Function):
         if not ctx.needs_input_grad[0]:
             return None, None, None
         ids, weights = ctx.saved_tensors
+        g = grad.contiguous()
+        if (
+            _WeightedRowSum.use_core
+            and _core_scatter is not None
+            and g.device.type == "cpu"
+            and g.dtype == torch.float32
+            and ids.shape[1] == 8
+        ):
+            p = ids.shape[0]
+            out = _core_scatter(
+                ids.contiguous().numpy().reshape(p, 1, 8),
+                weights.contiguous().numpy().reshape(p, 1, 8),
+                g.numpy().reshape(p, 1, -1),
+                ctx.num_rows,
+            )
+            return torch.from_numpy(out), None, None
         order, offsets = _group_by_row(ids, ctx.num_rows)
         out = torch.nn.functional.embedding_bag(
             order // ids.shape[1],
-            grad.contiguous(),
+            g,
             offsets=offsets,
             per_sample_weights=weights.reshape(-1)[order],
             mode="sum",

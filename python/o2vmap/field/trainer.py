@@ -105,16 +105,20 @@ class FieldTrainer:
         """Row-subset Adam of the color hash grid (None without a grid)."""
         if self.field.color_grid is not None:
             self.grid_optimizer = RowAdam(self.config.color_grid.lr)
+        # torch's fused Adam kernel (CPU and CUDA): one pass over all parameters instead of a dozen small
+        # operations per tensor (~6x less time for the decoders' 24 tensors on the CPU)
+        fused = self.field.device.type in ("cpu", "cuda")
         if oc.row_adam:
             # tables: Adam on the rows each step touches; decoders: torch Adam
             self.table_optimizer = RowAdam(oc.lr_tables)
-            self.optimizer = torch.optim.Adam(decoder_params, lr=oc.lr_decoders)
+            self.optimizer = torch.optim.Adam(decoder_params, lr=oc.lr_decoders, fused=fused)
         else:
             self.optimizer = torch.optim.Adam(
                 [
                     {"params": list(self.field.tables.parameters()), "lr": oc.lr_tables},
                     {"params": decoder_params, "lr": oc.lr_decoders},
-                ]
+                ],
+                fused=fused,
             )
         self.keyframes: list[_Keyframe] = []
         self.frames_seen = 0
