@@ -143,6 +143,7 @@ fn step_rows(
 ) -> Result<()> {
     let w = table.width;
     let (b1, b2) = (f64::from(p.beta1), f64::from(p.beta2));
+    let (one_minus_b1, one_minus_b2) = (1.0 - p.beta1, 1.0 - p.beta2);
     // bias corrections of the last step count seen (neighbouring rows mostly share one)
     let mut cached: (i64, f32, f32) = (0, 0.0, 0.0);
     for (k, &r) in rows.iter().enumerate() {
@@ -166,10 +167,11 @@ fn step_rows(
         let x = &mut table.values[r * w..][..w];
         let m = &mut table.exp_avg[r * w..][..w];
         let v = &mut table.exp_avg_sq[r * w..][..w];
-        for j in 0..w {
-            m[j] += (1.0 - p.beta1) * (g[j] - m[j]);
-            v[j] = p.beta2 * v[j] + (1.0 - p.beta2) * g[j] * g[j];
-            x[j] -= step * m[j] / (v[j].sqrt() / bc2_sqrt + p.eps);
+        // zipped slices: no bounds checks in the loop, so it vectorises
+        for (((x, m), v), &g) in x.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            *m += one_minus_b1 * (g - *m);
+            *v = p.beta2 * *v + one_minus_b2 * g * g;
+            *x -= step * *m / (v.sqrt() / bc2_sqrt + p.eps);
         }
     }
     Ok(())

@@ -94,14 +94,14 @@ class NeuralField(torch.nn.Module):
         self.sync_tables()
         ids, weights, valid = self.lookup(points)
         idx = torch.nonzero(valid, as_tuple=True)[0]
-        ids, weights = ids[idx], weights[idx]
+        ids, weights = ids.index_select(0, idx), weights.index_select(0, idx)
         rows = None
         if track_rows:
             rows = self.tables.gather(ids)
             geo, colf = self.tables.interpolate_rows(rows, weights)
         else:
             geo, colf = self.tables.interpolate(ids, weights)
-        pts = points[idx]
+        pts = points.index_select(0, idx)
         return EncodedPoints(n, idx, geo, colf, self.encoding(pts), rows, pts, track_grid)
 
     def decode_occupancy(self, enc: EncodedPoints) -> torch.Tensor:
@@ -109,7 +109,7 @@ class NeuralField(torch.nn.Module):
         occ = enc.geometry.new_zeros(enc.num_points)
         if enc.index.numel() == 0:
             return occ
-        return occ.index_put((enc.index,), self.occupancy.decode(enc.geometry, enc.encoding))
+        return occ.index_copy(0, enc.index, self.occupancy.decode(enc.geometry, enc.encoding))
 
     def decode_color(self, enc: EncodedPoints, subset: torch.Tensor | None = None) -> torch.Tensor:
         """Color ``(P, 3)`` in [0, 1] of encoded points (0 outside allocated voxels or outside ``subset``).
@@ -122,7 +122,8 @@ class NeuralField(torch.nn.Module):
         col = enc.color.new_zeros(enc.num_points, 3)
         idx, cf, geo, pe, pts = enc.index, enc.color, enc.geometry, enc.encoding, enc.points
         if subset is not None:  # select before concatenating: no full-size copy
-            idx, cf, geo, pe, pts = idx[subset], cf[subset], geo[subset], pe[subset], pts[subset]
+            keep = torch.nonzero(subset, as_tuple=True)[0]
+            idx, cf, geo, pe, pts = (x.index_select(0, keep) for x in (idx, cf, geo, pe, pts))
         if idx.numel() == 0:
             return col
         if self.config.decoder.color_uses_geometry:
@@ -132,7 +133,7 @@ class NeuralField(torch.nn.Module):
             gathered = self.color_grid.gather(corners) if enc.track_grid else None
             enc.grid_rows = gathered
             cf = torch.cat([cf, self.color_grid.interpolate(corners, gathered)], dim=-1)
-        return col.index_put((idx,), self.color.decode(cf, pe))
+        return col.index_copy(0, idx, self.color.decode(cf, pe))
 
     def forward(self, points: torch.Tensor, need_color: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupancy ``(P,)`` and color ``(P, 3)`` at ``(P, 3)`` world points, in one batched pass.

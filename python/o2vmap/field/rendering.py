@@ -91,19 +91,18 @@ def render_samples(
             f"{tuple(origins.shape)}, {tuple(directions.shape)}, {tuple(valid.shape)}"
         )
     idx = torch.nonzero(valid.reshape(-1), as_tuple=True)[0]
-    pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3)[idx]
+    pts = (origins[:, None, :] + t[..., None] * directions[:, None, :]).reshape(-1, 3).index_select(0, idx)
     enc = field.encode(pts, track_rows=track_rows, track_grid=track_grid)
     occ_v = field.decode_occupancy(enc)
-    occ = t.new_zeros(r * s).index_put((idx,), occ_v).reshape(r, s)
+    occ = t.new_zeros(r * s).index_copy(0, idx, occ_v).reshape(r, s)
     w = ray_weights(occ)
     col_v = t.new_zeros(idx.numel(), 3)
     if need_color:
         subset = None
         if color_min_weight > 0:
-            w_valid = w.detach().reshape(-1)[idx]
-            subset = w_valid[enc.index] > color_min_weight
+            subset = w.detach().reshape(-1).index_select(0, idx).index_select(0, enc.index) > color_min_weight
         col_v = field.decode_color(enc, subset)
-    col = t.new_zeros(r * s, 3).index_put((idx,), col_v).reshape(r, s, 3)
+    col = t.new_zeros(r * s, 3).index_copy(0, idx, col_v).reshape(r, s, 3)
     return RayRender(
         depth=(w * t).sum(dim=1),
         color=(w[..., None] * col).sum(dim=1),

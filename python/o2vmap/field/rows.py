@@ -121,7 +121,7 @@ def touched_rows(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch.
     rows = torch.nonzero(mark, as_tuple=True)[0]
     remap = torch.empty(num_rows, dtype=torch.long, device=ids.device)
     remap[rows] = torch.arange(rows.numel(), device=ids.device)
-    return rows, remap[ids]
+    return rows, remap.index_select(0, ids.reshape(-1)).reshape(ids.shape)
 
 
 class RowAdam:

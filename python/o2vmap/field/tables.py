@@ -136,7 +136,8 @@ class CornerTables(torch.nn.Module):
                 f"corner_ids: id {int(ids.max())} is beyond the table capacity {self.capacity}  (call grow first)"
             )
         rows, local = touched_rows(ids, self.capacity)
-        leaf = torch.cat([self.geometry.detach()[rows], self.color.detach()[rows]], dim=1).requires_grad_(True)
+        geo, col = self.geometry.detach().index_select(0, rows), self.color.detach().index_select(0, rows)
+        leaf = torch.cat([geo, col], dim=1).requires_grad_(True)
         return TableRows(rows, local, leaf)
 
     def interpolate_rows(self, table_rows: TableRows, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
