@@ -16,9 +16,9 @@ def _threads():
 
 
 @pytest.mark.parametrize("use_core", [True, False])
-@pytest.mark.parametrize(("num_rows", "points"), [(50, 400), (70000, 400), (3000, 20000)])
+@pytest.mark.parametrize(("num_rows", "points"), [(50, 400), (70000, 400), (3000, 24000)])
 def test_weighted_row_sum_matches_reference_values_and_grads(num_rows, points, use_core, monkeypatch):
-    # (3000, 20000): the core backward's parallel pieces (20000 x 8 x 6 multiply-adds) when run on 2+ threads
+    # (3000, 24000): the core backward runs in parallel pieces (24000 x 8 x 6 >= 2^20 multiply-adds) on 2+ threads
     from o2vmap.field import rows as rows_module
 
     monkeypatch.setattr(rows_module._WeightedRowSum, "use_core", use_core)

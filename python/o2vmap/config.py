@@ -265,6 +265,7 @@ def _cpu_preset() -> MapperConfig:
     fc.sampling.num_rays = 512
     fc.optim.iters_per_frame = 3
     fc.optim.first_frame_iters = 30
+    fc.color_grid.levels = 0  # perception shares the 2 cores: the grid's ~25% per step does not fit the frame rate
     fc.render.n_coarse = 24
     return MapperConfig(
         core=CoreConfig(feature_precision="f16"),
@@ -286,6 +287,8 @@ def _paper_preset() -> MapperConfig:
     fc = MapperFieldConfig(device="cuda")
     fc.sampling.num_rays = 4096
     fc.optim.iters_per_frame = 20
+    fc.optim.first_frame_iters = 30
+    fc.color_grid.levels = 0  # the paper's field: corner features only
     return MapperConfig(
         core=CoreConfig(voxel_size=0.16, max_depth=1, num_scales=3, feature_precision="f32"),
         field=fc,

@@ -16,8 +16,10 @@ integrated from
   the same mapped frames, its marching-cubes mesh ray cast at the same pixels;
 - ``mapping_fps``: mapped frames / seconds inside ``FieldTrainer.step`` (frame decoding excluded);
   ``iters_per_s``: Adam steps / the same seconds;
-- ``mapping_fps_cpu``, ``iters_per_s_cpu``: the same per second of this process's CPU time (what the rates
-  would be on an unshared core; wall-clock rates on a shared machine depend on the other load);
+- ``threads``: torch and core threads (``--threads``; by default every core the process may run on);
+- ``mapping_fps_cpu``, ``iters_per_s_cpu``: the same per second of this process's CPU time summed over its
+  threads (with one thread: the rates on an unshared core; wall-clock rates on a shared machine depend on the
+  other load);
 - ``depth_l1_both_m``, ``tsdf_depth_l1_both_m``: depth L1 of field and TSDF on the pixels where both render a
   surface (with the TSDF peer only).
 
@@ -66,7 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a field setting, dotted below FieldConfig (e.g. --set color_grid.levels=3); repeatable",
     )
-    parser.add_argument("--threads", type=int, default=1, help="torch and core threads (1: the machine is shared)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch and core threads (default: every core this process may run on; the field runs alone here)",
+    )
     parser.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF peer")
     parser.add_argument(
         "--no-register-color",
@@ -205,8 +212,11 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--data: 7-Scenes folder not found at {root} (set O2V_DATA)")
     if args.stride < 1 or args.frames < 1 or args.eval_scale < 1:
         raise ValueError("--stride, --frames, --eval-scale: expected positive integers")
-    torch.set_num_threads(max(1, args.threads))
-    _core.set_num_threads(max(1, args.threads))
+    threads = len(os.sched_getaffinity(0)) if args.threads is None else args.threads
+    if threads < 1:
+        raise ValueError(f"--threads: expected a positive integer, got {threads}")
+    torch.set_num_threads(threads)
+    _core.set_num_threads(threads)
     cfg = field_config(args.device, args.overrides)
     if args.iters is not None:
         cfg.optim.iters_per_frame = args.iters
@@ -256,14 +266,15 @@ def run(args: argparse.Namespace) -> int:
         "tsdf_depth_l1_m": None,
         "frames": len(mapped),
         "color_registered": register,
+        "threads": threads,
         "mapping_fps_cpu": len(mapped) / step_cpu,
         "iters_per_s_cpu": iters / step_cpu,
     }
     print(
         f"field: {vmap.num_base_voxels} voxels, {vmap.num_corners} corners, stream wall {wall:.1f} s, "
         f"render {render_s / len(held):.2f} s/view at {640 // s}x{480 // s}, coverage {np.mean(covs):.3f}; "
-        f"step CPU time {step_cpu:.1f} s for {step_seconds:.1f} s wall (single-thread, unloaded-equivalent "
-        f"{len(mapped) / step_cpu:.2f} mapped FPS, {iters / step_cpu:.1f} iters/s)",
+        f"step CPU time {step_cpu:.1f} s for {step_seconds:.1f} s wall on {threads} thread(s) "
+        f"({len(mapped) / step_cpu:.2f} mapped frames, {iters / step_cpu:.1f} iters per CPU second)",
         file=sys.stderr,
     )
     if not args.no_tsdf:

@@ -1,18 +1,21 @@
 """Settings of the neural implicit field: tables, encoding, decoders, sampling, optimisation, meshing.
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
-``iters_per_frame = 6`` Adam steps (30 on the first frame) of ``num_rays = 1024`` rays with 12 stratified +
+``iters_per_frame = 5`` Adam steps (15 on the first frame) of ``num_rays = 1024`` rays with 12 stratified +
 8 near-surface samples each; the tables are stepped by a row-subset Adam (only the corners a step touches, lr 0.1),
-the decoders by Adam (lr 0.01); the color decoder also reads phi_d. Held-out views render in two passes (32 coarse
-samples, then the training sample distribution around the coarse depth) and are normalised by the accumulated
-weight. ``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110)
-measured on an Intel 2-core development machine with one torch thread 2.32 mapped frames per second and
-19.6 dB held-out PSNR; on an AMD EPYC (Zen 3) 2-core machine 1.6 frames per second with one thread and
-1.9-2.4 with two, 19.4 / 18.9 / 20.1 dB for seeds 0 / 1 / 2.
-The color hash grid (``color_grid``, off by default) adds finer color: ``levels = 2`` (with the default
-``cell = 0.04, features = 8``: 4 and 2 cm cells) raised the held-out PSNR of that benchmark to 20.4 / 20.2 / 20.3 dB
-(seeds 0 / 1 / 2) and cost ~30% of the mapping rate on the AMD machine (1.3-1.6 frames per second with two
-threads).
+the decoders by Adam (lr 0.01); the color decoder reads phi_c, phi_d, the encoding and a 2-level color hash grid
+(``color_grid``: 4 and 2 cm cells, 8 features each, stepped by the row-subset Adam at lr 0.02). Held-out views
+render in two passes (32 coarse samples, then the training sample distribution around the coarse depth) and are
+normalised by the accumulated weight.
+``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110, both cores)
+on an AMD EPYC (Zen 3) 2-core machine, seeds 0-4 (held-out PSNR is deterministic per seed and thread count and
+varies by ~0.3 dB between seeds; frame rates vary with the host's load):
+
+- this preset: 19.95 / 19.67 / 19.71 / 19.73 / 19.71 dB (mean 19.75), 1.90-2.19 mapped frames per second;
+- with 6 steps per frame (30 on the first): 20.43 / 19.74 / 20.54 / 19.96 / 19.99 dB (mean 20.13), 1.63-1.79;
+- without the grid, 6 steps (30 on the first): 18.84 / 19.03 / 19.65 / 19.24 / 18.80 dB (mean 19.11), 1.80-2.14.
+
+The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid.
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
@@ -52,7 +55,7 @@ class EncodingConfig:
 class ColorGridConfig:
     """Optional multi-resolution hash grid of color features finer than the voxel corners (f_c reads both)."""
 
-    levels: int = 0
+    levels: int = 2
     """Number of resolutions (0: no grid, f_c reads the corner features and the encoding only)."""
     cell: float = 0.04
     """Cell edge (meters) of the coarsest level (the corner features already hold 16 / 8 cm detail)."""
@@ -141,9 +144,9 @@ class RenderConfig:
 class OptimConfig:
     """Online optimisation."""
 
-    iters_per_frame: int = 6
+    iters_per_frame: int = 5
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
-    first_frame_iters: int = 30
+    first_frame_iters: int = 15
     """Adam steps on the very first frame (the map starts empty)."""
     lr_tables: float = 0.1
     """Learning rate of the corner feature tables."""
