@@ -168,7 +168,9 @@ pub fn scatter_weighted_rows(
     }
     let cells = grad.len() / features;
     let pieces = rayon::current_num_threads().max(1);
-    if pieces == 1 || cells * 8 * features < PARALLEL_SCATTER_WORK {
+    // parallel only for enough work, and when a private buffer per piece is no larger than the work itself (a
+    // scatter into a whole large table stays sequential: one output, no copies to add up)
+    if pieces == 1 || cells * 8 * features < PARALLEL_SCATTER_WORK || num_rows > cells * 8 {
         let mut out = vec![0f32; num_rows * features];
         scatter_cells(&mut out, local, weights, grad, features);
         return Ok(out);
@@ -291,7 +293,10 @@ mod tests {
         let local: Vec<u32> = (0..cells * 8).map(|i| ((i * 7919 + i / 8) % num_rows) as u32).collect();
         let weights: Vec<f32> = (0..cells * 8).map(|i| ((i * 31) % 17) as f32 / 17.0).collect();
         let grad: Vec<f32> = (0..cells * features).map(|i| ((i * 13) % 11) as f32 - 5.0).collect();
-        assert!(cells * 8 * features >= PARALLEL_SCATTER_WORK);
+        assert!(
+            cells * 8 * features >= PARALLEL_SCATTER_WORK && num_rows <= cells * 8,
+            "the parallel path"
+        );
         let mut want = vec![0f64; num_rows * features];
         for i in 0..cells * 8 {
             for f in 0..features {

@@ -212,7 +212,12 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--data: 7-Scenes folder not found at {root} (set O2V_DATA)")
     if args.stride < 1 or args.frames < 1 or args.eval_scale < 1:
         raise ValueError("--stride, --frames, --eval-scale: expected positive integers")
-    threads = len(os.sched_getaffinity(0)) if args.threads is None else args.threads
+    if args.threads is not None:
+        threads = args.threads
+    elif hasattr(os, "sched_getaffinity"):  # the cores this process may run on (Linux)
+        threads = len(os.sched_getaffinity(0))
+    else:
+        threads = os.cpu_count() or 1
     if threads < 1:
         raise ValueError(f"--threads: expected a positive integer, got {threads}")
     torch.set_num_threads(threads)
