@@ -8,6 +8,7 @@ import torch
 
 from o2vmap import _core
 from o2vmap.field import hashgrid
+from o2vmap.field import rows as rows_module
 from o2vmap.field.config import ColorGridConfig, FieldConfig
 from o2vmap.field.hashgrid import ColorHashGrid, grid_row_sum
 from o2vmap.field.rows import RowAdam
@@ -77,7 +78,7 @@ def test_torch_backward_path_equals_the_core_scatter(monkeypatch: pytest.MonkeyP
     values = torch.randn(corners.rows.numel(), 4, requires_grad=True)
     g = torch.randn(100, 8)
     (fast,) = torch.autograd.grad(grid_row_sum(values, corners.local, corners.weights), [values], g)
-    monkeypatch.setattr(hashgrid, "_core_scatter", None)  # the index_add path (other devices)
+    monkeypatch.setattr(rows_module, "_core_scatter", None)  # the index_add path (other devices)
     (plain,) = torch.autograd.grad(grid_row_sum(values, corners.local, corners.weights), [values], g)
     torch.testing.assert_close(fast, plain, atol=1e-5, rtol=1e-5)
 

@@ -21,7 +21,8 @@ def test_weighted_row_sum_matches_reference_values_and_grads(num_rows, points, u
     # (3000, 24000): the core backward runs in parallel pieces (24000 x 8 x 6 >= 2^20 multiply-adds) on 2+ threads
     from o2vmap.field import rows as rows_module
 
-    monkeypatch.setattr(rows_module._WeightedRowSum, "use_core", use_core)
+    if not use_core:
+        monkeypatch.setattr(rows_module, "_core_scatter", None)
     gen = torch.Generator().manual_seed(0)
     table = torch.randn(num_rows, 6, generator=gen, requires_grad=True)
     ids = torch.randint(0, min(num_rows, 300 if points < 1000 else num_rows), (points, 8), generator=gen)

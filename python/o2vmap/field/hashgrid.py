@@ -21,14 +21,13 @@ import numpy as np
 import torch
 
 from o2vmap.field.config import ColorGridConfig
-from o2vmap.field.rows import touched_rows
+from o2vmap.field.rows import core_scatter_rows, touched_rows
 from o2vmap.field.tables import TableRows
 
 try:  # the core's fast paths (CPU); the torch code below is the reference and the path on other devices
     from o2vmap._core import hash_grid_corners as _core_hash
-    from o2vmap._core import scatter_weighted_rows as _core_scatter
 except ImportError:  # an extension built before the hash grid existed
-    _core_hash = _core_scatter = None
+    _core_hash = None
 
 HASH_PRIMES = (1, 2654435761, 805459861)
 """Per-axis multipliers of the spatial hash ``(x p0 + y p1 + z p2) mod table_size`` (Instant-NGP's primes; it
@@ -179,11 +178,9 @@ class _GridRowSum(torch.autograd.Function):
         local, weights = ctx.saved_tensors
         p, levels = local.shape[0], local.shape[1]
         g = grad.reshape(p, levels, -1)
-        if g.device.type == "cpu" and _core_scatter is not None and g.dtype == torch.float32:
-            out = _core_scatter(
-                local.numpy(), np.ascontiguousarray(weights.numpy()), np.ascontiguousarray(g.numpy()), ctx.num_rows
-            )
-            return torch.from_numpy(out), None, None
+        out = core_scatter_rows(local, weights, g, ctx.num_rows)
+        if out is not None:
+            return out, None, None
         per_corner = (weights[..., None] * g[:, :, None, :]).reshape(-1, g.shape[2])
         out = g.new_zeros(ctx.num_rows, g.shape[2]).index_add_(0, local.reshape(-1), per_corner)
         return out, None, None

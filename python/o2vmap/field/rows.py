@@ -35,18 +35,38 @@ def _group_by_row(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch
     return order, offsets
 
 
+def core_scatter_rows(
+    local: torch.Tensor, weights: torch.Tensor, grad: torch.Tensor, num_rows: int
+) -> torch.Tensor | None:
+    """The backward of 8-corner weighted row sums in the core, or None where the core does not apply.
+
+    The core's ``scatter_weighted_rows`` (one pass, parallel pieces) serves CPU float32 gradients when the
+    extension has it; other devices and dtypes get None, and the caller runs its torch path (the reference).
+
+    Args:
+        local: ``(P, L, 8)`` int64 row indices in ``[0, num_rows)``.
+        weights: ``(P, L, 8)`` corner weights.
+        grad: ``(P, L, F)`` gradient of each point's per-level feature.
+        num_rows: Rows of the result.
+
+    Returns:
+        ``(num_rows, F)`` with ``out[local[p, l, c]] += weights[p, l, c] * grad[p, l]``, or None.
+    """
+    if _core_scatter is None or grad.device.type != "cpu" or grad.dtype != torch.float32 or local.shape[-1] != 8:
+        return None
+    out = _core_scatter(local.contiguous().numpy(), weights.contiguous().numpy(), grad.contiguous().numpy(), num_rows)
+    return torch.from_numpy(out)
+
+
 class _WeightedRowSum(torch.autograd.Function):
     """``out[p] = sum_k weights[p, k] * table[ids[p, k]]``.
 
-    The forward is an ``embedding_bag`` sum. The backward, for CPU float32 with 8 rows per point, is the core's
-    ``scatter_weighted_rows`` (one pass adding ``weights * grad`` into each row, in parallel pieces); otherwise
+    The forward is an ``embedding_bag`` sum. The backward, for CPU float32 with 8 rows per point, is
+    :func:`core_scatter_rows` (one pass adding ``weights * grad`` into each row, in parallel pieces); otherwise
     it groups the (point, corner) pairs by row (a radix sort of the ids) and sums ``weights * grad`` of each
     row's points with ``embedding_bag``, several times cheaper than ``embedding_bag``'s own backward (a
     comparison sort plus dense accumulation) or ``index_add_``.
     """
-
-    use_core = True
-    """Class switch of the core backward (tests set it False to compare with the torch path)."""
 
     @staticmethod
     def forward(ctx: object, table: torch.Tensor, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -62,21 +82,10 @@ class _WeightedRowSum(torch.autograd.Function):
             return None, None, None
         ids, weights = ctx.saved_tensors
         g = grad.contiguous()
-        if (
-            _WeightedRowSum.use_core
-            and _core_scatter is not None
-            and g.device.type == "cpu"
-            and g.dtype == torch.float32
-            and ids.shape[1] == 8
-        ):
-            p = ids.shape[0]
-            out = _core_scatter(
-                ids.contiguous().numpy().reshape(p, 1, 8),
-                weights.contiguous().numpy().reshape(p, 1, 8),
-                g.numpy().reshape(p, 1, -1),
-                ctx.num_rows,
-            )
-            return torch.from_numpy(out), None, None
+        p = ids.shape[0]
+        out = core_scatter_rows(ids.reshape(p, 1, -1), weights.reshape(p, 1, -1), g.reshape(p, 1, -1), ctx.num_rows)
+        if out is not None:
+            return out, None, None
         order, offsets = _group_by_row(ids, ctx.num_rows)
         out = torch.nn.functional.embedding_bag(
             order // ids.shape[1],
