@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from o2vmap.field import CornerTables, TableConfig
-from o2vmap.field.rows import RowAdam, touched_rows, weighted_row_sum
+from o2vmap.field.rows import RowAdam, select_rows, touched_rows, weighted_row_sum
 from o2vmap.reference.field import interpolate_reference
 
 
@@ -44,6 +44,33 @@ def test_weighted_row_sum_empty_and_shape_errors():
     out.sum().backward()
     with pytest.raises(ValueError, match="ids, weights"):
         weighted_row_sum(table, torch.zeros(2, 8, dtype=torch.long), torch.zeros(2, 4))
+
+
+def test_select_rows_matches_index_select_values_and_grads():
+    gen = torch.Generator().manual_seed(3)
+    base = torch.randn(50, 6, generator=gen)
+    index = torch.randperm(50, generator=gen)[:17]
+    upstream = torch.randn(17, 3, generator=gen)
+    grads = []
+    for select in (select_rows, lambda x, i: x.index_select(0, i)):
+        leaf = base.clone().requires_grad_(True)
+        # a strided view as input, as the interpolated features are
+        out = select(leaf[:, 1:4], index)
+        (out * upstream).sum().backward()
+        grads.append((out.detach(), leaf.grad))
+    assert torch.equal(grads[0][0], grads[1][0])
+    assert torch.equal(grads[0][1], grads[1][1])
+    assert grads[0][1][index, 1:4].abs().sum() > 0
+
+
+def test_select_rows_without_grad_and_bad_index():
+    x = torch.arange(12.0).reshape(6, 2)
+    assert torch.equal(select_rows(x, torch.tensor([4, 1])), x[[4, 1]])
+    with torch.no_grad():
+        y = select_rows(x.clone().requires_grad_(True), torch.tensor([0]))
+    assert not y.requires_grad
+    with pytest.raises(ValueError, match="index"):
+        select_rows(x, torch.tensor([[0, 1]]))
 
 
 def test_touched_rows_renumbers_ids():

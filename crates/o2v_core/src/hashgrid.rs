@@ -73,50 +73,85 @@ pub fn hash_grid_corners(points: &[Vec3], cell_sizes: &[f64], table_size: u32) -
             format!("expected finite values, point {i} is {:?}", points[i].to_array()),
         ));
     }
-    let n = points.len() * levels * 8;
-    let mut local = Vec::with_capacity(n);
-    let mut weights = Vec::with_capacity(n);
-    let mut slot = vec![u32::MAX; total as usize];
-    let mask = i64::from(table_size) - 1;
-    for p in points {
-        let pa = [f64::from(p.x), f64::from(p.y), f64::from(p.z)];
-        for (level, &cell) in cell_sizes.iter().enumerate() {
-            let mut base = [0i64; 3];
-            let mut frac = [0f32; 3];
-            for a in 0..3 {
-                let x = pa[a] / cell;
-                let f = x.floor();
-                base[a] = f as i64;
-                frac[a] = (x - f) as f32;
-            }
-            let block = level as i64 * i64::from(table_size);
-            for c in 0..8u32 {
-                let off = [(c >> 2) & 1, (c >> 1) & 1, c & 1];
-                let mut h = 0i64;
-                let mut w = 1.0f32;
-                for a in 0..3 {
-                    h = h.wrapping_add((base[a] + i64::from(off[a])).wrapping_mul(HASH_PRIMES[a]));
-                    w *= if off[a] == 1 { frac[a] } else { 1.0 - frac[a] };
+    let per_point = levels * 8;
+    let mut local = vec![0u32; points.len() * per_point];
+    let mut weights = vec![0f32; points.len() * per_point];
+    // each point's corners, in parallel pieces of HASH_CHUNK points (global row ids for now)
+    local
+        .par_chunks_mut(HASH_CHUNK * per_point)
+        .zip(weights.par_chunks_mut(HASH_CHUNK * per_point))
+        .zip(points.par_chunks(HASH_CHUNK))
+        .for_each(|((rows_out, weights_out), pts)| {
+            for (i, p) in pts.iter().enumerate() {
+                for (level, &cell) in cell_sizes.iter().enumerate() {
+                    let k = (i * levels + level) * 8;
+                    hash_cell(
+                        *p,
+                        cell,
+                        level,
+                        table_size,
+                        &mut rows_out[k..k + 8],
+                        &mut weights_out[k..k + 8],
+                    );
                 }
-                let row = ((h & mask) + block) as usize;
-                slot[row] = 0;
-                local.push(row as u32);
-                weights.push(w);
             }
+        });
+    // the touched rows as a bitmap, numbered in ascending order (so the optimiser walks the table forwards)
+    let mut bits = vec![0u64; (total as usize).div_ceil(64)];
+    for &r in &local {
+        bits[r as usize / 64] |= 1u64 << (r % 64);
+    }
+    let mut rank = Vec::with_capacity(bits.len());
+    let mut count = 0u32;
+    for word in &bits {
+        rank.push(count);
+        count += word.count_ones();
+    }
+    let mut rows = Vec::with_capacity(count as usize);
+    for (i, &word) in bits.iter().enumerate() {
+        let mut w = word;
+        while w != 0 {
+            rows.push(i as u32 * 64 + w.trailing_zeros());
+            w &= w - 1;
         }
     }
-    // number the touched rows in ascending order (so the optimiser walks the table forwards)
-    let mut rows = Vec::new();
-    for (row, s) in slot.iter_mut().enumerate() {
-        if *s == 0 {
-            *s = rows.len() as u32;
-            rows.push(row as u32);
+    local.par_chunks_mut(HASH_CHUNK * per_point).for_each(|chunk| {
+        for r in chunk {
+            let (word, bit) = (*r as usize / 64, *r % 64);
+            *r = rank[word] + (bits[word] & ((1u64 << bit) - 1)).count_ones();
         }
-    }
-    for r in local.iter_mut() {
-        *r = slot[*r as usize];
-    }
+    });
     Ok(HashGridCorners { rows, local, weights })
+}
+
+/// Points per parallel piece of [`hash_grid_corners`].
+const HASH_CHUNK: usize = 2048;
+
+/// The 8 corner rows (global: `level * table_size + hash`) and trilinear weights of the level-`level` cell
+/// (edge `cell`) holding `p`.
+fn hash_cell(p: Vec3, cell: f64, level: usize, table_size: u32, rows: &mut [u32], weights: &mut [f32]) {
+    let pa = [f64::from(p.x), f64::from(p.y), f64::from(p.z)];
+    let mut base = [0i64; 3];
+    let mut frac = [0f32; 3];
+    for a in 0..3 {
+        let x = pa[a] / cell;
+        let f = x.floor();
+        base[a] = f as i64;
+        frac[a] = (x - f) as f32;
+    }
+    let mask = i64::from(table_size) - 1;
+    let block = level as i64 * i64::from(table_size);
+    for c in 0..8u32 {
+        let off = [(c >> 2) & 1, (c >> 1) & 1, c & 1];
+        let mut h = 0i64;
+        let mut w = 1.0f32;
+        for a in 0..3 {
+            h = h.wrapping_add((base[a] + i64::from(off[a])).wrapping_mul(HASH_PRIMES[a]));
+            w *= if off[a] == 1 { frac[a] } else { 1.0 - frac[a] };
+        }
+        rows[c as usize] = ((h & mask) + block) as u32;
+        weights[c as usize] = w;
+    }
 }
 
 /// Backward of the weighted corner sums: `out[local[i]] += weights[i] * grad[i / 8]` over every corner `i`.
@@ -260,6 +295,35 @@ mod tests {
                     assert_eq!(c.rows[c.local[i] as usize], row_of(*p, cell, l, 256, k));
                 }
             }
+        }
+    }
+
+    #[test]
+    fn parallel_pieces_number_the_same_rows_as_the_formula() {
+        // more points than one piece, on 1 and 3 threads: every corner maps back to its formula row and the
+        // distinct rows are exactly the formula's, ascending
+        let pts: Vec<Vec3> = (0..3 * HASH_CHUNK + 17)
+            .map(|i| {
+                let f = i as f32;
+                Vec3::new((f * 0.0137).sin() * 2.0, (f * 0.0071).cos(), f * 1e-4 - 0.3)
+            })
+            .collect();
+        let cells = [0.04, 0.02];
+        let mut want: Vec<u32> = Vec::new();
+        for p in &pts {
+            for (l, &cell) in cells.iter().enumerate() {
+                want.extend((0..8).map(|k| row_of(*p, cell, l, 4096, k)));
+            }
+        }
+        let mut distinct = want.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let c = pool.install(|| hash_grid_corners(&pts, &cells, 4096).unwrap());
+            assert_eq!(c.rows, distinct, "{threads} threads");
+            let got: Vec<u32> = c.local.iter().map(|&i| c.rows[i as usize]).collect();
+            assert_eq!(got, want, "{threads} threads");
         }
     }
 

@@ -11,6 +11,7 @@ from o2vmap.field.config import FieldConfig
 from o2vmap.field.decoders import ColorDecoder, OccupancyDecoder
 from o2vmap.field.encoding import make_encoding
 from o2vmap.field.hashgrid import ColorHashGrid
+from o2vmap.field.rows import select_rows
 from o2vmap.field.tables import CornerTables, TableRows
 
 
@@ -123,7 +124,7 @@ class NeuralField(torch.nn.Module):
         idx, cf, geo, pe, pts = enc.index, enc.color, enc.geometry, enc.encoding, enc.points
         if subset is not None:  # select before concatenating: no full-size copy
             keep = torch.nonzero(subset, as_tuple=True)[0]
-            idx, cf, geo, pe, pts = (x.index_select(0, keep) for x in (idx, cf, geo, pe, pts))
+            idx, cf, geo, pe, pts = (select_rows(x, keep) for x in (idx, cf, geo, pe, pts))
         if idx.numel() == 0:
             return col
         if self.config.decoder.color_uses_geometry:

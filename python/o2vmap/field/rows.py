@@ -115,6 +115,48 @@ def weighted_row_sum(table: torch.Tensor, ids: torch.Tensor, weights: torch.Tens
     return _WeightedRowSum.apply(table, ids, weights.to(table.dtype).detach())
 
 
+class _SelectRows(torch.autograd.Function):
+    """``x[index]`` for distinct ``index``; the backward copies the gradient into place (no accumulation)."""
+
+    @staticmethod
+    def forward(ctx: object, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """The selected rows."""
+        ctx.save_for_backward(index)
+        ctx.num_rows = x.shape[0]
+        return x.index_select(0, index)
+
+    @staticmethod
+    def backward(ctx: object, grad: torch.Tensor) -> tuple[torch.Tensor | None, None]:
+        """Zeros with the gradient rows copied to ``index`` (equal to ``index_select``'s scatter-add)."""
+        if not ctx.needs_input_grad[0]:
+            return None, None
+        (index,) = ctx.saved_tensors
+        out = grad.new_zeros(ctx.num_rows, *grad.shape[1:])
+        return out.index_copy_(0, index, grad), None
+
+
+def select_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x.index_select(0, index)`` for **distinct** ``index``, with a cheaper backward.
+
+    ``index_select``'s backward scatter-adds the gradient (the indices could repeat); with distinct indices a
+    copy into zeros gives the same gradient, several times faster on the CPU. Plain reference:
+    ``x.index_select(0, index)`` (``tests/test_field_rows.py``).
+
+    Args:
+        x: ``(N, ...)`` tensor.
+        index: ``(K,)`` int64 distinct row indices in ``[0, N)`` (e.g. from ``torch.nonzero``); not checked
+            for repeats (a repeated index would lose all but one of its gradient rows).
+
+    Returns:
+        ``(K, ...)`` rows of ``x``.
+    """
+    if index.ndim != 1:
+        raise ValueError(f"index: expected a 1-D tensor of row indices, got shape {tuple(index.shape)}")
+    if not x.requires_grad or not torch.is_grad_enabled():
+        return x.index_select(0, index)
+    return _SelectRows.apply(x, index)
+
+
 def touched_rows(ids: torch.Tensor, num_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The distinct rows referenced by ``ids`` and ``ids`` renumbered into them, without sorting.
 

@@ -67,8 +67,26 @@ def pixel_rays(
     Returns:
         ``(origins (R, 3) float32, directions (R, 3) float32)`` with ``t`` = z-depth along each direction.
     """
-    T = check_pose(pose)
-    Km = check_intrinsics(K)
+    return camera_rays(check_pose(pose), check_intrinsics(K), u, v)
+
+
+def camera_rays(
+    T: npt.NDArray[np.float64], Km: npt.NDArray[np.float64], u: npt.ArrayLike, v: npt.ArrayLike
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """:func:`pixel_rays` for a pose and intrinsics that are already validated.
+
+    ``T`` and ``Km`` come from :func:`check_pose` and :func:`check_intrinsics` (the trainer's stored keyframes:
+    no re-check on every batch).
+
+    Args:
+        T: ``(4, 4) float64`` camera-to-world.
+        Km: ``(3, 3) float64`` intrinsics.
+        u: ``(R,)`` pixel columns.
+        v: ``(R,)`` pixel rows.
+
+    Returns:
+        ``(origins (R, 3) float32, directions (R, 3) float32)``.
+    """
     u = np.asarray(u, dtype=np.float64).reshape(-1)
     v = np.asarray(v, dtype=np.float64).reshape(-1)
     if u.shape != v.shape:

@@ -14,7 +14,7 @@ from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
 from o2vmap.field.rendering import ImageRender, render, render_samples
 from o2vmap.field.rows import RowAdam
-from o2vmap.field.sampling import check_intrinsics, check_pose, pixel_rays, sample_rays
+from o2vmap.field.sampling import camera_rays, check_intrinsics, check_pose, pixel_rays, sample_rays
 
 
 @dataclass
@@ -268,7 +268,7 @@ class FieldTrainer:
             if n <= 0:
                 continue
             idx = rng.integers(0, src.depth.shape[0], size=n)
-            o, d = pixel_rays(src.pose, src.K, src.u[idx], src.v[idx])
+            o, d = camera_rays(src.pose, src.K, src.u[idx], src.v[idx])  # validated by _prepare
             orig.append(o)
             dirs.append(d)
             dep.append(src.depth[idx])
