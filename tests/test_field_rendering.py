@@ -31,8 +31,28 @@ def test_step_occupancy_gives_exact_depth():
     depth = (w * t).sum(1)
     torch.testing.assert_close(depth, torch.tensor([1.0, 1.6, 2.1, 2.9]))
     torch.testing.assert_close(w.sum(1), torch.ones(4))
-    # everything after the first occupied sample gets weight 0
-    assert torch.all(w[t > edges[:, None] + 0.06] == 0)
+    # everything after the first occupied sample gets weight 0 (at most the 1e-30 floor of a factor)
+    assert torch.all(w[t > edges[:, None] + 0.06] <= 1e-30)
+
+
+def test_saturated_occupancies_keep_exact_weights_and_logit_gradients():
+    # sigmoid saturates to exactly 1.0: the clamped product must match the loop reference and its gradients
+    gen = torch.Generator().manual_seed(4)
+    logits = torch.randn(40, 12, generator=gen) * 3
+    logits[::3, 4] = 40.0
+    logits[::5, 7:] = 60.0
+    upstream = torch.randn(40, 12, generator=gen)
+    grads, weights = [], []
+    for fn in (ray_weights, ray_weights_reference):
+        x = logits.clone().requires_grad_(True)
+        occ = torch.sigmoid(x)
+        assert bool((occ == 1.0).any())
+        w = fn(occ)
+        (w * upstream).sum().backward()
+        grads.append(x.grad)
+        weights.append(w.detach())
+    torch.testing.assert_close(weights[0], weights[1], rtol=1e-5, atol=1e-12)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-5, atol=1e-7)
 
 
 def test_weights_rows_sum_to_one_minus_transmittance():

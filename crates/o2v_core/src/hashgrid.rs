@@ -203,52 +203,39 @@ pub fn scatter_weighted_rows(
     }
     let cells = grad.len() / features;
     let pieces = rayon::current_num_threads().max(1);
-    // parallel only for enough work, and when a private buffer per piece is no larger than the work itself (a
-    // scatter into a whole large table stays sequential: one output, no copies to add up)
-    if pieces == 1 || cells * 8 * features < PARALLEL_SCATTER_WORK || num_rows > cells * 8 {
-        let mut out = vec![0f32; num_rows * features];
-        scatter_cells(&mut out, local, weights, grad, features);
+    let mut out = vec![0f32; num_rows * features];
+    if pieces == 1 || cells * 8 * features < PARALLEL_SCATTER_WORK || num_rows < 2 {
+        scatter_cells(&mut out, 0, local, weights, grad, features);
         return Ok(out);
     }
-    // parallel: each piece of cells sums into its own buffer, the buffers are added in piece order (the result
-    // depends on the thread count only through that fixed split, not on scheduling)
-    let per = cells.div_ceil(pieces);
-    let mut buffers: Vec<Vec<f32>> = (0..cells.div_ceil(per))
-        .into_par_iter()
-        .map(|i| {
-            let (c0, c1) = (i * per, ((i + 1) * per).min(cells));
-            let mut out = vec![0f32; num_rows * features];
-            scatter_cells(
-                &mut out,
-                &local[c0 * 8..c1 * 8],
-                &weights[c0 * 8..c1 * 8],
-                &grad[c0 * features..c1 * features],
-                features,
-            );
-            out
-        })
-        .collect();
-    let mut out = buffers.remove(0);
-    out.par_chunks_mut(features * 1024).enumerate().for_each(|(i, dst)| {
-        for b in &buffers {
-            for (d, s) in dst.iter_mut().zip(&b[i * features * 1024..]) {
-                *d += s;
-            }
-        }
-    });
+    // parallel: each piece owns a block of output rows and adds the corners landing in it, in corner order, so
+    // every row sums its terms in the sequential order (the result does not depend on the thread count); each
+    // piece reads all the ids, and no private buffers need adding up
+    let rows_per = num_rows.div_ceil(pieces);
+    out.par_chunks_mut(rows_per * features)
+        .enumerate()
+        .for_each(|(i, dst)| {
+            scatter_cells(dst, i * rows_per, local, weights, grad, features);
+        });
     Ok(out)
 }
 
 /// Multiply-adds (corners x features) at or above which [`scatter_weighted_rows`] runs in parallel pieces.
 const PARALLEL_SCATTER_WORK: usize = 1 << 20;
 
-/// The sequential scatter of [`scatter_weighted_rows`] into `out`.
-fn scatter_cells(out: &mut [f32], local: &[u32], weights: &[f32], grad: &[f32], features: usize) {
+/// The scatter of [`scatter_weighted_rows`] into `out`, which holds the rows `first..first + out.len() /
+/// features` (corners landing elsewhere are skipped), in corner order.
+fn scatter_cells(out: &mut [f32], first: usize, local: &[u32], weights: &[f32], grad: &[f32], features: usize) {
+    let end = first + out.len() / features;
     for (cell, g) in grad.chunks_exact(features).enumerate() {
         let base = cell * 8;
         for k in base..base + 8 {
+            let row = local[k] as usize;
+            if row < first || row >= end {
+                continue;
+            }
             let w = weights[k];
-            let dst = &mut out[local[k] as usize * features..][..features];
+            let dst = &mut out[(row - first) * features..][..features];
             for (d, gv) in dst.iter_mut().zip(g) {
                 *d += w * gv;
             }
@@ -352,24 +339,24 @@ mod tests {
 
     #[test]
     fn parallel_scatter_equals_a_plain_f64_sum() {
-        // above the parallel threshold, on 1 and on 3 threads, against the formula summed in f64
+        // above the parallel threshold, on 1 and on 3 threads: the sequential sums exactly, and the formula summed in f64
         let (cells, features, num_rows) = (9000usize, 16usize, 700usize);
         let local: Vec<u32> = (0..cells * 8).map(|i| ((i * 7919 + i / 8) % num_rows) as u32).collect();
         let weights: Vec<f32> = (0..cells * 8).map(|i| ((i * 31) % 17) as f32 / 17.0).collect();
         let grad: Vec<f32> = (0..cells * features).map(|i| ((i * 13) % 11) as f32 - 5.0).collect();
-        assert!(
-            cells * 8 * features >= PARALLEL_SCATTER_WORK && num_rows <= cells * 8,
-            "the parallel path"
-        );
+        assert!(cells * 8 * features >= PARALLEL_SCATTER_WORK, "the parallel path");
         let mut want = vec![0f64; num_rows * features];
         for i in 0..cells * 8 {
             for f in 0..features {
                 want[local[i] as usize * features + f] += weights[i] as f64 * grad[i / 8 * features + f] as f64;
             }
         }
+        let mut sequential = vec![0f32; num_rows * features];
+        scatter_cells(&mut sequential, 0, &local, &weights, &grad, features);
         for threads in [1, 3] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             let got = pool.install(|| scatter_weighted_rows(&local, &weights, &grad, num_rows, features).unwrap());
+            assert_eq!(got, sequential, "{threads} threads: the same sums in the same order");
             for (g, w) in got.iter().zip(&want) {
                 assert!(
                     (*g as f64 - w).abs() <= 1e-3 * (1.0 + w.abs()),

@@ -92,8 +92,10 @@ class DecoderConfig:
 class SamplingConfig:
     """Pixels per iteration and samples per ray."""
 
-    num_rays: int = 1024
-    """M: pixels sampled per optimisation step (from the current frame and the keyframe window)."""
+    num_rays: int = 730
+    """M: pixels sampled per optimisation step (from the current frame and the keyframe window). The CPU
+    preset spends its time on more steps of fewer rays (7 x 730 instead of 5 x 1024 per frame: the same time,
+    better held-out color)."""
     current_fraction: float = 0.5
     """Share of the M pixels taken from the current frame; the rest come from the keyframe window."""
     n_stratified: int = 12
@@ -144,7 +146,7 @@ class RenderConfig:
 class OptimConfig:
     """Online optimisation."""
 
-    iters_per_frame: int = 5
+    iters_per_frame: int = 7
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
     first_frame_iters: int = 15
     """Adam steps on the very first frame (the map starts empty)."""

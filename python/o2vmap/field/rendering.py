@@ -13,6 +13,9 @@ from o2vmap.field.model import NeuralField
 from o2vmap.field.sampling import check_intrinsics, pixel_rays, sample_rays
 from o2vmap.field.tables import TableRows
 
+_MIN_FREE = 1e-30
+"""Smallest ``1 - o`` factor of the transmittance product (keeps the cumprod backward on its fast path)."""
+
 
 def ray_weights(occupancy: torch.Tensor) -> torch.Tensor:
     """Weights ``w_i = o_i * prod_{j<i} (1 - o_j)`` along each row (samples sorted by t).
@@ -21,11 +24,14 @@ def ray_weights(occupancy: torch.Tensor) -> torch.Tensor:
         occupancy: ``(R, S)`` occupancies in [0, 1] (0 for invalid samples).
 
     Returns:
-        ``(R, S)`` weights; each row sums to ``1 - prod_i (1 - o_i)`` <= 1.
+        ``(R, S)`` weights; each row sums to ``1 - prod_i (1 - o_i)`` <= 1. A fully occupied sample
+        (``o = 1``) leaves a transmittance of at most :data:`_MIN_FREE` (1e-30) instead of exactly 0 behind it.
     """
     if occupancy.ndim != 2:
         raise ValueError(f"occupancy: expected shape (R, S), got {tuple(occupancy.shape)}")
-    free = torch.cumprod(1.0 - occupancy, dim=1)
+    # clamped away from 0: torch's cumprod backward takes a slow per-row path (~8x slower) when any factor is
+    # exactly 0, which saturated occupancies (sigmoid = 1.0 in float32) produce on trained surfaces
+    free = torch.cumprod((1.0 - occupancy).clamp_min(_MIN_FREE), dim=1)
     transmittance = torch.cat([torch.ones_like(free[:, :1]), free[:, :-1]], dim=1)
     return occupancy * transmittance
 
