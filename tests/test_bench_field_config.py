@@ -11,7 +11,7 @@ from o2vmap.field import FieldConfig
 def test_default_is_the_field_preset():
     cfg = field_config("cpu", [])
     assert cfg == FieldConfig(device="cpu")
-    assert cfg.color_grid.levels == 2 and cfg.optim.iters_per_frame == 7 and cfg.optim.first_frame_iters == 15
+    assert cfg.color_grid.levels == 2 and cfg.optim.iters_per_frame == 8 and cfg.optim.first_frame_iters == 15
     assert cfg.sampling.num_rays == 730
 
 

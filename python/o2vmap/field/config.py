@@ -1,19 +1,22 @@
 """Settings of the neural implicit field: tables, encoding, decoders, sampling, optimisation, meshing.
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
-``iters_per_frame = 5`` Adam steps (15 on the first frame) of ``num_rays = 1024`` rays with 12 stratified +
+``iters_per_frame = 8`` Adam steps (15 on the first frame) of ``num_rays = 730`` rays with 12 stratified +
 8 near-surface samples each; the tables are stepped by a row-subset Adam (only the corners a step touches, lr 0.1),
 the decoders by Adam (lr 0.01); the color decoder reads phi_c, phi_d, the encoding and a 2-level color hash grid
 (``color_grid``: 4 and 2 cm cells, 8 features each, stepped by the row-subset Adam at lr 0.02). Held-out views
 render in two passes (32 coarse samples, then the training sample distribution around the coarse depth) and are
 normalised by the accumulated weight.
 ``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110, both cores)
-on an AMD EPYC (Zen 3) 2-core machine, seeds 0-4 (held-out PSNR is deterministic per seed and thread count and
-varies by ~0.3 dB between seeds; frame rates vary with the host's load):
+on an AMD EPYC (Zen 3) 2-core machine, seeds 0-9 (held-out PSNR is deterministic per seed and varies by up to
+~0.7 dB between seeds; frame rates on this host drift by up to ~1.5x over an hour, so compare them only within
+one process or one sitting):
 
-- this preset: 19.95 / 19.67 / 19.71 / 19.73 / 19.71 dB (mean 19.75), 1.90-2.19 mapped frames per second;
-- with 6 steps per frame (30 on the first): 20.43 / 19.74 / 20.54 / 19.96 / 19.99 dB (mean 20.13), 1.63-1.79;
-- without the grid, 6 steps (30 on the first): 18.84 / 19.03 / 19.65 / 19.24 / 18.80 dB (mean 19.11), 1.80-2.14.
+- this preset (8 x 730): mean 19.995 dB (median 20.03, 19.57-20.28), 2.06-2.61 mapped frames per second
+  (mean 2.31), depth L1 0.058 m;
+- 7 x 730 in the same sitting: mean 19.89 dB (median 19.95), 2.08-2.83 frames per second (mean 2.40);
+- in one process, 8 x 730 takes 1.13x the time per frame of 5 x 1024 (the previous preset, mean 19.75 dB on
+  seeds 0-4), and 7 x 730 about the same time as 5 x 1024.
 
 The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid.
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
@@ -94,8 +97,8 @@ class SamplingConfig:
 
     num_rays: int = 730
     """M: pixels sampled per optimisation step (from the current frame and the keyframe window). The CPU
-    preset spends its time on more steps of fewer rays (7 x 730 instead of 5 x 1024 per frame: the same time,
-    better held-out color)."""
+    preset spends its time on more steps of fewer rays (7 x 730 per frame takes the time of 5 x 1024 and
+    renders held-out color better; the preset runs 8 x 730)."""
     current_fraction: float = 0.5
     """Share of the M pixels taken from the current frame; the rest come from the keyframe window."""
     n_stratified: int = 12
@@ -146,7 +149,7 @@ class RenderConfig:
 class OptimConfig:
     """Online optimisation."""
 
-    iters_per_frame: int = 7
+    iters_per_frame: int = 8
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
     first_frame_iters: int = 15
     """Adam steps on the very first frame (the map starts empty)."""
