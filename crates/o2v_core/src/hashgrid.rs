@@ -74,6 +74,13 @@ pub fn hash_grid_corners(points: &[Vec3], cell_sizes: &[f64], table_size: u32) -
         ));
     }
     let per_point = levels * 8;
+    if per_point == 0 || points.is_empty() {
+        return Ok(HashGridCorners {
+            rows: Vec::new(),
+            local: Vec::new(),
+            weights: Vec::new(),
+        });
+    }
     let mut local = vec![0u32; points.len() * per_point];
     let mut weights = vec![0f32; points.len() * per_point];
     // each point's corners, in parallel pieces of HASH_CHUNK points (global row ids for now)
@@ -363,6 +370,16 @@ mod tests {
                     "{threads} threads: {g} vs {w}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn no_points_or_no_levels_give_no_corners() {
+        for c in [
+            hash_grid_corners(&[], &[0.04], 64).unwrap(),
+            hash_grid_corners(&[Vec3::ONE], &[], 64).unwrap(),
+        ] {
+            assert!(c.rows.is_empty() && c.local.is_empty() && c.weights.is_empty());
         }
     }
 

@@ -97,8 +97,8 @@ class SamplingConfig:
 
     num_rays: int = 730
     """M: pixels sampled per optimisation step (from the current frame and the keyframe window). The CPU
-    preset spends its time on more steps of fewer rays (7 x 730 per frame takes the time of 5 x 1024 and
-    renders held-out color better; the preset runs 8 x 730)."""
+    preset spends its time on more steps of fewer rays: 7 x 730 per frame takes about the time of 5 x 1024
+    and gave the better held-out PSNR (see the module docstring); the preset runs 8 x 730."""
     current_fraction: float = 0.5
     """Share of the M pixels taken from the current frame; the rest come from the keyframe window."""
     n_stratified: int = 12
