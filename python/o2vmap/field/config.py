@@ -9,14 +9,15 @@ render in two passes (32 coarse samples, then the training sample distribution a
 normalised by the accumulated weight.
 ``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110, both cores)
 on an AMD EPYC (Zen 3) 2-core machine, seeds 0-9 (held-out PSNR is deterministic per seed and varies by up to
-~0.7 dB between seeds; frame rates on this host drift by up to ~1.5x over an hour, so compare them only within
+~1 dB between seeds; frame rates on this host drift by up to ~1.5x over an hour, so compare them only within
 one process or one sitting):
 
 - this preset (8 x 730): mean 19.995 dB (median 20.03, 19.57-20.28), 2.06-2.61 mapped frames per second
   (mean 2.31), depth L1 0.058 m;
 - 7 x 730 in the same sitting: mean 19.89 dB (median 19.95), 2.08-2.83 frames per second (mean 2.40);
-- in one process, 8 x 730 takes 1.13x the time per frame of 5 x 1024 (the previous preset, mean 19.75 dB on
-  seeds 0-4), and 7 x 730 about the same time as 5 x 1024.
+- 5 x 1024 (the previous preset), 15 minutes later: mean 19.64 dB (median 19.65), 2.58-3.31 frames per second
+  in a faster hour of the host;
+- in one process, 8 x 730 takes 1.13x the time per frame of 5 x 1024, and 7 x 730 about the same time.
 
 The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid.
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
