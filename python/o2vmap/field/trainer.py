@@ -14,7 +14,7 @@ from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
 from o2vmap.field.rendering import ImageRender, render, render_samples
 from o2vmap.field.rows import RowAdam
-from o2vmap.field.sampling import camera_rays, check_intrinsics, check_pose, pixel_rays, sample_rays
+from o2vmap.field.sampling import camera_rays, check_intrinsics, check_pose, sample_rays
 
 
 @dataclass
@@ -242,7 +242,7 @@ class FieldTrainer:
         else:  # no valid pixel on the stride grid: use them all
             gu, gv, depth = kf.u, kf.v, kf.depth
         kf.alloc = None  # not needed once allocated (keyframes stay lean)
-        o, dr = pixel_rays(kf.pose, kf.K, gu, gv)
+        o, dr = camera_rays(kf.pose, kf.K, gu, gv)  # validated by _prepare
         pts = o + dr * depth[:, None]
         return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32)))
 
