@@ -184,3 +184,57 @@ def test_background_fills_pixels_the_field_does_not_cover(plane_trainer):
     np.testing.assert_allclose(on.color[hit], off.color[hit], atol=1e-6)
     with pytest.raises(ValueError, match="background: expected 3 finite RGB values"):
         render(plane_trainer.field, pose, K, W, H, background=[0.5, np.nan, 0.5])
+
+
+def _holed(frame: SimpleNamespace) -> SimpleNamespace:
+    """The plane frame with no depth in a block (as on a black counter top)."""
+    depth = frame.depth.copy()
+    depth[8:20, 12:30] = 0.0
+    return SimpleNamespace(rgb=frame.rgb, depth=depth, pose=frame.pose, K=frame.K)
+
+
+def test_hole_pixels_are_drawn_for_the_color_term_only():
+    frame = _holed(_frame(0.0))
+    n_valid = int((frame.depth > 0).sum())
+    cfg = FieldConfig(seed=2)
+    cfg.sampling.num_rays = 2000
+    tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+    kf = tr._prepare(frame.rgb, frame.depth, frame.pose, K)
+    assert kf.measured == n_valid and kf.depth.shape[0] == H * W
+    # the holes' depth is the inpainted plane: it places their samples, it is not a loss target
+    np.testing.assert_allclose(kf.depth[n_valid:], PLANE_Z, rtol=1e-3)
+    idx = np.arange(H * W)
+    target = kf.depth_target(idx)
+    assert np.isnan(target[n_valid:]).all()
+    np.testing.assert_array_equal(target[:n_valid], kf.depth[:n_valid])
+    np.testing.assert_array_equal(kf.rgb[n_valid:], frame.rgb[8:20, 12:30].reshape(-1, 3) / np.float32(255.0))
+    _, _, guide, target, _ = tr._batch(kf, np.random.default_rng(0))
+    assert np.isfinite(guide).all()
+    share = np.isnan(target).mean()
+    assert abs(share - (1 - n_valid / (H * W))) < 0.05, share
+    # the background color is the mean of the measured pixels only
+    tr.step(frame, iterations=1)
+    assert tr.color_count == n_valid
+    off = FieldConfig(seed=2)
+    off.sampling.hole_rays = False
+    plain = FieldTrainer(_core.VoxelMap(voxel_size=0.16), off)._prepare(frame.rgb, frame.depth, frame.pose, K)
+    assert plain.measured is None and plain.depth.shape[0] == n_valid
+
+
+def test_hole_rays_learn_the_color_where_depth_is_missing():
+    # every frame misses depth in the same block: only hole rays teach the field the color seen there
+    def fit(hole_rays: bool) -> float:
+        cfg = FieldConfig(seed=3)
+        cfg.sampling.num_rays = 128
+        cfg.sampling.hole_rays = hole_rays
+        cfg.color_grid.table_size = 2**10
+        tr = FieldTrainer(_core.VoxelMap(voxel_size=0.16), cfg)
+        for i in range(4):
+            tr.step(_holed(_frame(0.02 * i)), iterations=40 if i == 0 else 8)
+        truth = _frame(0.03)
+        view = tr.render(truth.pose, K, W, H)
+        err = (view.color - truth.rgb / 255.0)[8:20, 14:28]
+        return float(-10 * np.log10((err**2).mean()))
+
+    with_holes, without = fit(True), fit(False)
+    assert with_holes > without + 5.0, (with_holes, without)  # measured: 37.5 vs 11.4 dB

@@ -10,7 +10,8 @@ full-res pixel
 - ``depth_l1_m``: mean |rendered - measured| over pixels with measured depth (a pixel rendered with no
 surface counts
   as depth 0, so holes are not hidden);
-- ``psnr_db``: color PSNR over all evaluated pixels (colors in [0, 1]);
+- ``psnr_db``: color PSNR over all evaluated pixels (colors in [0, 1]); ``psnr_depth_pixels_db``: the same
+  over the pixels with measured depth only (the sensor has none on ~11% of them: black, glossy counter top);
 - ``tsdf_depth_l1_m``: the same depth L1 for an Open3D ScalableTSDFVolume (voxel 2 cm, truncation 8 cm)
 integrated from
   the same mapped frames, its marching-cubes mesh ray cast at the same pixels;
@@ -23,9 +24,12 @@ integrated from
 - ``depth_l1_both_m``, ``tsdf_depth_l1_both_m``: depth L1 of field and TSDF on the pixels where both render a
   surface (with the TSDF peer only).
 
-Frames are read by the 7-Scenes reader, which registers the raw color images to the depth camera
-(:mod:`o2vmap.datasets.registration`; ``--no-register-color`` uses them as stored, ``color_registered`` in the
-JSON says which).
+Frames are read by the 7-Scenes reader, which registers the raw color images to the depth camera through
+each frame's depth, with the Kinect RGB camera's 2.5 cm offset from the IR camera
+(:mod:`o2vmap.datasets.registration`; the held-out targets are registered the same way).
+``--no-color-baseline`` registers as if the two cameras shared their optical centre (this benchmark's
+targets before 2026-12-17), ``--no-register-color`` uses the images as stored; ``color_registered`` and
+``color_baseline_m`` in the JSON say which.
 
 Prints one JSON object with ``--json`` (details go to stderr).
 """
@@ -80,20 +84,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="use the color images as stored (raw 7-Scenes color is not registered to depth; see datasets.registration)",
     )
+    parser.add_argument(
+        "--no-color-baseline",
+        action="store_true",
+        help="register color as if the RGB and IR cameras shared their optical centre (no 2.5 cm offset)",
+    )
     parser.add_argument("--mesh", type=Path, default=None, help="also write the field's mesh to this PLY")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 @functools.lru_cache(maxsize=2)
-def _open(root: Path, register_color: bool) -> Any:
+def _open(root: Path, register_color: bool, color_baseline: bool = True) -> Any:
     """The 7-Scenes dataset at ``root`` (opened once per process)."""
     from o2vmap.datasets import load
 
-    return load(root, format="sevenscenes", color_intrinsics="auto" if register_color else "none")
+    return load(
+        root,
+        format="sevenscenes",
+        color_intrinsics="auto" if register_color else "none",
+        color_translation="auto" if register_color and color_baseline else None,
+    )
 
 
 def load_frames(
-    root: Path, indices: list[int], register_color: bool = True
+    root: Path, indices: list[int], register_color: bool = True, color_baseline: bool = True
 ) -> list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float64]]]:
     """Read 7-Scenes frames through the dataset reader: rgb (H, W, 3) uint8, depth (H, W) m (0 = none), pose.
 
@@ -102,11 +116,13 @@ def load_frames(
         indices: Frame numbers (``frame-XXXXXX``) to read.
         register_color: Register color to depth (the reader's default for raw 7-Scenes frames); False reads
             the color images as stored.
+        color_baseline: Register through the depth with the Kinect RGB camera's offset (the reader's
+            default); False: as if the cameras shared their optical centre.
 
     Raises:
         FileNotFoundError: A requested frame is not in the folder.
     """
-    ds = _open(Path(root), register_color)
+    ds = _open(Path(root), register_color, color_baseline)
     position = {int(n): i for i, n in enumerate(ds.indices)}
     missing = [i for i in indices if i not in position]
     if missing:
@@ -236,8 +252,9 @@ def run(args: argparse.Namespace) -> int:
     iters = 0
     t_all = time.perf_counter()
     register = not args.no_register_color
+    baseline = not args.no_color_baseline
     for i in range(0, args.frames, args.stride):
-        ((rgb, depth, pose),) = load_frames(root, [i], register)
+        ((rgb, depth, pose),) = load_frames(root, [i], register, baseline)
         c0 = time.process_time()
         stats = trainer.step(rgb=rgb, depth=depth, pose=pose, K=K)
         step_cpu += time.process_time() - c0
@@ -251,8 +268,8 @@ def run(args: argparse.Namespace) -> int:
         )
     wall = time.perf_counter() - t_all
     s = args.eval_scale
-    held = load_frames(root, list(range(args.heldout_first, args.heldout_first + args.heldout)), register)
-    l1s, covs, psnrs, field_depths = [], [], [], []
+    held = load_frames(root, list(range(args.heldout_first, args.heldout_first + args.heldout)), register, baseline)
+    l1s, covs, psnrs, psnrs_measured, field_depths = [], [], [], [], []
     t0 = time.perf_counter()
     for rgb, depth, pose in held:
         view = trainer.render(pose, _intrinsics(s), 640 // s, 480 // s)
@@ -260,17 +277,22 @@ def run(args: argparse.Namespace) -> int:
         l1, cov = _depth_l1(view.depth, depth[::s, ::s])
         l1s.append(l1)
         covs.append(cov)
-        mse = float(((view.color - rgb[::s, ::s].astype(np.float32) / 255.0) ** 2).mean())
-        psnrs.append(-10.0 * np.log10(max(mse, 1e-12)))
+        err = ((view.color - rgb[::s, ::s].astype(np.float32) / 255.0) ** 2).mean(axis=-1)
+        psnrs.append(-10.0 * np.log10(max(float(err.mean()), 1e-12)))
+        measured = depth[::s, ::s] > 0
+        if measured.any():
+            psnrs_measured.append(-10.0 * np.log10(max(float(err[measured].mean()), 1e-12)))
     render_s = time.perf_counter() - t0
     result = {
         "mapping_fps": len(mapped) / step_seconds,
         "iters_per_s": iters / step_seconds,
         "depth_l1_m": float(np.mean(l1s)),
         "psnr_db": float(np.mean(psnrs)),
+        "psnr_depth_pixels_db": float(np.mean(psnrs_measured)) if psnrs_measured else None,
         "tsdf_depth_l1_m": None,
         "frames": len(mapped),
         "color_registered": register,
+        "color_baseline_m": _open(root, register, baseline).color_translation,
         "threads": threads,
         "mapping_fps_cpu": len(mapped) / step_cpu,
         "iters_per_s_cpu": iters / step_cpu,

@@ -89,6 +89,7 @@ class Dataset(Sequence[Frame]):
         notes: Sequence[str] = (),
         ground_truth: GroundTruth | None = None,
         color_intrinsics: Intrinsics | None = None,
+        color_translation: tuple[float, float, float] | None = None,
     ) -> None:
         """Build a dataset from already-located frames (readers call this; users call ``load``).
 
@@ -107,6 +108,9 @@ class Dataset(Sequence[Frame]):
                 the depth camera's pixel grid (:func:`o2vmap.datasets.registration.register_color`) so that
                 frames come out registered, described by ``intrinsics``. None: color and depth are already
                 registered.
+            color_translation: With ``color_intrinsics``: the color camera's offset from the depth camera
+                (meters; a depth-camera point ``X`` is ``X + t`` in the color camera), registered through each
+                frame's depth. None: the cameras share their optical centre.
         """
         if size_mismatch not in SIZE_MISMATCH_CHOICES:
             raise ValueError(f"size_mismatch must be one of {SIZE_MISMATCH_CHOICES}, got {size_mismatch!r}")
@@ -122,6 +126,7 @@ class Dataset(Sequence[Frame]):
         self.notes = list(notes)
         self.ground_truth = ground_truth
         self.color_intrinsics = color_intrinsics
+        self.color_translation = None if color_translation is None else tuple(float(x) for x in color_translation)
         self._records = list(records)
 
     def __len__(self) -> int:
@@ -202,7 +207,7 @@ class Dataset(Sequence[Frame]):
         depth = read_depth(record.depth, self.depth_scale, self.invalid_depth)
         if self.color_intrinsics is not None:
             try:
-                rgb = register_color(rgb, self.intrinsics, self.color_intrinsics)
+                rgb = register_color(rgb, self.intrinsics, self.color_intrinsics, depth, self.color_translation)
             except ValueError as exc:
                 raise DatasetError(f"{record.color}: {exc}") from None
         rgb, depth = match_sizes(rgb, depth, self.size_mismatch, f"{record.color} / {record.depth}")

@@ -8,8 +8,9 @@ Raw 7-Scenes frames are not registered: the color image comes from the Kinect's 
 the depth image from its IR camera (fx = fy = 585), so one pixel index looks along two different rays. The
 reader registers color to depth (:func:`o2vmap.datasets.registration.register_color`) with the color camera
 of ``color-intrinsics.txt`` when the folder has one, else, when the depth camera is the 7-Scenes one, with
-the Kinect RGB values :data:`KINECT_RGB` (noted in the dataset's notes). Pass ``color_intrinsics="none"`` for
-folders whose color is already registered.
+the Kinect RGB values :data:`KINECT_RGB` and the RGB camera's 2.5 cm offset
+:data:`KINECT_RGB_TRANSLATION` (registered through each frame's depth; noted in the dataset's notes). Pass
+``color_intrinsics="none"`` for folders whose color is already registered.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch, image_size
 from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.poses import InvalidPoses, records_from_pose_files
+from o2vmap.datasets.registration import check_translation
 
 FORMAT = "sevenscenes"
 DEPTH_SCALE = 1000.0
@@ -34,6 +36,12 @@ SEVENSCENES_DEPTH = (585.0, 585.0, 320.0, 240.0)
 """fx, fy, cx, cy of the 7-Scenes depth camera at 640x480 (the values its authors publish)."""
 KINECT_RGB = (525.0, 525.0, 320.0, 240.0)
 """fx, fy, cx, cy of the Kinect v1 RGB camera at 640x480, the color camera of raw 7-Scenes frames."""
+KINECT_RGB_TRANSLATION = (-0.025, 0.0, 0.0)
+"""The Kinect v1 RGB camera's offset from its IR (depth) camera, meters: a depth-camera point ``X`` is ``X + t``
+in the RGB camera (the RGB camera sits 2.5 cm beside the IR camera, on its +x side). Checked on the 7-Scenes
+kitchen: colors of frames ``i`` and ``i + 6`` (``i = 0, 8, ..., 88``) warped onto each other through the depth
+agree best for ``tx`` between -0.02 and -0.025 (28.27 dB) against 27.80 dB for ``tx = 0`` and 27.37 dB for
+``tx = +0.02``."""
 
 
 def is_sevenscenes(root: Path) -> bool:
@@ -81,6 +89,7 @@ def read_sevenscenes(
     invalid_poses: InvalidPoses = "raise",
     fps: float = 30.0,
     color_intrinsics: Intrinsics | Literal["auto", "none"] = "auto",
+    color_translation: tuple[float, float, float] | Literal["auto"] | None = "auto",
 ) -> Dataset:
     """Open a 7-Scenes style folder (one sequence, frames side by side).
 
@@ -94,6 +103,10 @@ def read_sevenscenes(
         color_intrinsics: The color camera, to register color to depth: an :class:`Intrinsics`;
             ``"auto"``: ``color-intrinsics.txt`` when present, else :data:`KINECT_RGB` when the depth camera is
             the 7-Scenes one, else none; ``"none"``: the color is already registered.
+        color_translation: The color camera's offset from the depth camera in meters (a depth-camera point
+            ``X`` is ``X + t`` in the color camera), registered through each frame's depth: a 3-tuple;
+            ``"auto"``: :data:`KINECT_RGB_TRANSLATION` when the Kinect RGB camera is assumed (no
+            ``color-intrinsics.txt``), else none; None: the cameras share their optical centre.
 
     Returns:
         The dataset. Frames with a pose but a missing color or depth image are skipped and reported.
@@ -136,6 +149,17 @@ def read_sevenscenes(
             intrinsics = Intrinsics(w, h, 585.0, 585.0, 320.0, 240.0)
             notes.append("no camera-intrinsics.txt: using the 7-Scenes values fx = fy = 585, cx = 320, cy = 240")
     color_k = _color_camera(root, color_intrinsics, intrinsics, image_size(located[0][1]), notes)
+    kinect = color_k is not None and (color_k.fx, color_k.fy, color_k.cx, color_k.cy) == KINECT_RGB
+    if isinstance(color_translation, str):
+        if color_translation != "auto":
+            raise ValueError(f"color_translation: expected a 3-tuple, 'auto' or None, got {color_translation!r}")
+        translation = KINECT_RGB_TRANSLATION if kinect and not (root / "color-intrinsics.txt").is_file() else None
+    else:
+        translation = None if color_translation is None else check_translation(color_translation)
+    if translation is not None and color_k is None:
+        raise ValueError("color_translation: needs a color camera to register (color_intrinsics is 'none')")
+    if translation is not None:
+        notes.append(f"color registered through each frame's depth with the color camera offset t = {translation} m")
     records = records_from_pose_files(root, located, fps, skipped, invalid_poses)
     return Dataset(
         root,
@@ -148,6 +172,7 @@ def read_sevenscenes(
         skipped=skipped,
         notes=notes,
         color_intrinsics=color_k,
+        color_translation=translation,
     )
 
 

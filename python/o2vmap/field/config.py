@@ -2,22 +2,28 @@
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
 ``iters_per_frame = 8`` Adam steps (15 on the first frame) of ``num_rays = 730`` rays with 12 stratified +
-8 near-surface samples each; the tables are stepped by a row-subset Adam (only the corners a step touches, lr 0.1),
-the decoders by Adam (lr 0.01); the color decoder reads phi_c, phi_d, the encoding and a 2-level color hash grid
-(``color_grid``: 4 and 2 cm cells, 8 features each, stepped by the row-subset Adam at lr 0.02). Held-out views
-render in two passes (32 coarse samples, then the training sample distribution around the coarse depth) and are
-normalised by the accumulated weight.
-``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110, both cores)
-on an AMD EPYC (Zen 3) 2-core machine, seeds 0-9 (held-out PSNR is deterministic per seed and varies by up to
-~1 dB between seeds; frame rates on this host drift by up to ~1.5x over an hour, so compare them only within
-one process or one sitting):
+8 near-surface samples each, drawn over the pixels with measured depth and, for the color term only, over the
+pixels without (``sampling.hole_rays``; their samples and voxels follow an inpainted depth); the tables are
+stepped by a row-subset Adam (only the corners a step touches, lr 0.1), the decoders by Adam (lr 0.01); the
+color decoder reads phi_c, phi_d, the encoding and a 2-level color hash grid (``color_grid``: 4 and 2 cm cells,
+8 features each, stepped by the row-subset Adam at lr 0.02). Held-out views render in two passes (32 coarse
+samples, then the training sample distribution around the coarse depth) and are normalised by the accumulated
+weight.
+``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110, both cores;
+color registered to depth through the depth with the Kinect RGB camera's 2.5 cm offset, held-out targets
+too) on an AMD EPYC (Zen 3) 2-core machine, seeds 0-9 (held-out PSNR is deterministic per seed and varies by
+up to ~1 dB between seeds; frame rates on this host drift by up to ~1.5x over an hour, so compare them only
+within one process or one sitting), 2026-12-17:
 
-- this preset (8 x 730): mean 19.995 dB (median 20.03, 19.57-20.28), 2.06-2.61 mapped frames per second
-  (mean 2.31), depth L1 0.058 m;
-- 7 x 730 in the same sitting: mean 19.89 dB (median 19.95), 2.08-2.83 frames per second (mean 2.40);
-- 5 x 1024 (the previous preset), 15 minutes later: mean 19.64 dB (median 19.65), 2.58-3.31 frames per second
-  in a faster hour of the host;
-- in one process, 8 x 730 takes 1.13x the time per frame of 5 x 1024, and 7 x 730 about the same time.
+- this preset: mean 20.39 dB (median 20.31, 19.99-21.13), depth L1 0.063 m, 1.71-1.90 mapped frames per
+  second in a slow hour of the host (the runs nothing else shared the cores with);
+- 7 steps instead of 8, in the next 10 minutes: mean 20.18 dB (median 20.28), 1.42-2.21 frames per second;
+- the same preset on the targets of the shared-centre registration (``--no-color-baseline``, as the previous
+  preset was measured): mean 20.18 dB (median 20.25, 19.73-20.54);
+- the previous preset (no hole rays, shared-centre targets): mean 19.995 dB (median 20.03), 2.06-2.61 frames
+  per second in a faster hour the session before; 1.78 fps in this sitting (seed 0);
+- in one process, hole rays take 1.02x the time per frame (inpainting ~8 ms per frame); 8 x 730 takes 1.13x
+  the time of 5 x 1024 rays, 7 x 730 about the same time.
 
 The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid.
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
@@ -102,6 +108,11 @@ class SamplingConfig:
     and gave the better held-out PSNR (see the module docstring); the preset runs 8 x 730."""
     current_fraction: float = 0.5
     """Share of the M pixels taken from the current frame; the rest come from the keyframe window."""
+    hole_rays: bool = True
+    """True: pixels without measured depth (about 11% of a 7-Scenes frame: black or glossy surfaces, IR
+    shadows) are drawn too, with the color term only (the paper's loss: color over all M rays, depth over
+    the rays with a measurement); their samples and voxels follow the inpainted depth of
+    :func:`o2vmap.datasets.depth_holes.fill_depth_holes`. False: rays only where depth was measured."""
     n_stratified: int = 12
     """Stratified samples over the union of the voxel intervals a training ray crosses (core traversal)."""
     n_surface: int = 8

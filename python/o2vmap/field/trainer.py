@@ -9,6 +9,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from o2vmap.datasets.depth_holes import fill_depth_holes
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
@@ -19,7 +20,11 @@ from o2vmap.field.sampling import camera_rays, check_intrinsics, check_pose, sam
 
 @dataclass
 class _Keyframe:
-    """A stored frame: colors in [0, 1] and depth as flat arrays over its valid-depth pixels."""
+    """A stored frame: colors in [0, 1] and depth as flat arrays over its valid-depth pixels, then its holes.
+
+    The first ``measured`` pixels have measured depth; the rest (``sampling.hole_rays``) are pixels without a
+    measurement, whose ``depth`` is the inpainted depth that guides their samples (never a loss target).
+    """
 
     pose: npt.NDArray[np.float64]
     K: npt.NDArray[np.float64]
@@ -27,8 +32,17 @@ class _Keyframe:
     v: npt.NDArray[np.float32]
     depth: npt.NDArray[np.float32]
     rgb: npt.NDArray[np.float32]
+    measured: int | None = None
+    """Number of leading pixels with measured depth (None: all of them)."""
     alloc: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
     """(u, v, depth) of the valid pixels on the allocation stride grid (dropped after allocation)."""
+
+    def depth_target(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+        """The measured depth of pixels ``idx``, NaN for hole pixels (no depth term)."""
+        target = self.depth[idx]
+        if self.measured is None or self.measured >= self.depth.shape[0]:
+            return target
+        return np.where(idx < self.measured, target, np.float32(np.nan)).astype(np.float32)
 
 
 @dataclass
@@ -79,8 +93,8 @@ class FieldTrainer:
     over), then runs ``iters_per_frame`` Adam steps on M rays: ``current_fraction`` of them from the new
     frame, the
     rest from a window of keyframes (the newest plus random earlier ones). Pixels are drawn among those
-    with valid
-    depth. Every choice is seeded by ``config.seed`` and the frame index.
+    with valid depth and, with ``sampling.hole_rays``, among those without (color term only; their samples
+    and voxels follow the inpainted depth). Every choice is seeded by ``config.seed`` and the frame index.
 
     Example:
         >>> trainer = FieldTrainer(VoxelMap(voxel_size=0.16), FieldConfig())  # doctest: +SKIP
@@ -156,8 +170,9 @@ class FieldTrainer:
         t0 = time.perf_counter()
         rgb, depth, pose, K = _frame_arrays(frame, rgb, depth, pose, K)
         kf = self._prepare(rgb, depth, pose, K)
-        self.color_sum += kf.rgb.sum(axis=0, dtype=np.float64)
-        self.color_count += int(kf.rgb.shape[0])
+        n_measured = kf.rgb.shape[0] if kf.measured is None else kf.measured
+        self.color_sum += kf.rgb[:n_measured].sum(axis=0, dtype=np.float64)
+        self.color_count += int(n_measured)
         oc = self.config.optim
         index = self.frames_seen
         new_vox = self._allocate(kf)
@@ -210,7 +225,7 @@ class FieldTrainer:
     # ---- internals ----
 
     def _prepare(self, rgb: object, depth: object, pose: object, K: object) -> _Keyframe:
-        """Validate a frame and keep its valid-depth pixels."""
+        """Validate a frame and keep its valid-depth pixels (and its holes, with ``sampling.hole_rays``)."""
         T = check_pose(pose)
         Km = check_intrinsics(K)
         d = np.asarray(depth, dtype=np.float32)
@@ -219,20 +234,33 @@ class FieldTrainer:
         c = np.asarray(rgb)
         if c.shape != (*d.shape, 3):
             raise ValueError(f"rgb: expected shape {(*d.shape, 3)} to match depth, got {c.shape}")
-        ok = np.isfinite(d) & (d > self.config.sampling.near) & (d < self.config.sampling.far)
+        sc = self.config.sampling
+        ok = np.isfinite(d) & (d > sc.near) & (d < sc.far)
         flat = np.flatnonzero(ok)
         if flat.size == 0:
             raise ValueError("depth: the frame has no valid depth pixel (empty frame)")
+        stride = max(1, self.config.optim.allocate_stride)
+        depth_used = d
+        keep = ok
+        n_measured: int | None = None
+        if sc.hole_rays:
+            filled = fill_depth_holes(d, stride=stride)
+            hole = ~(np.isfinite(d) & (d > 0)) & (filled > sc.near) & (filled < sc.far)
+            if hole.any():
+                holes = np.flatnonzero(hole)
+                n_measured = int(flat.size)
+                flat = np.concatenate([flat, holes])
+                depth_used = np.where(hole, filled, d)
+                keep = ok | hole
         v, u = np.divmod(flat, d.shape[1])
         # convert only the kept pixels (not the whole image) to float
         col = c.reshape(-1, 3)[flat]
         col = col.astype(np.float32) / 255.0 if c.dtype == np.uint8 else col.astype(np.float32)
-        stride = max(1, self.config.optim.allocate_stride)
-        kf = _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), d.reshape(-1)[flat], col)
-        # the allocation subset: valid pixels on the stride grid, in row-major order
-        gv, gu = np.nonzero(ok[::stride, ::stride])
+        kf = _Keyframe(T, Km, u.astype(np.float32), v.astype(np.float32), depth_used.reshape(-1)[flat], col, n_measured)
+        # the allocation subset: kept pixels on the stride grid, in row-major order
+        gv, gu = np.nonzero(keep[::stride, ::stride])
         gv, gu = gv * stride, gu * stride
-        kf.alloc = (gu.astype(np.float32), gv.astype(np.float32), d[gv, gu])
+        kf.alloc = (gu.astype(np.float32), gv.astype(np.float32), depth_used[gv, gu])
         return kf
 
     def _allocate(self, kf: _Keyframe) -> int:
@@ -247,7 +275,11 @@ class FieldTrainer:
         return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32)))
 
     def _batch(self, kf: _Keyframe, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-        """Draw M pixels: from the current frame and from the keyframe window."""
+        """Draw M pixels from the current frame and the keyframe window.
+
+        Returns:
+            origins, directions, the depth guiding the samples, the depth target (NaN on holes), colors.
+        """
         sc, oc = self.config.sampling, self.config.optim
         m = int(sc.num_rays)
         sources: list[tuple[_Keyframe, int]] = []
@@ -263,7 +295,7 @@ class FieldTrainer:
             sources = [(kf, m_cur)] + [(self.keyframes[i], int(n)) for i, n in zip(picks, per, strict=True)]
         else:
             sources = [(kf, m)]
-        orig, dirs, dep, col = [], [], [], []
+        orig, dirs, dep, target, col = [], [], [], [], []
         for src, n in sources:
             if n <= 0:
                 continue
@@ -272,13 +304,20 @@ class FieldTrainer:
             orig.append(o)
             dirs.append(d)
             dep.append(src.depth[idx])
+            target.append(src.depth_target(idx))
             col.append(src.rgb[idx])
-        return np.concatenate(orig), np.concatenate(dirs), np.concatenate(dep), np.concatenate(col)
+        return (
+            np.concatenate(orig),
+            np.concatenate(dirs),
+            np.concatenate(dep),
+            np.concatenate(target),
+            np.concatenate(col),
+        )
 
     def _iteration(self, kf: _Keyframe, rng: np.random.Generator, seed: int) -> dict[str, float]:
         """One Adam step on a fresh batch of rays."""
         sc = self.config.sampling
-        origins, dirs, depth, color = self._batch(kf, rng)
+        origins, dirs, depth, target, color = self._batch(kf, rng)
         t_max = (depth + sc.truncation).astype(np.float32)
         t, valid = sample_rays(
             self.voxel_map,
@@ -305,7 +344,7 @@ class FieldTrainer:
         loss, parts = mapping_loss(
             out.depth,
             out.color,
-            torch.from_numpy(depth).to(dev),
+            torch.from_numpy(target).to(dev),
             torch.from_numpy(color).to(dev),
             self.config.optim.lambda_color,
         )

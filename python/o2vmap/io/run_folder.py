@@ -296,15 +296,18 @@ def _trainer_state(trainer: Any) -> dict[str, Any]:
         "color_sum": [float(x) for x in trainer.color_sum],
         "color_count": int(trainer.color_count),
         "keyframes": [
-            {name: torch.from_numpy(getattr(kf, name).copy()) for name in ("pose", "K", "u", "v", "depth", "rgb")}
+            {
+                **{
+                    name: torch.from_numpy(getattr(kf, name).copy()) for name in ("pose", "K", "u", "v", "depth", "rgb")
+                },
+                "measured": -1 if kf.measured is None else int(kf.measured),
+            }
             for kf in trainer.keyframes
         ],
     }
 
 
 def _load_trainer_state(trainer: Any, state: dict[str, Any]) -> None:
-    from o2vmap.field.trainer import _Keyframe
-
     capacity = int(state["table_capacity"])
     trainer.field.tables.grow(capacity, trainer.optimizer)
     if trainer.field.tables.capacity != capacity:
@@ -328,4 +331,13 @@ def _load_trainer_state(trainer: Any, state: dict[str, Any]) -> None:
 
     trainer.color_sum = np.asarray(state.get("color_sum", [0.0, 0.0, 0.0]), np.float64)
     trainer.color_count = int(state.get("color_count", 0))
-    trainer.keyframes = [_Keyframe(**{k: v.numpy() for k, v in kf.items()}) for kf in state["keyframes"]]
+    trainer.keyframes = [_keyframe(kf) for kf in state["keyframes"]]
+
+
+def _keyframe(saved: dict[str, Any]) -> Any:
+    """A trainer keyframe from its saved tensors (runs saved before hole rays have no ``measured``)."""
+    from o2vmap.field.trainer import _Keyframe
+
+    arrays = {k: v.numpy() for k, v in saved.items() if k != "measured"}
+    measured = int(saved.get("measured", -1))
+    return _Keyframe(**arrays, measured=None if measured < 0 else measured)
