@@ -12,7 +12,7 @@ def test_default_is_the_field_preset():
     cfg = field_config("cpu", [])
     assert cfg == FieldConfig(device="cpu")
     assert cfg.color_grid.levels == 2 and cfg.optim.iters_per_frame == 8 and cfg.optim.first_frame_iters == 15
-    assert cfg.sampling.num_rays == 730
+    assert cfg.sampling.num_rays == 730 and cfg.sampling.n_stratified == 8 and cfg.sampling.hole_rays
 
 
 def test_overrides_reach_nested_settings():

@@ -17,11 +17,12 @@ color camera (a point ``X`` of the depth camera is ``X + t`` in the color camera
 depth of :func:`o2vmap.datasets.depth_holes.fill_depth_holes`. Occlusions between the two viewpoints are not
 modelled (a band of a few pixels beside depth edges takes the color of the nearer surface). On the 7-Scenes
 kitchen the baseline raises the agreement of warped colors (frame pairs 0-20, 40-46, 80-86) from 29.62 to
-30.22 dB; in ``o2vmap bench field`` (seed 0, the field without hole rays) it raises the held-out PSNR on pixels
+30.22 dB; in ``o2vmap bench field`` (seed 0, 12 stratified samples, no hole rays) it raises the held-out PSNR on pixels
 with measured depth from 20.37 to 21.43 dB and lowers it on the whole image from 20.00 to 19.72 dB: without a
 baseline, colors of the depth-less counter top had leaked onto the surfaces the counter's rays reach, which
 happened to fit the counter's own old targets. The field's hole rays (``sampling.hole_rays``) learn those
-pixels instead (20.52 dB on the whole image).
+pixels instead (20.52 dB on the whole image with 12 stratified samples per ray, 20.23 dB with the
+preset's 8).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Settings of the neural implicit field: tables, encoding, decoders, sampling, optimisation, meshing.
 
 Every setting is a dataclass field with a docstring. The defaults are the **CPU online preset**: per mapped frame
-``iters_per_frame = 8`` Adam steps (15 on the first frame) of ``num_rays = 730`` rays with 12 stratified +
+``iters_per_frame = 8`` Adam steps (15 on the first frame) of ``num_rays = 730`` rays with 8 stratified +
 8 near-surface samples each, drawn over the pixels with measured depth and, for the color term only, over the
 pixels without (``sampling.hole_rays``; their samples and voxels follow an inpainted depth); the tables are
 stepped by a row-subset Adam (only the corners a step touches, lr 0.1), the decoders by Adam (lr 0.01); the
@@ -11,19 +11,19 @@ samples, then the training sample distribution around the coarse depth) and are 
 weight.
 ``o2vmap bench field`` (7-Scenes kitchen, 640x480, every 2nd of 100 frames, held-out frames 101-110, both cores;
 color registered to depth through the depth with the Kinect RGB camera's 2.5 cm offset, held-out targets
-too) on an AMD EPYC (Zen 3) 2-core machine, seeds 0-9 (held-out PSNR is deterministic per seed and varies by
-up to ~1 dB between seeds; frame rates on this host drift by up to ~1.5x over an hour, so compare them only
-within one process or one sitting), 2026-12-17:
+too) on an AMD EPYC (Zen 3) 2-core machine, seeds 0-9, 2026-12-17. Held-out PSNR is deterministic per seed and
+varies by up to ~1 dB between seeds. Frame rates on this host drifted by 1.4x within minutes that day (the
+same run: 1.75 fps, then 2.38 fps for a config 0.89x as costly), so speed is compared in one process:
 
-- this preset: mean 20.39 dB (median 20.31, 19.99-21.13), depth L1 0.063 m, 1.71-1.90 mapped frames per
-  second in a slow hour of the host (the runs nothing else shared the cores with);
-- 7 steps instead of 8, in the next 10 minutes: mean 20.18 dB (median 20.28), 1.42-2.21 frames per second;
-- the same preset on the targets of the shared-centre registration (``--no-color-baseline``, as the previous
-  preset was measured): mean 20.18 dB (median 20.25, 19.73-20.54);
-- the previous preset (no hole rays, shared-centre targets): mean 19.995 dB (median 20.03), 2.06-2.61 frames
-  per second in a faster hour the session before; 1.78 fps in this sitting (seed 0);
-- in one process, hole rays take 1.02x the time per frame (inpainting ~8 ms per frame); 8 x 730 takes 1.13x
-  the time of 5 x 1024 rays, 7 x 730 about the same time.
+- this preset: mean 20.24 dB (median 20.27, 19.45-20.68), depth L1 0.065 m; in one process it takes 0.91x
+  the time per frame of the previous preset (12 stratified samples, no hole rays), which mapped at 2.06-2.61
+  frames per second the session before;
+- 12 stratified samples (1.12x the time): mean 20.39 dB (median 20.31, 19.99-21.13), depth L1 0.063 m;
+  with the targets of the shared-centre registration (``--no-color-baseline``): 20.18 dB;
+- 12 stratified samples, 7 steps (0.99x the time of this preset): mean 20.18 dB (median 20.28);
+- the previous preset (12 stratified, no hole rays) on the shared-centre targets: mean 19.995 dB (median
+  20.03);
+- hole rays cost 1.02x the time per frame (inpainting ~8 ms per frame).
 
 The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid.
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
@@ -113,8 +113,9 @@ class SamplingConfig:
     shadows) are drawn too, with the color term only (the paper's loss: color over all M rays, depth over
     the rays with a measurement); their samples and voxels follow the inpainted depth of
     :func:`o2vmap.datasets.depth_holes.fill_depth_holes`. False: rays only where depth was measured."""
-    n_stratified: int = 12
-    """Stratified samples over the union of the voxel intervals a training ray crosses (core traversal)."""
+    n_stratified: int = 8
+    """Stratified samples over the union of the voxel intervals a training ray crosses (core traversal). The
+    CPU preset takes 8: 12 gave +0.15 dB held-out PSNR for 1.12x the time per frame (module docstring)."""
     n_surface: int = 8
     """Samples in [(1 - surface_band) d, (1 + surface_band) d] around the measured depth d."""
     surface_band: float = 0.05
