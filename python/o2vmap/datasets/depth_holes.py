@@ -34,7 +34,7 @@ def fill_depth_holes(depth: npt.ArrayLike, *, stride: int = 4, radius: float = 5
     Args:
         depth: ``(H, W)`` depth in meters; 0, negative, NaN or inf = no measurement.
         stride: The inpainting runs on every ``stride``-th pixel in u and v (1 = full resolution) and is
-            interpolated bilinearly to the other holes; 4 costs ~3 ms for a 640x480 frame (full resolution
+            interpolated bilinearly to the other holes; 4 costs ~8 ms for a 640x480 frame (full resolution
             ~90 ms).
         radius: Inpainting neighbourhood radius, in grid cells.
 

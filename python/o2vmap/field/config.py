@@ -25,7 +25,12 @@ same run: 1.75 fps, then 2.38 fps for a config 0.89x as costly), so speed is com
   20.03);
 - hole rays cost 1.02x the time per frame (inpainting ~8 ms per frame).
 
-The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid.
+Full runs of this preset (``o2vmap bench field --json``, seed 0): 2.21 mapped frames per second, 20.23 dB,
+depth L1 0.065 m against the TSDF peer's 0.226 m (16:50 UTC); 1.21-2.14 frames per second over the ten seed
+runs of 16:20-16:31, in the slowest half hour of the host.
+
+The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid (and take
+this sampling and the hole rays).
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
 """
 
