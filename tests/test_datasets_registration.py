@@ -89,7 +89,7 @@ def test_registration_through_depth_matches_the_ray_reference() -> None:
 
 def test_registration_through_depth_bad_input() -> None:
     k = Intrinsics(16, 12, 20.0, 20.0, 8.0, 6.0)
-    img = np.zeros((12, 16, 3), np.uint8)
+    img = np.random.default_rng(1).integers(0, 256, (12, 16, 3), dtype=np.uint8)
     with pytest.raises(ValueError, match=r"depth: a translation needs the depth image of shape \(12, 16\), got none"):
         register_color(img, k, k, None, (0.02, 0.0, 0.0))
     with pytest.raises(ValueError, match=r"depth: a translation needs the depth image of shape \(12, 16\)"):
@@ -100,7 +100,9 @@ def test_registration_through_depth_bad_input() -> None:
         register_color(img, k, k, np.ones((12, 16)), (0.02, 0.0))
     # no depth at all in the frame: the shared-centre map (nothing to register through)
     out = register_color(img, k, k, np.zeros((12, 16)), (0.02, 0.0, 0.0))
-    assert out.shape == (12, 16, 3)
+    np.testing.assert_array_equal(out, img)
+    # with depth the same translation moves the colors (the check above can fail)
+    assert (register_color(img, k, k, np.full((12, 16), 0.5), (0.02, 0.0, 0.0)) != img).any()
 
 
 def _folder(root: Path, depth_k: Intrinsics, color_k: Intrinsics | None) -> Path:
