@@ -9,7 +9,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from o2vmap.datasets.depth_holes import fill_depth_holes
+from o2vmap.datasets.depth_holes import fill_depth_holes, valid_depth
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
@@ -245,12 +245,12 @@ class FieldTrainer:
         n_measured: int | None = None
         if sc.hole_rays:
             filled = fill_depth_holes(d, stride=stride)
-            hole = ~(np.isfinite(d) & (d > 0)) & (filled > sc.near) & (filled < sc.far)
+            hole = ~valid_depth(d) & (filled > sc.near) & (filled < sc.far)
             if hole.any():
                 holes = np.flatnonzero(hole)
                 n_measured = int(flat.size)
                 flat = np.concatenate([flat, holes])
-                depth_used = np.where(hole, filled, d)
+                depth_used = filled  # the measured depth where there is one, the inpainted depth in the holes
                 keep = ok | hole
         v, u = np.divmod(flat, d.shape[1])
         # convert only the kept pixels (not the whole image) to float
