@@ -1,4 +1,4 @@
-"""Look-at, rigid-pose checks and the object view pose of the agent tools (pure numpy, no map)."""
+"""The object view pose of the agent tools (pure numpy, no map); look-at and view intrinsics: test_geometry_*."""
 
 from __future__ import annotations
 
@@ -7,15 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from o2vmap.agent.viewpoint import (
-    MIN_VIEW_DISTANCE,
-    VIEW_MARGIN,
-    check_rigid_pose,
-    look_at,
-    object_view_pose,
-    view_intrinsics,
-)
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.agent.viewpoint import MIN_VIEW_DISTANCE, VIEW_MARGIN, object_view_pose
+from o2vmap.geometry import check_pose, look_at
 
 K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
 W, H = 64, 48
@@ -24,50 +17,6 @@ W, H = 64, 48
 def _project(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     local = (points - pose[:3, 3]) @ pose[:3, :3]
     return np.stack([K[0, 0] * local[:, 0] / local[:, 2] + K[0, 2], K[1, 1] * local[:, 1] / local[:, 2] + K[1, 2]], 1)
-
-
-@pytest.mark.parametrize(
-    ("eye", "target", "up"),
-    [
-        ((2.0, 0.5, 1.5), (0.0, 0.0, 0.7), (0.0, 0.0, 1.0)),
-        ((0.0, -3.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
-        ((0.0, 0.0, 2.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # looking straight down: up is parallel
-        ((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),  # no up given
-    ],
-)
-def test_look_at_is_rigid_and_aims_at_the_target(eye: tuple, target: tuple, up: tuple) -> None:
-    pose = look_at(eye, target, up)
-    check_rigid_pose(pose)
-    direction = np.subtract(target, eye) / np.linalg.norm(np.subtract(target, eye))
-    assert np.allclose(pose[:3, 2], direction) and np.allclose(pose[:3, 3], eye)
-    assert np.allclose(_project(pose, np.array([target])), [[K[0, 2], K[1, 2]]])
-    if abs(np.dot(direction, (0.0, 0.0, 1.0))) < 0.99 and any(up):
-        assert abs(np.dot(pose[:3, 0], up)) < 1e-9  # image x stays level
-        assert np.dot(pose[:3, 1], up) < 0  # image y (down) points down in the world
-
-
-def test_look_at_refuses_a_zero_direction() -> None:
-    with pytest.raises(ValueError, match="eye"):
-        look_at((1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
-    with pytest.raises(ValueError, match="target"):
-        look_at((1.0, 2.0, 3.0), (1.0, 2.0))
-
-
-def test_check_rigid_pose() -> None:
-    pose = look_at((1.0, 2.0, 3.0), (0.0, 0.0, 0.0))
-    assert np.allclose(check_rigid_pose(pose.reshape(-1).tolist()), pose)
-    mirrored = pose.copy()
-    mirrored[:3, 0] *= -1
-    for bad, message in [
-        (pose[:3], "4x4"),
-        (np.where(np.eye(4) > 0, np.nan, pose), "finite"),
-        (np.vstack([pose[:3], [0.0, 0.0, 1.0, 1.0]]), "last row"),
-        (mirrored, "determinant"),
-        (np.diag([1.0, 1.1, 1.0, 1.0]), "not a rigid"),
-    ]:
-        with pytest.raises(ValueError, match=message) as error:
-            check_rigid_pose(bad, "my_pose")
-        assert str(error.value).startswith("my_pose:")
 
 
 def test_object_view_frames_the_box_from_the_closest_camera_that_sees_it() -> None:
@@ -79,7 +28,7 @@ def test_object_view_frames_the_box_from_the_closest_camera_that_sees_it() -> No
     poses = np.stack([sees_far, closest_but_looks_away, sees_near])
     pose, index = object_view_pose(center, lo, hi, K, W, H, poses)
     assert index == 2
-    check_rigid_pose(pose)
+    check_pose(pose)
     offset = pose[:3, 3] - center
     reference = sees_near[:3, 3] - center
     assert np.allclose(offset / np.linalg.norm(offset), reference / np.linalg.norm(reference))
@@ -96,7 +45,7 @@ def test_object_view_without_cameras_and_for_a_point() -> None:
     center = np.array([1.0, 2.0, 0.5])
     pose, index = object_view_pose(center, center, center, K, W, H, None)
     assert index is None
-    check_rigid_pose(pose)
+    check_pose(pose)
     assert np.isclose(np.linalg.norm(pose[:3, 3] - center), MIN_VIEW_DISTANCE)
     assert pose[2, 3] > center[2] and np.dot(pose[:3, 1], (0.0, 0.0, 1.0)) < 0  # from above, upright
 
@@ -116,23 +65,3 @@ def test_object_view_prefers_the_cameras_of_the_frames_it_was_seen_in() -> None:
     assert object_view_pose(center, lo, hi, K, W, H, blind, np.array([False, True]))[1] == 1
     with pytest.raises(ValueError, match="seen_in"):
         object_view_pose(center, lo, hi, K, W, H, poses, np.array([True, False]))
-
-
-@pytest.mark.parametrize("size", [(320, 240), (320, 320), (64, 32), (40, 300), (17, 9), (1024, 8)])
-def test_view_intrinsics_keep_square_pixels_and_the_center(size: tuple[int, int]) -> None:
-    camera = Intrinsics(320, 240, 277.0, 270.0, 159.5, 119.5)  # slightly non-square pixels: their ratio is kept
-    view = view_intrinsics(camera, *size)
-    assert (view.width, view.height) == size
-    assert view.fx / view.fy == pytest.approx(camera.fx / camera.fy, rel=1e-12)
-    assert (view.cx, view.cy) == pytest.approx(((size[0] - 1) / 2, (size[1] - 1) / 2))
-    # a centered crop of the camera: never wider than the camera's field of view on either axis, equal on one
-    ratios = (view.width / view.fx / (camera.width / camera.fx), view.height / view.fy / (camera.height / camera.fy))
-    assert max(ratios) == pytest.approx(1.0) and min(ratios) <= 1.0 + 1e-12
-    with pytest.raises(ValueError, match="^height"):
-        view_intrinsics(camera, 10, 0)
-
-
-def test_view_intrinsics_keep_an_off_center_principal_point_in_place() -> None:
-    camera = Intrinsics(320, 240, 277.0, 277.0, 150.0, 125.0)
-    view = view_intrinsics(camera, 160, 120)  # same aspect: a plain scale by 1/2
-    assert (view.fx, view.cx, view.cy) == pytest.approx((138.5, (150.0 + 0.5) / 2 - 0.5, (125.0 + 0.5) / 2 - 0.5))

@@ -7,7 +7,6 @@ import pytest
 
 from o2vmap.eval.metrics3d import (
     VoxelVotes,
-    backproject,
     confusion_matrix,
     evaluate_voxels,
     semantic_scores,
@@ -69,14 +68,3 @@ def test_evaluate_voxels_unscored_count_as_misses() -> None:
     votes.add(np.array([1, 2]), np.array([0, 0]))
     out = evaluate_voxels(votes, lambda text: (np.array([1]), np.array([0.9])), ["mug"])
     assert out["unscored_voxels"] == 1 and out["miou"] == pytest.approx(0.5)
-
-
-def test_backproject_center_pixel() -> None:
-    depth = np.zeros((3, 3), np.float32)
-    depth[1, 1] = 2.0
-    k = np.array([[1.0, 0, 1.0], [0, 1.0, 1.0], [0, 0, 1]])
-    pose = np.eye(4)
-    pose[:3, 3] = [1.0, 2.0, 3.0]
-    points, pixels = backproject(depth, k, pose)
-    assert pixels.tolist() == [4]
-    np.testing.assert_allclose(points, [[1.0, 2.0, 5.0]])

@@ -35,11 +35,11 @@ class _StandInMapper:
         self.segmenter, self.embedder, self.frames = segmenter, embedder, 0
 
     def add_frame(self, frame: Any) -> dict[str, int]:
-        from o2vmap.eval.metrics3d import backproject
+        from o2vmap.geometry import backproject_depth
 
         masks = self.segmenter.segment(frame.rgb)
         self.embedder.encode_masks(frame.rgb, masks)
-        points, _ = backproject(frame.depth, frame.intrinsics.matrix(), frame.pose)
+        points, _ = backproject_depth(frame.depth, frame.intrinsics.matrix(), frame.pose)
         self.voxel_map.allocate_points(points)
         self.frames += 1
         return {"frame": self.frames}

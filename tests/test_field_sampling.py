@@ -1,10 +1,9 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from o2vmap import _core
-from o2vmap.field.sampling import check_pose, pixel_rays, sample_rays
+from o2vmap.field.sampling import sample_rays
 from o2vmap.reference.field import sample_rays_reference
 
 
@@ -19,19 +18,7 @@ def _map() -> _core.VoxelMap:
     return vm
 
 
-def test_pixel_rays_have_unit_z_in_camera_and_t_is_depth():
-    pose = np.eye(4)
-    pose[:3, :3] = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)  # rotation about y
-    pose[:3, 3] = [1, 2, 3]
-    K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
-    o, d = pixel_rays(pose, K, [50, 70], [40, 10])
-    cam = (d @ pose[:3, :3]).astype(np.float64)  # back to camera frame
-    np.testing.assert_allclose(cam[:, 2], 1.0, atol=1e-6)
-    np.testing.assert_allclose(cam[1, :2], [0.2, -0.3], atol=1e-6)
-    np.testing.assert_allclose(o, np.tile([1, 2, 3], (2, 1)))
-
-
-def test_reference_sampling_contract():
+def test_sampling_contract():
     vm = _map()
     o = np.zeros((3, 3), np.float32)
     d = np.array([[0, 0, 1], [0.1, 0, 1], [5, 0, 1]], np.float32)  # last ray misses the wall
@@ -51,10 +38,8 @@ def test_reference_sampling_contract():
     np.testing.assert_array_equal(t, t2)
 
 
-def test_core_sampling_matches_reference_contract_when_present():
+def test_core_sampling_matches_the_reference():
     vm = _map()
-    if not hasattr(vm, "sample_rays"):
-        pytest.skip("the core has no sample_rays yet")
     o = np.zeros((64, 3), np.float32)
     d = np.stack([np.linspace(-0.3, 0.3, 64), np.zeros(64), np.ones(64)], 1).astype(np.float32)
     t_max = np.full(64, 3.0, np.float32)
@@ -63,12 +48,3 @@ def test_core_sampling_matches_reference_contract_when_present():
     tr, vr = sample_rays_reference(vm, o, d, t_max, depth, 16, 4, jitter=False)
     np.testing.assert_array_equal(vc, vr)
     np.testing.assert_allclose(tc[vc], tr[vr], atol=vm.voxel_size / 4 + 1e-4)
-
-
-def test_pose_errors_name_argument():
-    with pytest.raises(ValueError, match="pose"):
-        check_pose(np.eye(3))
-    bad = np.eye(4)
-    bad[0, 3] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        check_pose(bad)

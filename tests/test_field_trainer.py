@@ -116,7 +116,7 @@ def test_trainer_runs_on_cuda():
 
 def test_datasets_frame_is_accepted():
     from o2vmap.datasets.frame import Frame
-    from o2vmap.datasets.intrinsics import Intrinsics
+    from o2vmap.geometry import Intrinsics
 
     f = _frame(0.0)
     frame = Frame(

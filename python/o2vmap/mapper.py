@@ -26,8 +26,8 @@ import numpy as np
 
 from o2vmap import _core
 from o2vmap.config import MapperConfig
-from o2vmap.datasets.frame import Frame
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.datasets.frame import Frame, check_frame
+from o2vmap.geometry import Intrinsics, backproject_depth, check_intrinsics, check_pose
 from o2vmap.perception.embedder import Embedder
 from o2vmap.perception.segmenter import Segmenter
 from o2vmap.semantic.integrate import integrate_observation
@@ -158,7 +158,18 @@ class Mapper:
         return bool(getattr(self.embedder, "simulated", False))
 
     def add_frame(self, frame: Frame) -> dict[str, Any]:
-        """Map one frame.
+        """Map one frame, all or nothing.
+
+        The frame is checked whole before anything changes (:func:`o2vmap.datasets.frame.check_frame`: index,
+        intrinsics by :func:`~o2vmap.geometry.check_intrinsics`, pose by :func:`~o2vmap.geometry.check_pose`,
+        ``rgb`` / ``depth`` / ``instances`` of the intrinsics' size and of their dtypes; the ground-truth
+        ``instances`` when a ground-truth backend needs them). Depth values that are 0, negative, NaN or infinite
+        are no measurement (skipped), not an error; a frame without any depth in range still counts as a frame.
+        A refused frame changes nothing: no voxels, no field step, nothing queued for perception,
+        :attr:`frames_added` unchanged. Then the field steps (or, without a field, base voxels are allocated from
+        the depth) and, on a semantic frame, perception is kept for integration; when the field step fails for a
+        reason the checks cannot see, the frame's perception is dropped, :attr:`frames_added` is unchanged and
+        the error carries a note saying what the step had changed.
 
         Args:
             frame: The next posed RGB-D frame.
@@ -171,39 +182,59 @@ class Mapper:
             ``instances``.
 
         Raises:
-            TypeError: ``frame`` is not a :class:`~o2vmap.datasets.Frame`.
-            ValueError: A ground-truth backend is used and the frame has no ``instances``.
+            TypeError: ``frame`` is not a :class:`~o2vmap.datasets.Frame`, or one of its fields has the wrong type.
+            ValueError: A field of the frame fails its check (the message names ``Frame.<field>`` and the frame's
+                index), or a ground-truth backend is used and the frame has no ``instances``.
         """
-        if not isinstance(frame, Frame):
-            raise TypeError(f"frame: expected an o2vmap.datasets.Frame, got {type(frame).__name__}")
+        frame = check_frame(frame)
         t0 = time.perf_counter()
         index = self.frames_added
         semantic = index % self.config.semantic_every == 0
         if semantic and (uses_ground_truth(self.segmenter) or uses_ground_truth(self.embedder)):
             if frame.instances is None:
-                raise ValueError("frame: the gt segmenter / oracle embedder need frame.instances (ground truth)")
+                raise ValueError(
+                    f"Frame.instances (frame {frame.index}): the gt segmenter / oracle embedder need the "
+                    "ground-truth instance map"
+                )
         K = frame.intrinsics.matrix()
         stats: dict[str, Any] = {"frame": int(frame.index), "semantic": semantic}
         seconds: dict[str, float] = {}
-        if semantic:
+        near, far = self.config.field.sampling.near, self.config.field.sampling.far
+        with np.errstate(invalid="ignore"):
+            has_depth = bool(np.any((frame.depth > near) & (frame.depth < far)))  # the field's valid pixels
+        queued = len(self._pending)
+        base_voxels = int(self.map.num_base_voxels)
+        if semantic:  # started before the field step, so that background perception overlaps it
             if self.config.perception.background:
                 if self._executor is None:
                     self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="o2vmap-perception")
                 self._pending.append((frame, self._executor.submit(self._perceive, frame)))
             else:
                 self._pending.append((frame, _done(self._perceive(frame))))
-        with self._lock:
-            t1 = time.perf_counter()
-            has_depth = bool(np.any(frame.depth > self.config.field.sampling.near))
-            if self.trainer is not None and has_depth:
-                step = self.trainer.step(frame)
-                stats["field_loss"] = float(step.loss)
-                stats["new_voxels"] = int(step.new_voxels)
-            elif not semantic or self.config.perception.background:
-                stats["new_voxels"] = self._allocate_from_depth(frame, K)
-            seconds["field"] = time.perf_counter() - t1
-            self.frames_added += 1
-            self.last_frame = frame
+        try:
+            with self._lock:
+                t1 = time.perf_counter()
+                if self.trainer is not None and has_depth:
+                    step = self.trainer.step(frame)
+                    stats["field_loss"] = float(step.loss)
+                    stats["new_voxels"] = int(step.new_voxels)
+                elif not semantic or self.config.perception.background:
+                    stats["new_voxels"] = self._allocate_from_depth(frame, K)
+                seconds["field"] = time.perf_counter() - t1
+                self.frames_added += 1
+                self.last_frame = frame
+        except BaseException as exc:  # not admitted: this frame's perception is dropped, nothing else is queued
+            for _, future in self._pending[queued:]:
+                future.cancel()
+            del self._pending[queued:]
+            grown = int(self.map.num_base_voxels) - base_voxels
+            changed = f"it had allocated {grown} base voxels" + (" and may have updated the field" if has_depth else "")
+            if hasattr(exc, "add_note"):  # Python >= 3.11
+                exc.add_note(
+                    f"o2vmap: frame {frame.index} was not admitted: nothing was queued for perception and "
+                    f"frames_added stays {self.frames_added}; before the field step failed, {changed}"
+                )
+            raise
         # integrate finished perception in frame order; wait when more than max_pending frames are queued
         t2 = time.perf_counter()
         integrated = self._integrate_ready(keep=self.config.perception.max_pending, stats=stats, seconds=seconds)
@@ -282,17 +313,13 @@ class Mapper:
 
     def _allocate_from_depth(self, frame: Frame, K: np.ndarray) -> int:
         """Allocate base voxels from a strided grid of the frame's depth (used when the field is off)."""
-        from o2vmap.semantic.integrate import backproject_masks
-
-        h, w = frame.depth.shape
-        _, points = backproject_masks(
-            np.ones((1, h, w), bool),
+        points, _ = backproject_depth(
             frame.depth,
             K,
             frame.pose,
-            self.config.field_allocate_stride,
-            self.config.core.depth_min,
-            self.config.core.depth_max,
+            stride=self.config.field_allocate_stride,
+            depth_min=self.config.core.depth_min,
+            depth_max=self.config.core.depth_max,
         )
         return int(self.map.allocate_points(points))
 
@@ -380,9 +407,9 @@ class Mapper:
         size: tuple[int, int] | None,
         depth: np.ndarray | None,
     ) -> tuple[np.ndarray, RelevanceSamples, float]:
-        feature = self.text.encode(text)
         K, width, height = _view(intrinsics, size)
-        pose = _check_pose(pose)
+        pose = check_pose(pose, "pose")
+        feature = self.text.encode(text)
         if depth is not None:
             depth = np.asarray(depth, dtype=np.float32)
             if depth.shape != (height, width):
@@ -546,27 +573,15 @@ def _done(value: Any) -> Future[Any]:
 
 
 def _view(intrinsics: Intrinsics | np.ndarray, size: tuple[int, int] | None) -> tuple[np.ndarray, int, int]:
-    """``(K, width, height)`` of a view from intrinsics and an optional ``(W, H)``."""
+    """``(K, width, height)`` of a view from intrinsics and an optional ``(W, H)``, checked by the geometry rule."""
     if size is not None:
         if len(size) != 2 or int(size[0]) <= 0 or int(size[1]) <= 0:
             raise ValueError(f"size: expected (W, H) with positive values, got {size}")
         width, height = int(size[0]), int(size[1])
     if isinstance(intrinsics, Intrinsics):
-        if size is None:
-            return intrinsics.matrix(), intrinsics.width, intrinsics.height
-        if (width, height) != (intrinsics.width, intrinsics.height):
+        if size is not None and (width, height) != (intrinsics.width, intrinsics.height):
             intrinsics = intrinsics.resized(width, height)
-        return intrinsics.matrix(), width, height
-    K = np.asarray(intrinsics, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"intrinsics: expected an Intrinsics or a finite (3, 3) matrix, got shape {K.shape}")
+        return intrinsics.check("intrinsics"), intrinsics.width, intrinsics.height
     if size is None:
         raise ValueError("size: required (W, H) when intrinsics is a matrix")
-    return K, width, height
-
-
-def _check_pose(pose: np.ndarray) -> np.ndarray:
-    pose = np.asarray(pose, dtype=np.float64)
-    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-        raise ValueError(f"pose: expected a finite (4, 4) camera-to-world matrix, got shape {pose.shape}")
-    return pose
+    return check_intrinsics(intrinsics, width, height, "intrinsics"), width, height

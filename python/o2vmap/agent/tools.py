@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 from o2vmap.agent.arguments import MAX_TOP_K, ToolArgumentError, check_int, check_size, check_text
-from o2vmap.agent.viewpoint import check_rigid_pose, object_view_pose, view_intrinsics
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.agent.viewpoint import object_view_pose
+from o2vmap.geometry import Intrinsics, check_pose, view_intrinsics
 
 _LOG = logging.getLogger(__name__)
 
@@ -254,7 +254,7 @@ class MapTools:
             width: Image width in pixels (default: the run camera's, at most 640x480 pixels in all).
             height: Image height in pixels (default: from ``width`` and the camera's aspect ratio). A size of
                 another aspect ratio than the camera's keeps its pixels square: one focal scale for both axes,
-                the centered crop (:func:`~o2vmap.agent.viewpoint.view_intrinsics`).
+                the centered crop (:func:`~o2vmap.geometry.view_intrinsics`).
 
         Returns:
             The PNG and its description.
@@ -295,7 +295,7 @@ class MapTools:
                 )
             else:
                 try:
-                    camera_pose = check_rigid_pose(pose, "pose")
+                    camera_pose = check_pose(pose, "pose", flat=True)
                 except ValueError as exc:
                     raise ToolArgumentError(str(exc)) from exc
             if text is not None:

@@ -172,7 +172,7 @@ def _tsdf_depths(
     seconds = time.perf_counter() - t0
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    from o2vmap.field.sampling import pixel_rays
+    from o2vmap.geometry import pixel_rays
 
     h, w = 480 // scale, 640 // scale
     vv, uu = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")

@@ -31,28 +31,26 @@ def run(args: argparse.Namespace) -> int:
     """Render the view; returns the exit code."""
     import cv2
 
-    from o2vmap.datasets.intrinsics import Intrinsics
+    from o2vmap.geometry import Intrinsics, check_pose, view_intrinsics
     from o2vmap.io.atomic import atomic_write_bytes
     from o2vmap.io.ply import colormap
 
     if args.out.suffix.lower() != ".png":
         raise ValueError(f"--out: expected a .png file, got {args.out}")
     size = parse_size(args.size, "--size")
+    if args.pose is not None:  # checked before the run is loaded: a pose that is not rigid is refused
+        pose = check_pose(read_pose_file(args.pose), f"--pose {args.pose}")
     mapper, info = load_run_for_queries(args.run_dir)
     if args.frame is not None:
         dataset = open_run_dataset(info)
         if not -len(dataset) <= args.frame < len(dataset):
             raise ValueError(f"--frame: {args.frame} out of range (the dataset has {len(dataset)} frames)")
-        pose = dataset.poses[args.frame]
-    else:
-        pose = read_pose_file(args.pose)
+        pose = check_pose(dataset.poses[args.frame], f"--frame {args.frame}: pose")
     ri = info.run.get("intrinsics")
     if not ri:
         raise ValueError(f"{args.run_dir}: the run records no intrinsics")
     intr = Intrinsics(**{k: ri[k] for k in ("width", "height", "fx", "fy", "cx", "cy")})
     if size is not None:
-        from o2vmap.agent.viewpoint import view_intrinsics
-
         intr = view_intrinsics(intr, *size)  # one focal scale (no stretching), centered crop
     if args.query is not None:
         rel = mapper.render_relevance(args.query, pose, intr)

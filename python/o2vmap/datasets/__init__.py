@@ -10,12 +10,12 @@ from o2vmap.datasets.base import Dataset, FrameRecord, GroundTruth, Skipped
 from o2vmap.datasets.detect import FORMATS, detect_format, load
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.frame import Frame
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.o2v import O2VWriter, read_o2v, write_o2v
 from o2vmap.datasets.replica import read_replica
 from o2vmap.datasets.scannet import read_scannet
 from o2vmap.datasets.sevenscenes import read_sevenscenes
 from o2vmap.datasets.tum import read_tum
+from o2vmap.geometry import Intrinsics
 
 __all__ = [
     "FORMATS",

@@ -19,8 +19,8 @@ from o2vmap.datasets.images import (
     read_depth,
     read_instances,
 )
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.registration import register_color
+from o2vmap.geometry import Intrinsics
 
 
 @dataclass(frozen=True)

@@ -29,8 +29,8 @@ from o2vmap.datasets.base import Dataset, FrameRecord, GroundTruth, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.frame import Frame
 from o2vmap.datasets.images import SizeMismatch, write_png
-from o2vmap.datasets.intrinsics import Intrinsics
-from o2vmap.datasets.poses import InvalidPoses, accept_pose, pose_problem, read_pose_lines
+from o2vmap.datasets.poses import InvalidPoses, accept_pose, read_pose_lines
+from o2vmap.geometry import Intrinsics, pose_problem
 
 FORMAT = "o2v"
 _INTRINSICS_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")

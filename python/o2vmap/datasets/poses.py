@@ -10,47 +10,15 @@ import numpy as np
 
 from o2vmap.datasets.base import FrameRecord, Skipped
 from o2vmap.datasets.errors import DatasetError
+from o2vmap.geometry.pose import NON_FINITE, pose_problem
 
 InvalidPoses = Literal["raise", "skip"]
 """Policy for poses that are finite but not rigid."""
 
-ROTATION_TOLERANCE = 2e-3
-"""Largest accepted ``|R R^T - I|`` entry and ``|det R - 1|``; real trajectories (7-Scenes) reach
-about 4e-4."""
-
-
-def pose_problem(matrix: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> str | None:
-    """Why ``matrix`` is not a valid rigid camera-to-world transform, or None when it is.
-
-    Args:
-        matrix: A (4, 4) array.
-        tolerance: Accepted deviation of the rotation block from orthonormality and of its determinant
-            from +1.
-
-    Returns:
-        None for a valid pose; otherwise a short reason (``"non-finite values"`` first, so callers can tell a
-        lost-tracking marker such as ScanNet's ``-inf`` from a broken matrix).
-    """
-    m = np.asarray(matrix, dtype=np.float64)
-    if m.shape != (4, 4):
-        return f"expected a 4x4 matrix, got shape {m.shape}"
-    if not np.all(np.isfinite(m)):
-        return "non-finite values"
-    if np.abs(m[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-6:
-        return f"last row is {m[3].tolist()}, expected [0, 0, 0, 1]"
-    r = m[:3, :3]
-    orth = float(np.abs(r @ r.T - np.eye(3)).max())
-    if orth > tolerance:
-        return f"rotation is not orthonormal (max |R R^T - I| = {orth:.3g} > {tolerance:g})"
-    det = float(np.linalg.det(r))
-    if abs(det - 1.0) > tolerance:
-        return f"rotation determinant is {det:.6g}, expected +1"
-    return None
-
 
 def is_lost(reason: str | None) -> bool:
-    """Whether a :func:`pose_problem` reason marks lost tracking (non-finite): skipped, not rejected."""
-    return reason == "non-finite values"
+    """Whether a :func:`~o2vmap.geometry.pose_problem` reason marks lost tracking (non-finite): skipped, not rejected."""
+    return reason == NON_FINITE
 
 
 def _parse_floats(text: str, where: str) -> np.ndarray:
@@ -67,7 +35,7 @@ def read_matrix_file(path: Path) -> np.ndarray:
         path: The text file.
 
     Returns:
-        The (4, 4) float64 matrix, not yet validated (see :func:`pose_problem`).
+        The (4, 4) float64 matrix, not yet validated (see :func:`~o2vmap.geometry.pose_problem`).
 
     Raises:
         FileNotFoundError: The file is missing.

@@ -14,7 +14,7 @@ centre). A Kinect's color camera sits a few centimetres beside its IR camera, wh
 ``f t / z`` pixels (about 9 px at 1.5 m for 2.5 cm): with the frame's depth and the translation ``t`` of the
 color camera (a point ``X`` of the depth camera is ``X + t`` in the color camera), pixel ``(u, v)`` at depth
 ``z`` takes the color at ``K_color (z K_depth^-1 (u, v, 1) + t)``; pixels without depth use the inpainted
-depth of :func:`o2vmap.datasets.depth_holes.fill_depth_holes`. Occlusions between the two viewpoints are not
+depth of :func:`o2vmap.geometry.fill_depth_holes`. Occlusions between the two viewpoints are not
 modelled (a band of a few pixels beside depth edges takes the color of the nearer surface). On the 7-Scenes
 kitchen the baseline raises the agreement of warped colors (frame pairs 0-20, 40-46, 80-86) from 29.62 to
 30.22 dB; in ``o2vmap bench field`` (seed 0, 12 stratified samples, no hole rays) it raises the held-out PSNR on pixels
@@ -32,8 +32,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from o2vmap.datasets.depth_holes import fill_depth_holes
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.geometry import Intrinsics, fill_depth_holes
 
 
 @lru_cache(maxsize=8)

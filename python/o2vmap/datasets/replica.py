@@ -15,8 +15,8 @@ from pathlib import Path
 from o2vmap.datasets.base import Dataset, FrameRecord, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.poses import InvalidPoses, accept_pose, read_pose_lines
+from o2vmap.geometry import Intrinsics
 
 FORMAT = "replica"
 DEPTH_SCALE = 6553.5

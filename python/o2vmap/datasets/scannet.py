@@ -14,8 +14,8 @@ from pathlib import Path
 from o2vmap.datasets.base import Dataset, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch, image_size
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.poses import InvalidPoses, read_matrix_file, records_from_pose_files
+from o2vmap.geometry import Intrinsics
 
 FORMAT = "scannet"
 DEPTH_SCALE = 1000.0

@@ -24,9 +24,9 @@ import numpy as np
 from o2vmap.datasets.base import Dataset, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch, image_size
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.poses import InvalidPoses, records_from_pose_files
 from o2vmap.datasets.registration import check_translation
+from o2vmap.geometry import Intrinsics
 
 FORMAT = "sevenscenes"
 DEPTH_SCALE = 1000.0

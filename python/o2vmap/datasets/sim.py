@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from o2vmap.datasets.frame import Frame
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.o2v import O2VWriter
 from o2vmap.datasets.sim_scenes import SCENES, TABLE_LEG, TABLE_URDF, ObjectSpec, SceneSpec, TrajectorySpec
+from o2vmap.geometry import Intrinsics, look_at
 
 NEAR = 0.05
 """Near clipping plane, meters."""
@@ -119,32 +119,6 @@ def linearize_depth(zbuffer: np.ndarray, near: float = NEAR, far: float = FAR) -
     """
     d = np.asarray(zbuffer, dtype=np.float64)
     return far * near / (far - (far - near) * d)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
-    """Camera-to-world pose (OpenCV camera: x right, y down, z forward) at ``eye`` looking at ``target``.
-
-    Args:
-        eye: (3,) camera centre.
-        target: (3,) point to look at.
-        up: (3,) world up (default +z).
-
-    Returns:
-        float64 (4, 4).
-    """
-    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)
-    eye = np.asarray(eye, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    norm = np.linalg.norm(x)
-    if norm < 1e-9:
-        raise ValueError("look_at: viewing direction is parallel to up")
-    x /= norm
-    y = np.cross(z, x)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
-    return pose
 
 
 def trajectory(spec: TrajectorySpec, frames: int, phase: float = 0.0) -> np.ndarray:

@@ -15,8 +15,8 @@ import numpy as np
 from o2vmap.datasets.base import Dataset, FrameRecord, Skipped
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.images import SizeMismatch, image_size
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.poses import InvalidPoses, accept_pose, quaternion_pose
+from o2vmap.geometry import Intrinsics
 
 FORMAT = "tum"
 DEPTH_SCALE = 5000.0

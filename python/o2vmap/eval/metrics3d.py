@@ -23,36 +23,6 @@ PROMPT_TEMPLATE = "{}"
 """Text given to the method for a class name (embedders apply their own sentence templates on top)."""
 
 
-def backproject(
-    depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray, stride: int = 1
-) -> tuple[np.ndarray, np.ndarray]:
-    """World points of the valid depth pixels of one frame.
-
-    Args:
-        depth: float32 ``(H, W)`` meters, 0 = none.
-        intrinsics: ``(3, 3)`` pinhole matrix.
-        pose: ``(4, 4)`` camera-to-world, OpenCV camera.
-        stride: Keep every ``stride``-th pixel along each axis.
-
-    Returns:
-        ``(points, pixels)``: float32 ``(N, 3)`` world points and int64 ``(N,)`` flat pixel indices.
-    """
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
-    height, width = depth.shape
-    v, u = np.mgrid[0:height:stride, 0:width:stride]
-    z = depth[v, u]
-    ok = np.isfinite(z) & (z > 0)
-    u, v, z = u[ok].astype(np.float64), v[ok].astype(np.float64), z[ok].astype(np.float64)
-    k = np.asarray(intrinsics, dtype=np.float64)
-    x = (u - k[0, 2]) / k[0, 0] * z
-    y = (v - k[1, 2]) / k[1, 1] * z
-    cam = np.stack([x, y, z], axis=1)
-    world = cam @ pose[:3, :3].T + pose[:3, 3]
-    pixels = (v * width + u).astype(np.int64)
-    return world.astype(np.float32), pixels
-
-
 class VoxelVotes:
     """Accumulates ground-truth class votes of pixels per leaf voxel (see the module docstring)."""
 

@@ -29,7 +29,8 @@ from o2vmap.datasets import Frame, load
 from o2vmap.eval.baseline2d import DEFAULT_THRESHOLD, RULES, Baseline2D, decide
 from o2vmap.eval.cache import CachedEmbedder, CachedSegmenter, PerceptionCache
 from o2vmap.eval.metrics2d import Query, QueryIoU, query_targets, scene_queries
-from o2vmap.eval.metrics3d import PROMPT_TEMPLATE, VoxelVotes, backproject, evaluate_voxels
+from o2vmap.eval.metrics3d import PROMPT_TEMPLATE, VoxelVotes, evaluate_voxels
+from o2vmap.geometry import backproject_depth
 
 logger = logging.getLogger(__name__)
 
@@ -372,7 +373,7 @@ def voxel_scores(mapper: Any, scene: _Scene, frames: Sequence[Frame], stride: in
             lut[inst] = index_of[name]
     votes = VoxelVotes(len(scene.class_names))
     for frame in frames:
-        points, pixels = backproject(frame.depth, frame.intrinsics.matrix(), frame.pose, stride)
+        points, pixels = backproject_depth(frame.depth, frame.intrinsics.matrix(), frame.pose, stride=stride)
         inst = frame.instances.reshape(-1)[pixels].astype(np.int64)
         labels = np.where((inst > 0) & (inst < top), lut[np.clip(inst, 0, top - 1)], -1)
         votes.add(lookup(np.ascontiguousarray(points)), labels)

@@ -117,7 +117,7 @@ class SamplingConfig:
     """True: pixels without measured depth (about 11% of a 7-Scenes frame: black or glossy surfaces, IR
     shadows) are drawn too, with the color term only (the paper's loss: color over all M rays, depth over
     the rays with a measurement); their samples and voxels follow the inpainted depth of
-    :func:`o2vmap.datasets.depth_holes.fill_depth_holes`. False: rays only where depth was measured."""
+    :func:`o2vmap.geometry.fill_depth_holes`. False: rays only where depth was measured."""
     n_stratified: int = 8
     """Stratified samples over the union of the voxel intervals a training ray crosses (core traversal). The
     CPU preset takes 8: 12 gave +0.15 dB held-out PSNR for 1.12x the time per frame (module docstring)."""

@@ -10,8 +10,9 @@ import torch
 
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.model import NeuralField
-from o2vmap.field.sampling import check_intrinsics, pixel_rays, sample_rays
+from o2vmap.field.sampling import sample_rays
 from o2vmap.field.tables import TableRows
+from o2vmap.geometry import check_intrinsics, pixel_rays
 
 _MIN_FREE = 1e-30
 """Smallest ``1 - o`` factor of the transmittance product (keeps the cumprod backward on its fast path)."""
@@ -234,8 +235,8 @@ def render(
         bg = torch.from_numpy(bg).to(field.device)
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"width, height: expected positive sizes, got {width} x {height}")
-    check_intrinsics(K)
     width, height = int(width), int(height)
+    check_intrinsics(K, width, height)
     vv, uu = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
     origins, dirs = pixel_rays(pose, K, uu.reshape(-1), vv.reshape(-1))
     n = width * height

@@ -9,13 +9,13 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from o2vmap.datasets.depth_holes import fill_depth_holes, valid_depth
 from o2vmap.field.config import FieldConfig
 from o2vmap.field.losses import mapping_loss
 from o2vmap.field.model import NeuralField
 from o2vmap.field.rendering import ImageRender, render, render_samples
 from o2vmap.field.rows import RowAdam
-from o2vmap.field.sampling import camera_rays, check_intrinsics, check_pose, sample_rays
+from o2vmap.field.sampling import sample_rays
+from o2vmap.geometry import camera_rays, check_intrinsics, check_pose, fill_depth_holes, valid_depth
 
 
 @dataclass

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from o2vmap.field.sampling import pixel_rays
+from o2vmap.geometry import pixel_rays
 
 
 @dataclass

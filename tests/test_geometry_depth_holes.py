@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from o2vmap.datasets.depth_holes import fill_depth_holes, valid_depth
+from o2vmap.geometry import fill_depth_holes, valid_depth
 
 
 def _plane(h: int = 60, w: int = 80) -> np.ndarray:
