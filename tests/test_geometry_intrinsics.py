@@ -40,7 +40,7 @@ def _k(fx: float = 500.0, fy: float = 500.0, cx: float = 319.5, cy: float = 239.
 )
 def test_check_intrinsics_refuses_with_the_name_and_the_value(K: object, size: tuple | None, fragment: str) -> None:
     width, height = size if size is not None else (None, None)
-    with pytest.raises(ValueError, match=r"^(my_K|width|height)") as error:
+    with pytest.raises(ValueError, match=r"^my_K: ") as error:
         check_intrinsics(K, width, height, "my_K")
     assert fragment in str(error.value)
 

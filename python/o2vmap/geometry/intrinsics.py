@@ -76,7 +76,7 @@ def check_intrinsics(
         raise ValueError(f"{name}: fx and fy must be positive, got fx = {fx:g}, fy = {fy:g}")
     if width is None and height is None:
         return matrix
-    w, h = _image_side(width, "width"), _image_side(height, "height")
+    w, h = _image_side(width, f"{name}: width"), _image_side(height, f"{name}: height")
     low, high = FOCAL_RANGE[0] * min(w, h), FOCAL_RANGE[1] * max(w, h)
     for label, value in (("fx", fx), ("fy", fy)):
         if not low <= value <= high:
