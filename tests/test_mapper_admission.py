@@ -202,6 +202,14 @@ def test_a_refused_frame_changes_nothing(config: str, row: Row) -> None:
         assert after["semantic_frames"] == 2
 
 
+@pytest.mark.parametrize("row", BAD_FRAMES, ids=lambda row: row.name)
+def test_frames_are_checked_by_the_same_rule_on_construction(row: Row) -> None:
+    fields = vars(row.make(_frame(1)))
+    with pytest.raises(row.error) as error:
+        Frame(**fields)
+    assert row.fragment in str(error.value), str(error.value)
+
+
 @pytest.mark.parametrize("config", ["no-field", "field"])
 def test_a_semantic_frame_without_its_ground_truth_changes_nothing(config: str) -> None:
     mapper = _mapper(config)

@@ -363,11 +363,15 @@ class Mapper:
 
         Args:
             text: The query.
-            pose: ``(4, 4)`` camera-to-world (OpenCV).
-            intrinsics: :class:`~o2vmap.datasets.Intrinsics` (rescaled to ``size`` if it differs) or a ``(3, 3)``
-                matrix of a ``size`` image.
+            pose: ``(4, 4)`` camera-to-world (OpenCV), rigid (:func:`~o2vmap.geometry.check_pose`).
+            intrinsics: :class:`~o2vmap.geometry.Intrinsics` (rescaled to ``size`` if it differs) or a ``(3, 3)``
+                matrix of a ``size`` image (:func:`~o2vmap.geometry.check_intrinsics`).
             size: ``(W, H)``; default: the intrinsics' size (required with a matrix).
-            depth: Optional measured depth ``(H, W)`` of this view, meters.
+            depth: Optional measured depth ``(H, W)`` of this view, float meters.
+
+        Raises:
+            ValueError: A pose, intrinsics, size or depth that fails its check (named).
+            TypeError: ``depth`` is not a float array.
         """
         relevance, _, _ = self._render(text, pose, intrinsics, size, depth)
         return relevance
@@ -411,7 +415,10 @@ class Mapper:
         pose = check_pose(pose, "pose")
         feature = self.text.encode(text)
         if depth is not None:
-            depth = np.asarray(depth, dtype=np.float32)
+            if not isinstance(depth, np.ndarray) or not np.issubdtype(depth.dtype, np.floating):
+                got = f"{depth.dtype} array" if isinstance(depth, np.ndarray) else type(depth).__name__
+                raise TypeError(f"depth: expected a float (H, W) array of meters, got {got}")
+            depth = depth.astype(np.float32, copy=False)
             if depth.shape != (height, width):
                 raise ValueError(f"depth: expected shape ({height}, {width}) of the view, got {depth.shape}")
         source = self.config.query.render_source
