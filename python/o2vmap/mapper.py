@@ -228,7 +228,8 @@ class Mapper:
                 future.cancel()
             del self._pending[queued:]
             grown = int(self.map.num_base_voxels) - base_voxels
-            changed = f"it had allocated {grown} base voxels" + (" and may have updated the field" if has_depth else "")
+            stepped = self.trainer is not None and has_depth
+            changed = f"it had allocated {grown} base voxels" + (" and may have updated the field" if stepped else "")
             if hasattr(exc, "add_note"):  # Python >= 3.11
                 exc.add_note(
                     f"o2vmap: frame {frame.index} was not admitted: nothing was queued for perception and "

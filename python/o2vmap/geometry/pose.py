@@ -1,4 +1,4 @@
-"""Camera poses: the one validation rule (:func:`check_pose`) and look-at poses.
+"""Camera poses: the one validation rule (:func:`check_pose`, reasons from :func:`pose_problem`) and look-at poses.
 
 Poses are camera-to-world ``(4, 4)`` matrices in the OpenCV camera convention (x right, y down, z forward), as
 everywhere in o2vmap. The rule, applied wherever a pose enters (frames, the mapper, renders, the CLI's ``--pose``,
@@ -6,10 +6,10 @@ the agent tools): shape ``(4, 4)``, finite, bottom row ``[0, 0, 0, 1]`` (within 
 a rigid rotation part ``R``: ``max |R^T R - I| <= RIGID_TOLERANCE`` and ``|det R - 1| <= RIGID_TOLERANCE``.
 
 :data:`RIGID_TOLERANCE` = 5e-3 lets the singular values of ``R`` stray about 0.25% from 1, at most 3 cm of
-distortion at the mapper's 12 m far limit (an eighth of a base voxel at 3 m). Recorded trajectories stay well
-inside it: the worst frame of the 7-Scenes kitchen sequence has ``max |R^T R - I|`` = 3.8e-4 and
-``|det R - 1|`` = 5.4e-4 (poses written with 8 digits); a scaled (x3), sheared or mirrored (det -1) matrix is far
-outside.
+distortion at the mapper's 12 m far limit (7.5 mm at 3 m, under a twentieth of a 16 cm base voxel). Recorded
+trajectories stay well inside it: the worst of the 1000 frames of the 7-Scenes kitchen sequence has
+``max |R^T R - I|`` = 3.8e-4 and ``|det R - 1|`` = 5.4e-4 (13x and 9x inside); a scaled (x3), sheared or
+mirrored (det -1) matrix is far outside.
 """
 
 from __future__ import annotations
