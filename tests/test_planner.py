@@ -1,5 +1,6 @@
 """The planner: requests to a scripted OpenAI-compatible endpoint on 127.0.0.1, ranking against a tiny sim map,
-malformed replies, unreachable / silent endpoints, and no network call when unconfigured.
+malformed replies (steps and tree-search expansions), unreachable / silent endpoints, no network call when
+unconfigured, and the ``plan`` command and MCP tool (the tree search at depth 1 here; deeper in test_tree_search.py).
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ import threading
 import time
 import urllib.request
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip install 'o2vmap[sim]')")
 
 from agent_run import build_run, known_object  # noqa: E402
+from scripted_endpoint import FakeEndpoint  # noqa: E402
 from o2vmap import cli  # noqa: E402
 from o2vmap.agent.chat import ChatEndpointError  # noqa: E402
 from o2vmap.agent.planner import (  # noqa: E402
@@ -32,44 +33,6 @@ from o2vmap.agent.planner import (  # noqa: E402
 from o2vmap.agent.tools import MapTools  # noqa: E402
 
 ABSENT = "a red fire truck"  # nothing like it in the tabletop sim
-
-
-class FakeEndpoint:
-    """An OpenAI-compatible chat-completions server answering scripted replies; records every request."""
-
-    def __init__(self) -> None:
-        self.replies: list[tuple[int, bytes]] = []
-        self.requests: list[dict[str, Any]] = []
-        endpoint = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:
-                body = self.rfile.read(int(self.headers.get("Content-Length", 0)))
-                endpoint.requests.append({"path": self.path, "headers": dict(self.headers), "body": json.loads(body)})
-                status, payload = endpoint.replies.pop(0) if endpoint.replies else (500, b"no reply scripted")
-                self.send_response(status)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(payload)))
-                self.end_headers()
-                self.wfile.write(payload)
-
-            def log_message(self, *args: Any) -> None:
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/v1"
-        self.thread = threading.Thread(target=self.server.serve_forever, args=(0.05,), daemon=True)
-        self.thread.start()
-
-    def answer(self, content: str) -> None:
-        """Script a chat completion whose message is ``content``."""
-        message = {"role": "assistant", "content": content}
-        reply = {"id": "chatcmpl-1", "object": "chat.completion", "choices": [{"index": 0, "message": message}]}
-        self.replies.append((200, json.dumps(reply).encode()))
-
-    def close(self) -> None:
-        self.server.shutdown()
-        self.server.server_close()
 
 
 @pytest.fixture
@@ -300,15 +263,27 @@ def test_empty_task_is_refused_before_any_call(endpoint: FakeEndpoint) -> None:
     assert endpoint.requests == []
 
 
-def test_plan_command(endpoint: FakeEndpoint, run: tuple[Path, Path], capsys: pytest.CaptureFixture[str]) -> None:
+def test_plan_command_at_depth_one_ranks_like_the_planner(
+    endpoint: FakeEndpoint, tools: MapTools, run: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
     name, _ = known_object(run[0])
     endpoint.answer(_steps(name))
     capsys.readouterr()
-    args = ["plan", str(run[1]), f"tidy up the {name}", "--base-url", endpoint.url, "--model", "cli-model", "--json"]
+    task = f"tidy up the {name}"
+    args = ["plan", str(run[1]), task, "--base-url", endpoint.url, "--model", "cli-model", "--depth", "1", "--json"]
     assert cli.main(args) == 0
-    plan = json.loads(capsys.readouterr().out)
-    assert endpoint.requests[0]["body"]["model"] == "cli-model"
-    assert [s["rank"] for s in plan["steps"]] == [1, 2, 3] and plan["steps"][-1]["missing"] == [ABSENT]
+    result = json.loads(capsys.readouterr().out)
+    (request,) = endpoint.requests
+    assert request["body"]["model"] == "cli-model" and result["llm_calls"] == 1
+    # depth 1 is the one-level ranking: the children in rank order, the absent one pruned, the best one the plan
+    endpoint.answer(_steps(name))
+    ranked = Planner(PlannerConfig(base_url=endpoint.url, model="m"), tools).plan(task)["steps"]
+    children = result["tree"]["children"]
+    assert [c["step"] for c in children] == [s["step"] for s in ranked]
+    assert [c["score"] for c in children] == [s["score"] for s in ranked]
+    assert [c["status"] for c in children] == ["leaf", "leaf", "pruned"] and ABSENT in children[2]["pruned"]
+    assert [s["step"] for s in result["plan"]] == [ranked[0]["step"]]
+    assert result["plan"][0]["objects"][0]["id"] == ranked[0]["objects"][0]["object_id"]
 
 
 def test_plan_is_an_mcp_tool_only_when_configured(
@@ -329,6 +304,8 @@ def test_plan_is_an_mcp_tool_only_when_configured(
         async with Client(build_server(tools, configured)) as client:
             with_plan = {t.name for t in (await client.list_tools()).tools}
             endpoint.answer(_steps(name))
+            endpoint.answer('{"done": true}')
+            endpoint.answer('{"done": true}')
             good = await client.call_tool("plan", {"task": f"tidy up the {name}"})
             endpoint.answer("no JSON here")
             bad = await client.call_tool("plan", {"task": "anything"})
@@ -336,5 +313,42 @@ def test_plan_is_an_mcp_tool_only_when_configured(
 
     without, with_plan, good, bad = anyio.run(exchange)
     assert "plan" not in without and with_plan == without | {"plan"}
-    assert not good.is_error and good.structured_content["steps"][0]["grounded"]
+    assert not good.is_error and good.structured_content["plan"][0]["objects"][0]["found"]
+    # depth 3, beam 2 by default: the root's reply, then each kept child's, which says the task is done
+    assert good.structured_content["llm_calls"] == 3 and good.structured_content["done"]
+    assert [c["status"] for c in good.structured_content["tree"]["children"]] == ["done", "done", "pruned"]
     assert bad.is_error and "planner reply: not JSON" in bad.content[0].text
+
+
+def test_expansion_replies_done_refine_and_errors() -> None:
+    from o2vmap.agent.planner import Expansion, RefineRequest, parse_expansion
+
+    assert parse_expansion('{"done": true}') == Expansion((), True, ())
+    assert parse_expansion('{"done": true, "steps": []}').done
+    reply = {
+        "steps": [{"step": "Read the sign", "objects": ["sign"]}],
+        "refine": [
+            {"object": " sign ", "question": "what does it say?"},
+            {"object": "sign", "question": "what does it say?"},
+        ],
+    }
+    parsed = parse_expansion(json.dumps(reply))
+    assert parsed.steps == (CandidateStep("Read the sign", ("sign",)),) and not parsed.done
+    assert parsed.refine == (RefineRequest("sign", "what does it say?"),)  # duplicates merged
+    assert parse_expansion('{"steps": [{"step": "a", "objects": ["x"]}], "refine": "tv"}').refine == (
+        RefineRequest("tv"),
+    )
+    many = {"steps": [{"step": "a", "objects": ["x"]}], "refine": [f"o{i}" for i in range(5)]}
+    assert len(parse_expansion(json.dumps(many), max_refine=2).refine) == 2
+    for content, fragment in [
+        ('{"steps": []}', "non-empty 'steps' list (or \"done\": true)"),
+        ('{"done": "yes", "steps": []}', "done: expected true or false"),
+        ('{"steps": [{"step": "a", "objects": []}], "refine": [3]}', "refine[0]: expected an object"),
+        ('{"steps": [{"step": "a", "objects": []}], "refine": [{"question": "?"}]}', "refine[0].object"),
+        ('{"steps": [{"step": "a", "objects": []}], "refine": {"object": "tv", "question": 2}}', "refine[0].question"),
+        ('{"steps": [{"step": "Go to the ta', "cut short?"),
+        ('"just a text"', "expected a JSON object"),
+    ]:
+        with pytest.raises(PlanReplyError, match="^planner reply: ") as error:
+            parse_expansion(content)
+        assert fragment in str(error.value), (content, str(error.value))

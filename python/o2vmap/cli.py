@@ -25,7 +25,12 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("render",), "o2vmap.commands.render", "Render color, depth or a query's relevance from a run at a pose."),
     (("export",), "o2vmap.commands.export", "Export a run's mesh, leaf voxel points or instances (PLY / JSON)."),
     (("serve-mcp",), "o2vmap.commands.serve_mcp", "Serve a run's map to LLM agents over MCP (stdio)."),
-    (("plan",), "o2vmap.commands.plan", "Rank an LLM's candidate steps of a task by the run's map."),
+    (("plan",), "o2vmap.commands.plan", "Plan a task with an LLM: a tree search of steps grounded in the run's map."),
+    (
+        ("refine",),
+        "o2vmap.commands.refine",
+        "Look at an object with a vision model; keep what it says as an annotation.",
+    ),
     (("view",), "o2vmap.commands.view", "Browse a run in a local web viewer; type queries to recolor the map."),
 ]
 

@@ -1,10 +1,12 @@
 """A minimal client of an OpenAI-compatible chat-completions endpoint (standard library only: ``urllib``).
 
 Works with any server speaking ``POST {base_url}/chat/completions`` (OpenAI, vLLM, llama.cpp, Ollama, LM Studio, ...).
+Images go as OpenAI-compatible content parts (:func:`image_message`), which vision models behind those servers read.
 """
 
 from __future__ import annotations
 
+import base64
 import http.client
 import json
 import urllib.error
@@ -23,7 +25,7 @@ class ChatEndpointError(RuntimeError):
 def chat_completion(
     base_url: str,
     model: str,
-    messages: Sequence[dict[str, str]],
+    messages: Sequence[dict[str, Any]],
     *,
     api_key: str | None = None,
     timeout_s: float = 30.0,
@@ -35,7 +37,8 @@ def chat_completion(
     Args:
         base_url: API root, e.g. ``http://127.0.0.1:8000/v1`` (``/chat/completions`` is appended).
         model: Model name sent as ``model``.
-        messages: ``[{"role": ..., "content": ...}, ...]``.
+        messages: ``[{"role": ..., "content": ...}, ...]``; a content is a text or a list of content parts
+            (:func:`image_message`).
         api_key: Sent as ``Authorization: Bearer ...`` when given.
         timeout_s: Seconds to wait for the connection and for each read.
         temperature: Sampling temperature.
@@ -77,6 +80,49 @@ def chat_completion(
     except http.client.HTTPException as exc:  # not an OSError: IncompleteRead, BadStatusLine, RemoteDisconnected...
         raise ChatEndpointError(f"base_url: {url} sent a broken HTTP reply: {exc!r}") from exc
     return _message_text(raw, url)
+
+
+def image_message(text: str, png: bytes) -> dict[str, Any]:
+    """A user message with a text and a PNG image, as OpenAI-compatible content parts.
+
+    Args:
+        text: The question about the image.
+        png: PNG file contents.
+
+    Returns:
+        ``{"role": "user", "content": [{"type": "text", "text": ...}, {"type": "image_url", "image_url": {"url":
+        "data:image/png;base64,..."}}]}``.
+
+    Raises:
+        ValueError: ``png`` is not PNG data.
+    """
+    if not isinstance(png, (bytes, bytearray)) or not bytes(png).startswith(b"\x89PNG\r\n\x1a\n"):
+        raise ValueError("png: expected the contents of a PNG file")
+    url = "data:image/png;base64," + base64.b64encode(bytes(png)).decode("ascii")
+    return {
+        "role": "user",
+        "content": [{"type": "text", "text": text}, {"type": "image_url", "image_url": {"url": url}}],
+    }
+
+
+def redact_images(messages: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The messages with each image part's data replaced by ``"<image/png, N bytes>"`` (for transcripts, logs)."""
+    out = []
+    for message in messages:
+        content = message.get("content")
+        if isinstance(content, list):
+            parts = []
+            for part in content:
+                url = part.get("image_url", {}).get("url", "") if isinstance(part, dict) else ""
+                if isinstance(url, str) and url.startswith("data:"):
+                    head, _, data = url.partition(",")
+                    kind = head[len("data:") :].split(";")[0] or "data"
+                    size = len(data) * 3 // 4 - data[-2:].count("=")
+                    part = {"type": "image_url", "image_url": {"url": f"<{kind}, {size} bytes>"}}
+                parts.append(part)
+            message = message | {"content": parts}
+        out.append(message)
+    return out
 
 
 def _timeout_message(url: str, timeout_s: float) -> str:

@@ -154,6 +154,64 @@ def parse_steps(content: str, max_steps: int = 5, max_objects: int = 4) -> list[
     steps = data.get("steps") if isinstance(data, dict) else data
     if not isinstance(steps, list) or not steps:
         raise _reply_error("expected a JSON object with a non-empty 'steps' list", content)
+    return _step_list(steps, content, max_steps, max_objects)
+
+
+@dataclass(frozen=True)
+class RefineRequest:
+    """A reply's request to look at an object and learn what its features cannot tell (online memory refinement)."""
+
+    object: str
+    """What to look at, free text (located in the map), e.g. ``"wall display"``."""
+    question: str | None = None
+    """What to find out, e.g. ``"what does the display show?"``; None: a general description."""
+
+
+@dataclass(frozen=True)
+class Expansion:
+    """One reply of the tree search's expansion prompt (:data:`o2vmap.agent.tree_search.TREE_SYSTEM_PROMPT`)."""
+
+    steps: tuple[CandidateStep, ...]
+    """Candidate next steps (empty only when ``done``)."""
+    done: bool = False
+    """The reply says the steps so far complete the task."""
+    refine: tuple[RefineRequest, ...] = ()
+    """Objects to look at before the steps are grounded."""
+
+
+def parse_expansion(content: str, max_steps: int = 5, max_objects: int = 4, max_refine: int = 2) -> Expansion:
+    """An expansion reply: ``{"steps": [...], "done": false, "refine": [{"object", "question"}]}``.
+
+    ``steps`` is read as in :func:`parse_steps` and may be missing or empty only when ``done`` is true. ``done``
+    (optional, default false) must be a JSON boolean. ``refine`` (optional) is a list of ``{"object": text,
+    "question": text (optional)}``, a single such object, or a single text (an object to look at); requests beyond
+    ``max_refine`` are dropped, duplicates (same object and question) merged.
+
+    Raises:
+        PlanReplyError: No JSON, a ``done`` that is not a boolean, no steps without ``done``, or a malformed step or
+            refine request (the message names the place and quotes the reply).
+    """
+    data = _extract_json(content)
+    if isinstance(data, list):
+        data = {"steps": data}
+    if not isinstance(data, dict):
+        raise _reply_error("expected a JSON object with 'steps' (and optionally 'done', 'refine')", content)
+    done = data.get("done", False)
+    if done is None:
+        done = False
+    if not isinstance(done, bool):
+        raise _reply_error(f"done: expected true or false, got {done!r}", content)
+    steps = data.get("steps", [] if done else None)
+    if steps is None:
+        steps = []
+    if not isinstance(steps, list) or (not steps and not done):
+        raise _reply_error("expected a non-empty 'steps' list (or \"done\": true)", content)
+    parsed = _step_list(steps, content, max_steps, max_objects) if steps else []
+    return Expansion(tuple(parsed), done, _refine_requests(data.get("refine"), content, max_refine))
+
+
+def _step_list(steps: list[Any], content: str, max_steps: int, max_objects: int) -> list[CandidateStep]:
+    """The checked :class:`CandidateStep` list of a reply's ``steps`` (at most ``max_steps``)."""
     out = []
     for i, item in enumerate(steps[:max_steps]):
         if not isinstance(item, dict):
@@ -169,6 +227,29 @@ def parse_steps(content: str, max_steps: int = 5, max_objects: int = 4) -> list[
         names = list(dict.fromkeys(o.strip() for o in objects if o.strip()))[:max_objects]
         out.append(CandidateStep(step=text.strip(), objects=tuple(names)))
     return out
+
+
+def _refine_requests(value: object, content: str, max_refine: int) -> tuple[RefineRequest, ...]:
+    """The checked refine requests of a reply (None, a text, an object or a list of them)."""
+    if value is None or value == [] or value == "":
+        return ()
+    items = value if isinstance(value, list) else [value]
+    out: list[RefineRequest] = []
+    for i, item in enumerate(items):
+        if isinstance(item, str):
+            item = {"object": item}
+        if not isinstance(item, dict):
+            raise _reply_error(f"refine[{i}]: expected an object with 'object' (and 'question')", content)
+        target = item.get("object")
+        if not isinstance(target, str) or not target.strip():
+            raise _reply_error(f"refine[{i}].object: expected a non-empty text", content)
+        question = item.get("question")
+        if question is not None and not isinstance(question, str):
+            raise _reply_error(f"refine[{i}].question: expected a text", content)
+        request = RefineRequest(target.strip(), (question or "").strip() or None)
+        if request not in out:
+            out.append(request)
+    return tuple(out[: max(0, int(max_refine))])
 
 
 def rank_steps(steps: Sequence[CandidateStep], locate: Callable[[str], dict[str, Any]]) -> list[dict[str, Any]]:
@@ -201,6 +282,7 @@ def rank_steps(steps: Sequence[CandidateStep], locate: Callable[[str], dict[str,
                     "relevancy": where["relevancy"],
                     "confidence": where["confidence"],
                     "position": where["position"],
+                    "matched": where.get("matched"),
                 }
             )
         relevancies = [o["relevancy"] if o["relevancy"] is not None else 0.0 for o in objects]
@@ -285,7 +367,28 @@ def _extract_json(content: object) -> Any:
                 return json.JSONDecoder().raw_decode(text, first)[0]
             except json.JSONDecodeError:
                 pass
-        raise _reply_error(f"not JSON ({exc.msg} at character {exc.pos})", content) from exc
+        cut = " (the reply ends inside the JSON: cut short?)" if first >= 0 and _unclosed(text[first:]) else ""
+        raise _reply_error(f"not JSON ({exc.msg} at character {exc.pos}){cut}", content) from exc
+
+
+def _unclosed(text: str) -> bool:
+    """True when a JSON text ends inside a string, an object or a list (a reply cut short)."""
+    depth, in_string, escaped = 0, False, False
+    for char in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif char == "\\":
+                escaped = True
+            elif char == '"':
+                in_string = False
+        elif char == '"':
+            in_string = True
+        elif char in "{[":
+            depth += 1
+        elif char in "}]":
+            depth -= 1
+    return in_string or depth > 0
 
 
 def _reply_error(what: str, content: str) -> PlanReplyError:

@@ -1,8 +1,11 @@
 """The map as agent tools: plain methods over a loaded mapper that return JSON-able dicts (no MCP in here).
 
 :class:`MapTools` wraps one mapper (loaded once, e.g. from a run folder) and answers ``list_objects``,
-``query_objects``, ``locate``, ``render_view`` and ``map_info``. A lock serialises the calls, so a server may run
-them from several threads. Bad arguments raise :class:`~o2vmap.agent.arguments.ToolArgumentError` (a
+``query_objects``, ``locate``, ``render_view``, ``map_info`` and ``annotations``. A lock serialises the calls, so a
+server may run them from several threads. Queries see the instances' annotations (what the agent learned by looking,
+:mod:`o2vmap.agent.refine`; kept in the run folder, :mod:`o2vmap.io.annotations`) through the fusion rule of
+:mod:`o2vmap.semantic.annotations`: each answer says whether the instance's feature or one of its annotations
+``matched``. Bad arguments raise :class:`~o2vmap.agent.arguments.ToolArgumentError` (a
 ``ValueError``) whose message starts with the argument's name.
 
 Confidence (``locate``, ``query_objects``): from the LERF relevancy ``r`` of an instance's fused feature to the
@@ -27,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from o2vmap.agent.arguments import MAX_TOP_K, ToolArgumentError, check_int, check_size, check_text
+from o2vmap.agent.memory import AnnotationMemory
 from o2vmap.agent.viewpoint import check_rigid_pose, object_view_pose, view_intrinsics
 from o2vmap.datasets.intrinsics import Intrinsics
 
@@ -73,6 +77,7 @@ class MapTools:
         camera_poses: np.ndarray | None = None,
         camera_frames: np.ndarray | None = None,
         run_info: Any = None,
+        annotations: AnnotationMemory | None = None,
     ) -> None:
         """Wrap a mapper.
 
@@ -83,6 +88,7 @@ class MapTools:
             camera_frames: ``(N,)`` source frame numbers of ``camera_poses`` (object views then prefer the cameras
                 of the frames the object was seen in); None when unknown.
             run_info: The run folder's :class:`~o2vmap.io.run_folder.RunInfo`, reported by :meth:`map_info`.
+            annotations: The instances' annotations (default: none yet, kept in memory only).
 
         Raises:
             ValueError: ``camera_frames`` without ``camera_poses`` or of another length.
@@ -99,6 +105,7 @@ class MapTools:
                 f"camera_frames: expected one frame number per camera pose ({count}), got {len(self.camera_frames)}"
             )
         self.run_info = run_info
+        self.memory = annotations if annotations is not None else AnnotationMemory(mapper)
         self._lock = threading.Lock()
 
     @classmethod
@@ -107,7 +114,8 @@ class MapTools:
 
         Recorded poses are those of the frames the run has mapped (:func:`o2vmap.commands.common.run_poses`: the
         dataset's frame selection, cut at the run's position) when the dataset is still where it was, else the
-        field's keyframe window (logged), else none.
+        field's keyframe window (logged), else none. The run's annotations are loaded too (an unusable annotations
+        file is logged and left out: :class:`~o2vmap.agent.memory.AnnotationMemory`).
 
         Raises:
             o2vmap.io.run_folder.RunFolderError: A missing, corrupt or other-version run folder.
@@ -120,7 +128,10 @@ class MapTools:
             Intrinsics(**{k: camera[k] for k in ("width", "height", "fx", "fy", "cx", "cy")}) if camera else None
         )
         poses, frames = _recorded_poses(mapper, info)
-        return cls(mapper, intrinsics=intrinsics, camera_poses=poses, camera_frames=frames, run_info=info)
+        memory = AnnotationMemory.from_run(mapper, run_dir)
+        return cls(
+            mapper, intrinsics=intrinsics, camera_poses=poses, camera_frames=frames, run_info=info, annotations=memory
+        )
 
     # ------------------------------------------------------------------ tools
 
@@ -137,16 +148,21 @@ class MapTools:
         return {"count": len(objects), "objects": objects}
 
     def query_objects(self, text: object, top_k: object = 5) -> dict[str, Any]:
-        """Instances that best match a text, best first (cosine of the instance feature with the text's).
+        """Instances that best match a text, best first.
+
+        The ranking is the cosine of the instance feature with the text's, fused with the instances' annotations
+        (:mod:`o2vmap.semantic.annotations`).
 
         Args:
             text: The query, e.g. ``"teddy bear"``.
             top_k: Number of instances, 1 to :data:`~o2vmap.agent.arguments.MAX_TOP_K`.
 
         Returns:
-            ``{"query", "count", "results": [...]}``; each result has ``rank``, ``id``, ``score`` (cosine),
-            ``relevancy``, ``confidence``, ``found``, ``centroid``, ``extent_min``, ``extent_max``, ``size``,
-            ``point_count``; plus ``message`` when the map has no instance.
+            ``{"query", "count", "results": [...]}``; each result has ``rank``, ``id``, ``score`` (cosine of the
+            instance feature), ``relevancy`` (fused), ``confidence``, ``found``, ``matched`` (``"instance"`` or
+            ``"annotation"``), ``annotation`` (the matching annotation's text, else None), ``instance_relevancy``,
+            ``centroid``, ``extent_min``, ``extent_max``, ``size``, ``point_count``; plus ``message`` when the map
+            has no instance.
 
         Raises:
             ToolArgumentError: Empty ``text`` or ``top_k`` out of range.
@@ -154,19 +170,23 @@ class MapTools:
         query = check_text(text, "text")
         k = check_int(top_k, "top_k", 1, MAX_TOP_K)
         with self._lock:
-            hits = self.mapper.query(query, top_k=k)
-            counts = {item["id"]: item["point_count"] for item in self.mapper.instances()} if hits else {}
+            fused = self.memory.query(query, top_k=k)
+            counts = {item["id"]: item["point_count"] for item in self.mapper.instances()} if fused else {}
         results = []
-        for rank, hit in enumerate(hits):
-            relevancy = _finite(hit.relevancy)
+        for rank, answer in enumerate(fused):
+            hit = answer.hit
+            relevancy = _finite(answer.relevancy)
             results.append(
                 {
                     "rank": rank + 1,
                     "id": int(hit.id),
                     "score": _finite(hit.score),
                     "relevancy": relevancy,
-                    "confidence": relevancy_confidence(hit.relevancy),
-                    "found": bool(hit.relevancy > FOUND_RELEVANCY),
+                    "confidence": relevancy_confidence(answer.relevancy),
+                    "found": bool(answer.relevancy > FOUND_RELEVANCY),
+                    "matched": answer.matched,
+                    "annotation": answer.annotation if answer.matched == "annotation" else None,
+                    "instance_relevancy": _finite(hit.relevancy),
                     "centroid": _floats(hit.centroid),
                     "extent_min": _floats(hit.extent_min),
                     "extent_max": _floats(hit.extent_max),
@@ -182,7 +202,8 @@ class MapTools:
     def locate(self, text: object) -> dict[str, Any]:
         """The best 3D position of a text in the map, with a confidence.
 
-        The position is the centroid of the best-ranked instance; ``confidence`` is
+        The position is the centroid of the best-ranked instance (annotations count: see :meth:`query_objects`);
+        ``confidence`` is
         :func:`relevancy_confidence` of its relevancy (see the module docstring); ``found`` is False (with a
         ``message`` saying "not found") when the map has no instance or the best one is no better than the
         canonical negatives; ``position`` is then the best guess (None without instances).
@@ -192,15 +213,15 @@ class MapTools:
 
         Returns:
             ``{"query", "found", "position", "confidence", "relevancy", "object_id", "extent_min", "extent_max",
-            "message"}``.
+            "matched", "annotation", "message"}``.
 
         Raises:
             ToolArgumentError: Empty ``text``.
         """
         query = check_text(text, "text")
         with self._lock:
-            hits = self.mapper.query(query, top_k=1)
-        if not hits:
+            fused = self.memory.query(query, top_k=1)
+        if not fused:
             return {
                 "query": query,
                 "found": False,
@@ -210,13 +231,18 @@ class MapTools:
                 "object_id": None,
                 "extent_min": None,
                 "extent_max": None,
+                "matched": None,
+                "annotation": None,
                 "message": f"not found: the map has no instance, so {query!r} cannot be located",
             }
-        hit = hits[0]
-        found = bool(hit.relevancy > FOUND_RELEVANCY)
-        relevancy = _finite(hit.relevancy)
+        answer = fused[0]
+        hit = answer.hit
+        found = bool(answer.relevancy > FOUND_RELEVANCY)
+        relevancy = _finite(answer.relevancy)
+        by_annotation = answer.matched == "annotation"
         message = (
             f"found {query!r}: instance {hit.id}"
+            + (f" (by its annotation {answer.annotation!r})" if by_annotation else "")
             if found
             else f"not found: no instance matches {query!r} better than the canonical negatives "
             f"(best: instance {hit.id}, relevancy {relevancy})"
@@ -225,11 +251,13 @@ class MapTools:
             "query": query,
             "found": found,
             "position": _floats(hit.centroid),
-            "confidence": relevancy_confidence(hit.relevancy),
+            "confidence": relevancy_confidence(answer.relevancy),
             "relevancy": relevancy,
             "object_id": int(hit.id),
             "extent_min": _floats(hit.extent_min),
             "extent_max": _floats(hit.extent_max),
+            "matched": answer.matched,
+            "annotation": answer.annotation if by_annotation else None,
             "message": message,
         }
 
@@ -324,6 +352,77 @@ class MapTools:
             return None
         return (self.camera_frames >= int(item["first_frame"])) & (self.camera_frames <= int(item["last_frame"]))
 
+    def annotations(self, object_id: object = None) -> dict[str, Any]:
+        """What the agent learned about the instances (their annotations), oldest first.
+
+        Args:
+            object_id: One instance's id; None: every instance's.
+
+        Returns:
+            ``{"object_id", "count", "annotations": [{"uid", "object_id", "text", "time", "pose", "source"}]}``
+            (embeddings are left out), plus ``error`` when the run's annotations file cannot be used.
+
+        Raises:
+            ToolArgumentError: ``object_id`` is not an id of the map's instances.
+        """
+        ident = None
+        if object_id is not None:
+            ident = check_int(object_id, "object_id", 0)
+            with self._lock:
+                items = self.mapper.instances()
+            if not any(int(i["id"]) == ident for i in items):
+                raise ToolArgumentError(f"object_id: no instance {ident} ({_known_ids(items)})")
+        found = self.memory.annotations if ident is None else self.memory.for_object(ident)
+        records = []
+        for a in found:
+            record = a.to_json()
+            del record["embedding"]
+            records.append(record)
+        out: dict[str, Any] = {"object_id": ident, "count": len(records), "annotations": records}
+        if self.memory.error:
+            out["error"] = self.memory.error
+        return out
+
+    def describe(self, object_ids: list[int], labels: list[str]) -> dict[int, dict[str, Any]]:
+        """Each instance's best-matching label among ``labels`` (LERF relevancy of its feature) and its annotations.
+
+        Args:
+            object_ids: Instance ids (unknown ones are left out).
+            labels: Candidate labels, e.g. the run's class names and the objects the map has found so far.
+
+        Returns:
+            ``{id: {"label", "label_relevancy", "annotations": [texts]}}``; ``label`` is None without labels.
+        """
+        from o2vmap.perception.relevancy import relevancy
+
+        labels = list(dict.fromkeys(t.strip() for t in labels if isinstance(t, str) and t.strip()))
+        with self._lock:
+            table = self.mapper.voxel_map.instances()
+            row_of = {int(i): r for r, i in enumerate(table["ids"])}
+            rows = [(int(i), row_of[int(i)]) for i in dict.fromkeys(object_ids) if int(i) in row_of]
+            rel = None
+            if rows and labels:
+                features = table["features"][[r for _, r in rows]]
+                text = self.mapper.text
+                rel = relevancy(features, text.encode_many(labels), text.negative_features)
+        out: dict[int, dict[str, Any]] = {}
+        for k, (ident, _) in enumerate(rows):
+            best = None if rel is None else int(np.argmax(rel[k]))
+            out[ident] = {
+                "label": None if best is None else labels[best],
+                "label_relevancy": None if best is None else _finite(rel[k, best]),
+                "annotations": [a.text for a in self.memory.for_object(ident)],
+            }
+        return out
+
+    def known_labels(self) -> list[str]:
+        """Names the run knows for its objects: its ground-truth class names (when recorded) and annotation texts."""
+        classes = {}
+        if self.run_info is not None:
+            classes = self.run_info.run.get("classes") or {}
+        names = [str(v) for v in (classes.values() if isinstance(classes, dict) else [])]
+        return list(dict.fromkeys(names + [a.text for a in self.memory.annotations]))
+
     def map_info(self) -> dict[str, Any]:
         """What the map holds and how it was made.
 
@@ -362,6 +461,7 @@ class MapTools:
             },
             "camera": {k: getattr(self.intrinsics, k) for k in ("width", "height", "fx", "fy", "cx", "cy")},
             "recorded_poses": 0 if self.camera_poses is None else len(self.camera_poses),
+            "annotations": len(self.memory),
         }
         if self.run_info is not None:
             out["run"] = {

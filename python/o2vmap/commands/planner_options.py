@@ -1,4 +1,4 @@
-"""Command-line options of the planner's endpoint, shared by ``o2vmap plan`` and ``o2vmap serve-mcp``."""
+"""Command-line options of the planner's and the vision model's endpoints (``plan``, ``refine``, ``serve-mcp``)."""
 
 from __future__ import annotations
 
@@ -54,4 +54,44 @@ def planner_config_from_args(args: argparse.Namespace, prefix: str = "") -> Plan
         api_key_env=getattr(args, f"{key}api_key_env"),
         timeout_s=float(getattr(args, f"{key}timeout")),
         max_steps=int(getattr(args, f"{key}max_steps")),
+    )
+
+
+def add_vision_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+    """Add ``--{prefix}vision-base-url`` and ``--{prefix}vision-model``: the endpoint that captions rendered views.
+
+    Both default to the planner's endpoint (``--{prefix}base-url`` / ``--{prefix}model``): many current models
+    read images. The API key and timeout are the planner's.
+    """
+    parser.add_argument(
+        f"--{prefix}vision-base-url",
+        default=None,
+        metavar="URL",
+        help="OpenAI-compatible API root of the vision model that captions rendered views (default: --base-url)",
+    )
+    parser.add_argument(
+        f"--{prefix}vision-model",
+        default=None,
+        metavar="NAME",
+        help="vision-capable model name (default: --model)",
+    )
+
+
+def vision_config_from_args(
+    args: argparse.Namespace, planner: PlannerConfig, prefix: str = "", *, fallback: bool = True
+) -> PlannerConfig:
+    """The vision endpoint of :func:`add_vision_options`' options.
+
+    The base URL and model are the planner's where not given (when ``fallback``); the key, timeout and temperature
+    are the planner's.
+    """
+    key = prefix.replace("-", "_")
+    base_url = getattr(args, f"{key}vision_base_url", None) or (planner.base_url if fallback else None)
+    model = getattr(args, f"{key}vision_model", None) or (planner.model if fallback else None)
+    return PlannerConfig(
+        base_url=base_url,
+        model=model,
+        api_key_env=planner.api_key_env,
+        timeout_s=planner.timeout_s,
+        temperature=planner.temperature,
     )
