@@ -1,8 +1,9 @@
 """A scripted OpenAI-compatible chat-completions server on 127.0.0.1 for the agent tests (chat and vision).
 
 Each POST is recorded (path, headers, JSON body). The answer comes from the scripted queue (:meth:`answer`,
-``replies``) when it is not empty, else from ``responder(body) -> content`` (a function of the request, so a test
-can answer by what was asked, independent of the order), else HTTP 500.
+:meth:`cut_short`, ``replies``) when it is not empty, else from ``responder(body) -> content`` (a function of the
+request, so a test can answer by what was asked, independent of the order), else HTTP 500. A ``responder`` may also
+return :data:`CUT_SHORT`: the reply then promises more bytes than it sends (``http.client.IncompleteRead``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["FakeEndpoint", "completion", "image_of", "is_vision", "user_text"]
+__all__ = ["CUT_SHORT", "FakeEndpoint", "completion", "image_of", "is_vision", "user_text"]
+
+CUT_SHORT = "\x00cut short\x00"
+"""A ``responder`` content that makes the server send a body shorter than its Content-Length."""
 
 
 def completion(content: str) -> bytes:
@@ -62,7 +66,7 @@ class FakeEndpoint:
     """An OpenAI-compatible chat-completions server answering scripted replies; records every request."""
 
     def __init__(self, responder: Callable[[dict[str, Any]], str] | None = None) -> None:
-        self.replies: list[tuple[int, bytes]] = []
+        self.replies: list[tuple[Any, ...]] = []
         self.requests: list[dict[str, Any]] = []
         self.responder = responder
         endpoint = self
@@ -71,17 +75,25 @@ class FakeEndpoint:
             def do_POST(self) -> None:
                 body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", 0))))
                 endpoint.requests.append({"path": self.path, "headers": dict(self.headers), "body": body})
+                declared = None
                 if endpoint.replies:
-                    status, payload = endpoint.replies.pop(0)
+                    status, payload, *rest = endpoint.replies.pop(0)
+                    declared = rest[0] if rest else None
                 elif endpoint.responder is not None:
-                    status, payload = 200, completion(endpoint.responder(body))
+                    content = endpoint.responder(body)
+                    status, payload = 200, completion(content)
+                    if content == CUT_SHORT:
+                        payload, declared = payload[:10], 1000
                 else:
                     status, payload = 500, b"no reply scripted"
                 self.send_response(status)
                 self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(payload)))
+                self.send_header("Content-Length", str(len(payload) if declared is None else declared))
+                self.send_header("Connection", "close")
                 self.end_headers()
                 self.wfile.write(payload)
+                self.wfile.flush()
+                self.close_connection = True
 
             def log_message(self, *args: Any) -> None:
                 pass
@@ -94,6 +106,10 @@ class FakeEndpoint:
     def answer(self, content: str) -> None:
         """Script a chat completion whose message is ``content``."""
         self.replies.append((200, completion(content)))
+
+    def cut_short(self) -> None:
+        """Script a reply that promises 1000 bytes and sends 10 (the client sees it cut short)."""
+        self.replies.append((200, completion("x")[:10], 1000))
 
     def bodies(self) -> list[dict[str, Any]]:
         """The JSON bodies of the requests so far, in order."""

@@ -30,7 +30,7 @@ import o2vmap  # noqa: E402
 from agent_run import FRAMES, build_run, known_object  # noqa: E402
 from o2vmap import cli  # noqa: E402
 
-TOOLS = {"list_objects", "query_objects", "locate", "render_view", "map_info"}
+TOOLS = {"list_objects", "query_objects", "locate", "render_view", "map_info", "annotations"}
 SESSION_TIMEOUT_S = 180.0
 """Longest a whole client session may take (server start and run loading included)."""
 READ_TIMEOUT_S = 120.0
@@ -133,7 +133,7 @@ def _png(result: Any) -> tuple[np.ndarray, dict[str, Any]]:
 def test_handshake_and_tool_list(session: dict[str, Any]) -> None:
     assert session["init"].server_info.name == "o2vmap"
     tools = {tool.name: tool for tool in session["tools"]}
-    assert set(tools) == TOOLS  # no planner configured: no plan tool
+    assert set(tools) == TOOLS  # no planner or vision model configured: no plan or refine tool
     assert set(tools["render_view"].input_schema["properties"]) == {"pose", "object_id", "query", "width", "height"}
     assert tools["query_objects"].input_schema["required"] == ["text"]
     assert all(tool.description and tool.annotations.read_only_hint for tool in tools.values())
