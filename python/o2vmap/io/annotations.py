@@ -57,7 +57,8 @@ class Annotation:
     text: str
     """What was learned, e.g. a caption of the instance's rendered view."""
     embedding: np.ndarray
-    """float32 ``(D,)`` unit-norm text-encoder feature of ``text`` (the instance features' space)."""
+    """float32 ``(D,)`` unit-norm text-encoder feature of ``text`` (the instance features' space; a vector whose norm
+    is off 1 by more than 1e-5 is normalised when read, a unit one is kept bit for bit)."""
     pose: np.ndarray
     """float64 ``(4, 4)`` camera-to-world pose (OpenCV camera) of the view the text describes."""
     time: str
@@ -277,7 +278,7 @@ def _annotation(record: object, where: str) -> Annotation:
     return Annotation(
         object_id=object_id,
         text=text.strip()[:MAX_TEXT],
-        embedding=(embedding / norm).astype(np.float32),
+        embedding=embedding if abs(norm - 1.0) <= 1e-5 else (embedding / norm).astype(np.float32),
         pose=pose,
         time=time,
         uid=uid,
