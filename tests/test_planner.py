@@ -19,7 +19,6 @@ import pytest
 pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip install 'o2vmap[sim]')")
 
 from agent_run import build_run, known_object  # noqa: E402
-from scripted_endpoint import FakeEndpoint  # noqa: E402
 from o2vmap import cli  # noqa: E402
 from o2vmap.agent.chat import ChatEndpointError  # noqa: E402
 from o2vmap.agent.planner import (  # noqa: E402
@@ -31,6 +30,7 @@ from o2vmap.agent.planner import (  # noqa: E402
     parse_steps,
 )
 from o2vmap.agent.tools import MapTools  # noqa: E402
+from scripted_endpoint import FakeEndpoint  # noqa: E402
 
 ABSENT = "a red fire truck"  # nothing like it in the tabletop sim
 

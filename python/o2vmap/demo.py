@@ -6,7 +6,9 @@ pooled 2D IoU over every ``--eval-every``-th frame (prediction: :meth:`Mapper.se
 its measured depth; target: the union of the ground-truth instances of the query's classes; IoU = sum of
 intersections / sum of unions, the definition of :mod:`o2vmap.eval.metrics2d`), and a relevance PNG rendered
 from the neural field at the last frame's pose. Writes ``DIR/report.json``, ``DIR/relevance/*.png`` and
-``DIR/mesh.ply``.
+``DIR/mesh.ply``. With ``--agent-base-url URL --agent-model M`` (any OpenAI-compatible endpoint), an agent then plans
+``--agent-task`` over the map by the grounded tree search and ``DIR/agent/`` gets its transcript
+(:mod:`o2vmap.agent.transcript`).
 """
 
 from __future__ import annotations
@@ -14,11 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from o2vmap.commands.planner_options import add_planner_options, planner_config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-every", type=int, default=5, help="evaluate the IoU on every N-th frame")
     parser.add_argument("--render-size", default="160x120", help="size WxH of the relevance PNGs")
     parser.add_argument("--no-field", action="store_true", help="semantic-only map (no field, no mesh)")
+    add_planner_options(parser, prefix="agent-")  # the agent's endpoint: a transcript in DIR/agent/ when given
+    parser.add_argument("--agent-task", default=None, help="the agent's task (default: a query object to the tray)")
 
 
 def parse_size(text: str, name: str = "size") -> tuple[int, int]:
@@ -87,6 +94,9 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"frames: expected >= 1, got {args.frames}")
     if args.eval_every < 1:
         raise ValueError(f"eval-every: expected >= 1, got {args.eval_every}")
+    agent = planner_config_from_args(args, prefix="agent-") if getattr(args, "agent_base_url", None) else None
+    if agent is not None:
+        agent.check()  # a bad endpoint config fails before the mapping, not after it
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -193,6 +203,11 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
         "per_frame": per_frame,
         "config": config.to_dict(),
     }
+    if agent is not None:
+        from o2vmap.agent.transcript import default_task, run_agent_session
+
+        task = args.agent_task or default_task([str(q["text"]) for q in queries])
+        report["agent"] = run_agent_session(mapper, dataset, out, agent, task)
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2, default=_json_default))
     tmp.replace(out / "report.json")
@@ -229,4 +244,12 @@ def run(args: argparse.Namespace) -> int:
     if report["note"]:
         print(f"  note: {report['note']}")
     print(f"  report: {Path(args.out) / 'report.json'} ({report['seconds']['total']:.1f} s)")
+    if "agent" in report:
+        agent = report["agent"]
+        print(
+            f"  agent: {agent['task']!r}: {len(agent['plan'])} steps, {agent['llm_calls']} calls, {agent['transcript']}"
+        )
+        if agent["error"]:
+            print(f"o2vmap: error: agent: {agent['error']}", file=sys.stderr)
+            return 1
     return 0

@@ -11,7 +11,10 @@ objects it needs, in the strict JSON format of :data:`SYSTEM_PROMPT`. Each key o
 - order: steps whose key objects are all present first, then steps with an absent object (or no key object),
   each group by descending score; ties keep the LLM's order.
 
-This is one level only: the planner does not expand the ranked steps or re-plan from them (no search tree).
+This is one level: the grounded tree search (:mod:`o2vmap.agent.tree_search`) expands the steps and re-plans from
+them, with this module's config, reply parsing (:func:`parse_expansion`: the same JSON plus the optional ``done``
+and ``refine`` fields) and grounding (:func:`rank_steps`); its depth-1 tree ranks the children as :meth:`Planner.plan`
+does.
 
 The API key: none is sent unless ``api_key_env`` names an environment variable (``--api-key-env VAR``); then its
 value goes as a Bearer token to ``base_url``, and only there.
