@@ -338,6 +338,13 @@ def test_expansion_replies_done_refine_and_errors() -> None:
     assert parse_expansion('{"steps": [{"step": "a", "objects": ["x"]}], "refine": "tv"}').refine == (
         RefineRequest("tv"),
     )
+    aliases = {
+        "steps": [{"step": "a", "objects": ["x"]}],
+        "refine": [{"object_id": 3}, {"text": "tv", "question": " "}],
+    }
+    assert parse_expansion(json.dumps(aliases)).refine == (RefineRequest(None, None, 3), RefineRequest("tv"))
+    with pytest.raises(PlanReplyError, match=r"refine\[0\]\.object_id"):
+        parse_expansion(json.dumps(aliases | {"refine": [{"object_id": -2}]}))
     many = {"steps": [{"step": "a", "objects": ["x"]}], "refine": [f"o{i}" for i in range(5)]}
     assert len(parse_expansion(json.dumps(many), max_refine=2).refine) == 2
     for content, fragment in [

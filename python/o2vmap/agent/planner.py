@@ -164,10 +164,12 @@ def parse_steps(content: str, max_steps: int = 5, max_objects: int = 4) -> list[
 class RefineRequest:
     """A reply's request to look at an object and learn what its features cannot tell (online memory refinement)."""
 
-    object: str
-    """What to look at, free text (located in the map), e.g. ``"wall display"``."""
+    object: str | None
+    """What to look at, free text (located in the map), e.g. ``"wall display"``; None when ``object_id`` is given."""
     question: str | None = None
     """What to find out, e.g. ``"what does the display show?"``; None: a general description."""
+    object_id: int | None = None
+    """The instance to look at, when the reply names it by id (an id from the map's answers in the prompt)."""
 
 
 @dataclass(frozen=True)
@@ -187,8 +189,9 @@ def parse_expansion(content: str, max_steps: int = 5, max_objects: int = 4, max_
 
     ``steps`` is read as in :func:`parse_steps` and may be missing or empty only when ``done`` is true. ``done``
     (optional, default false) must be a JSON boolean. ``refine`` (optional) is a list of ``{"object": text,
-    "question": text (optional)}``, a single such object, or a single text (an object to look at); requests beyond
-    ``max_refine`` are dropped, duplicates (same object and question) merged.
+    "question": text (optional)}`` (``"text"`` is read for ``"object"``; ``{"object_id": N}`` names an instance
+    instead), a single such object, or a single text (an object to look at); requests beyond ``max_refine`` are
+    dropped, duplicates merged.
 
     Raises:
         PlanReplyError: No JSON, a ``done`` that is not a boolean, no steps without ``done``, or a malformed step or
@@ -243,13 +246,20 @@ def _refine_requests(value: object, content: str, max_refine: int) -> tuple[Refi
             item = {"object": item}
         if not isinstance(item, dict):
             raise _reply_error(f"refine[{i}]: expected an object with 'object' (and 'question')", content)
-        target = item.get("object")
-        if not isinstance(target, str) or not target.strip():
-            raise _reply_error(f"refine[{i}].object: expected a non-empty text", content)
         question = item.get("question")
         if question is not None and not isinstance(question, str):
             raise _reply_error(f"refine[{i}].question: expected a text", content)
-        request = RefineRequest(target.strip(), (question or "").strip() or None)
+        asked = (question or "").strip() or None
+        ident = item.get("object_id")
+        if ident is not None and item.get("object", item.get("text")) is None:
+            if isinstance(ident, bool) or not isinstance(ident, int) or ident < 0:
+                raise _reply_error(f"refine[{i}].object_id: expected an instance id >= 0", content)
+            request = RefineRequest(None, asked, ident)
+        else:
+            target = item.get("object", item.get("text"))
+            if not isinstance(target, str) or not target.strip():
+                raise _reply_error(f"refine[{i}].object: expected a non-empty text", content)
+            request = RefineRequest(target.strip(), asked)
         if request not in out:
             out.append(request)
     return tuple(out[: max(0, int(max_refine))])

@@ -14,7 +14,8 @@ optional fields (:func:`~o2vmap.agent.planner.parse_expansion`)::
 - ``refine``: objects whose information the map's features cannot ground (what a display shows, a label's text).
   Each is looked at before the reply's steps are grounded (:meth:`o2vmap.agent.refine.Refiner.refine`: located,
   its view rendered and captioned by the vision endpoint, the caption kept as an annotation), so a step naming what
-  the caption says ("world map") can then be grounded; each costs one call of the budget.
+  the caption says ("world map") can then be grounded; each costs one call of the budget. ``{"object_id": N}``
+  names an instance instead of a text (and ``"text"`` is read for ``"object"``).
 
 Grounding and scoring (:func:`~o2vmap.agent.planner.rank_steps`): each key object is located in the map (annotations
 included); an object is *present* when its best instance's relevancy beats the canonical negatives. A step's
@@ -51,6 +52,7 @@ from o2vmap.agent.planner import (
     PlannerConfig,
     PlannerNotConfiguredError,
     PlanReplyError,
+    RefineRequest,
     parse_expansion,
     rank_steps,
 )
@@ -226,18 +228,26 @@ class TreeSearch:
         text = check_text(task, "task")
         self.config.check()
         self.planner.check()
-        return _Run(self, text).run()
+        config = self.config
+        exact = SearchConfig(
+            depth=int(config.depth),
+            beam=int(config.beam),
+            budget=None if config.budget is None else int(config.budget),
+            max_refine=int(config.max_refine),
+            nearest=int(config.nearest),
+        )
+        return _Run(self, text, exact).run()
 
 
 class _Run:
     """The state of one search."""
 
-    def __init__(self, owner: TreeSearch, task: str) -> None:
+    def __init__(self, owner: TreeSearch, task: str, config: SearchConfig) -> None:
         self.owner = owner
         self.task = task
         self.tools = owner.tools
-        self.config = owner.config
-        self.budget = owner.config.call_budget()
+        self.config = config
+        self.budget = config.call_budget()
         self.calls = 0
         self.counts = {"expand": 0, "vision": 0}
         self.transcript: list[dict[str, Any]] = []
@@ -291,12 +301,9 @@ class _Run:
             return []
         if expansion.done:
             node.status = "done"
-            node.refinements = [
-                {"object": r.object, "question": r.question, "skipped": "the reply says the task is done"}
-                for r in expansion.refine
-            ]
+            node.refinements = [_request(r) | {"skipped": "the reply says the task is done"} for r in expansion.refine]
             return []
-        node.refinements = [self.refine(node, r.object, r.question) for r in expansion.refine]
+        node.refinements = [self.refine(node, r) for r in expansion.refine]
         node.status = "expanded"
         ranked = rank_steps(expansion.steps, self.tools.locate)
         kept: list[Node] = []
@@ -359,9 +366,9 @@ class _Run:
         entry["reply"] = reply
         return reply
 
-    def refine(self, node: Node, target: str, question: str | None) -> dict[str, Any]:
+    def refine(self, node: Node, request: RefineRequest) -> dict[str, Any]:
         """Look at one object the reply asked about (one vision call), or say why not."""
-        record: dict[str, Any] = {"object": target, "question": question}
+        record = _request(request)
         vision = self.owner.vision
         if vision is None or not vision.configured:
             return record | {"skipped": "no vision endpoint is configured"}
@@ -372,7 +379,11 @@ class _Run:
             return self.call("vision", node, list(messages), False)
 
         try:
-            seen = Refiner(vision, self.tools, chat=counted_chat).refine(text=target, question=question)
+            seen = Refiner(vision, self.tools, chat=counted_chat).refine(
+                object_id=request.object_id,
+                text=request.object if request.object_id is None else None,
+                question=request.question,
+            )
         except (ToolArgumentError, ChatEndpointError, RefineReplyError, PlannerNotConfiguredError) as exc:
             return record | {"error": str(exc)}
         except (ValueError, OSError) as exc:  # an unusable annotations file, a failed write
@@ -459,6 +470,14 @@ class _Run:
         if not ends:
             return None
         return min(ends, key=lambda n: (n.status != "done", -n.depth, -n.path_score, n.id))
+
+
+def _request(request: RefineRequest) -> dict[str, Any]:
+    """A refine request as the tree records it."""
+    out: dict[str, Any] = {"object": request.object, "question": request.question}
+    if request.object_id is not None:
+        out["object_id"] = request.object_id
+    return out
 
 
 def _plan_object(grounded: dict[str, Any]) -> dict[str, Any]:
