@@ -19,6 +19,7 @@ _COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("bench", "field"), "o2vmap.bench.field", "Benchmark the neural field on 7-Scenes against a TSDF peer."),
     (("sim", "make"), "o2vmap.datasets.sim_cli", "Render a built-in simulated scene into an o2v scene folder."),
     (("eval",), "o2vmap.eval.cli", "Evaluate full/2d/no-voting/no-split on a scene with ground truth."),
+    (("eval-3d",), "o2vmap.commands.eval3d", "Score a run with the public 3D protocol (Replica, ScanNet, custom)."),
     (("demo",), "o2vmap.demo", "Map the tabletop sim scene online, answer its queries, write a report."),
     (("map",), "o2vmap.commands.map", "Map an RGB-D dataset online into a run folder (resumable)."),
     (("query",), "o2vmap.commands.query", "List the instances of a run that best match a text query."),

@@ -505,6 +505,8 @@ def make_scene(
     ``gt/objects.json`` entries hold, besides ``class``: ``asset`` (the pybullet_data file), ``aabb_min`` and
     ``aabb_max`` (pybullet's world AABB over all links, meters) and ``visual_margin`` (see
     :class:`~o2vmap.datasets.sim_scenes.ObjectSpec`). Depth PNGs use ``depth_scale`` :data:`DEPTH_SCALE`.
+    ``gt/vertices.ply``, ``gt/labels.txt`` and ``gt/classes.txt`` hold points on every object's surface with its
+    class (:mod:`o2vmap.datasets.sim_gt3d`), for ``o2vmap eval-3d --protocol custom``.
 
     Args:
         out_dir: Folder to create.
@@ -525,4 +527,7 @@ def make_scene(
             for frame in sim.frames(frames):
                 writer.write(frame)
             writer.close(sim.objects_json(), sim.queries_json())
+        from o2vmap.datasets.sim_gt3d import write_sim_gt3d  # here: sim_gt3d imports this module
+
+        write_sim_gt3d(sim, writer.root / "gt")
         return writer.root

@@ -1,0 +1,103 @@
+"""Labelled points of a map and their k-NN transfer to ground-truth vertices, against plain references."""
+
+from __future__ import annotations
+
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from o2vmap.eval.labels3d import check_template, leaf_classes, majority_vote, transfer_labels
+
+
+def _plain_majority(row: list[int]) -> int:
+    counts = Counter(row)
+    best = max(counts.values())
+    return min(v for v, n in counts.items() if n == best)
+
+
+def test_majority_vote_matches_a_plain_loop() -> None:
+    rng = np.random.default_rng(1)
+    for k in (1, 2, 3, 5, 8):
+        labels = rng.integers(0, 4, size=(300, k))
+        expected = [_plain_majority(r) for r in labels.tolist()]
+        assert majority_vote(labels).tolist() == expected
+    assert majority_vote(np.array([[3, 1, 3, 1, 2]])).tolist() == [1]  # tie: the smaller class (torch.mode)
+
+
+def test_transfer_matches_brute_force_nearest_neighbours() -> None:
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-1, 1, size=(400, 3))
+    labels = rng.integers(-1, 5, size=400)
+    vertices = rng.uniform(-1, 1, size=(250, 3))
+    pred, dist = transfer_labels(points, labels, vertices, k=5)
+    keep = labels >= 0
+    d = np.linalg.norm(vertices[:, None, :] - points[keep][None, :, :], axis=2)
+    order = np.argsort(d, axis=1, kind="stable")[:, :5]
+    expected = [_plain_majority(labels[keep][row].tolist()) for row in order]
+    assert pred.tolist() == expected
+    np.testing.assert_allclose(dist, d.min(axis=1))
+    # fewer labelled points than k: all of them vote
+    few, _ = transfer_labels(points[:3], np.array([2, 2, 0]), vertices[:4], k=5)
+    assert few.tolist() == [2, 2, 2, 2]
+
+
+def test_transfer_refuses_bad_input() -> None:
+    with pytest.raises(ValueError, match="no labelled point"):
+        transfer_labels(np.zeros((3, 3)), np.full(3, -1), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="k: expected >= 1"):
+        transfer_labels(np.zeros((3, 3)), np.zeros(3, int), np.zeros((2, 3)), k=0)
+    with pytest.raises(ValueError, match="vertices"):
+        transfer_labels(np.zeros((3, 3)), np.zeros(3, int), np.zeros((2, 2)))
+    assert transfer_labels(np.zeros((3, 3)), np.zeros(3, int), np.zeros((0, 3)))[0].size == 0
+
+
+class _FakeMap:
+    """relevance() of fixed per-class leaf scores; best scale -1 marks unobserved leaves."""
+
+    def __init__(self, rel: np.ndarray, observed: np.ndarray) -> None:
+        self.rel = rel
+        self.observed = observed
+        self.ids = np.arange(10, 10 + rel.shape[1], dtype=np.int64)[::-1].copy()  # not ascending on purpose
+        self.calls = 0
+
+    def relevance(self, text: np.ndarray, negatives: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self.calls += 1
+        rows = [int(round(t[0])) for t in text]  # the fake text feature carries its class index
+        rel = self.rel[rows][:, ::-1]
+        best = np.where(self.observed[::-1], 0, -1)[None, :].repeat(len(rows), 0)
+        return self.ids, rel.astype(np.float32), best
+
+
+def _fake_mapper(rel: np.ndarray, observed: np.ndarray) -> SimpleNamespace:
+    names = [f"c{i}" for i in range(rel.shape[0])]
+
+    def encode_many(texts: list[str]) -> np.ndarray:
+        return np.array([[float(names.index(t.split()[-1]))] for t in texts], dtype=np.float32)
+
+    text = SimpleNamespace(encode_many=encode_many, negative_features=np.zeros((1, 1), np.float32))
+    return SimpleNamespace(text=text, voxel_map=_FakeMap(rel, observed))
+
+
+def test_leaf_classes_is_the_argmax_over_classes_in_chunks() -> None:
+    rng = np.random.default_rng(4)
+    rel = rng.random((7, 30))
+    rel[:, 5] = 0.5  # a tie over all classes: the smallest class index
+    observed = rng.random(30) > 0.2
+    mapper = _fake_mapper(rel, observed)
+    names = [f"c{i}" for i in range(7)]
+    for chunk in (1, 3, 64):
+        ids, labels = leaf_classes(mapper, names, "a {}", chunk=chunk)
+        assert ids.tolist() == list(range(10, 40))
+        expected = np.where(observed, np.argmax(rel, axis=0), -1)
+        assert labels.tolist() == expected.tolist()
+        assert labels[5] in (-1, 0)
+    assert mapper.voxel_map.calls == 7 + 3 + 1
+
+
+def test_template_needs_one_placeholder() -> None:
+    assert check_template("This is a photo of a {}") == "This is a photo of a {}"
+    for bad in ("no placeholder", "{} and {}", "{0}", "{name}"):
+        with pytest.raises(ValueError, match="template"):
+            check_template(bad)
