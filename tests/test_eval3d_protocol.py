@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from eval3d_reference import plain_scores
 
+from eval3d_reference import plain_scores
 from o2vmap.eval.classes3d import BUILTIN_PROTOCOLS, Protocol3D, custom_protocol, load_protocol
 from o2vmap.eval.protocol3d import confusion_3d, per_class_iou_acc, scores_from_confusion
 

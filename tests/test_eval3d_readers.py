@@ -27,8 +27,20 @@ def _write_replica(root: Path) -> Path:
     """
     habitat = root / "habitat"
     habitat.mkdir(parents=True)
-    verts = np.zeros(11, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4"),
-                                ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    verts = np.zeros(
+        11,
+        dtype=[
+            ("x", "f4"),
+            ("y", "f4"),
+            ("z", "f4"),
+            ("nx", "f4"),
+            ("ny", "f4"),
+            ("nz", "f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+        ],
+    )
     verts["x"] = np.arange(11)
     faces = np.empty(3, dtype=[("vertex_indices", "i4", (4,)), ("object_id", "i4")])
     faces["vertex_indices"] = [[0, 1, 2, 3], [4, 5, 6, 7], [3, 4, 8, 9]]
@@ -74,9 +86,9 @@ def test_replica_reads_id_to_label_when_objects_are_absent(tmp_path: Path) -> No
 
 def test_replica_per_vertex_ids_follow_ovo_semantic_gt_form(tmp_path: Path) -> None:
     mesh = tmp_path / "office0_mesh.ply"
-    plyfile.PlyData([plyfile.PlyElement.describe(np.rec.fromarrays(_grid_vertices(4).T, names="x,y,z"), "vertex")]).write(
-        str(mesh)
-    )
+    plyfile.PlyData(
+        [plyfile.PlyElement.describe(np.rec.fromarrays(_grid_vertices(4).T, names="x,y,z"), "vertex")]
+    ).write(str(mesh))
     labels = tmp_path / "office0.txt"
     labels.write_text("93\n79\n1\n-1\n")
     gt = load_ground_truth("replica", gt_vertices=mesh, gt_labels=labels)
@@ -96,16 +108,29 @@ def test_vertex_objects_marks_shared_vertices_ambiguous() -> None:
 def _write_scannet(folder: Path, nyu40: list[int]) -> Path:
     folder.mkdir(parents=True)
     n = len(nyu40)
-    verts = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
-                               ("blue", "u1"), ("alpha", "u1"), ("label", "u2")])
+    verts = np.zeros(
+        n,
+        dtype=[
+            ("x", "f4"),
+            ("y", "f4"),
+            ("z", "f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("alpha", "u1"),
+            ("label", "u2"),
+        ],
+    )
     verts["x"] = np.arange(n)
     verts["label"] = nyu40
     faces = np.empty(1, dtype=[("vertex_indices", "i4", (3,))])
     faces["vertex_indices"] = [[0, 1, 2]]
     ply = folder / f"{folder.name}_vh_clean_2.labels.ply"
     plyfile.PlyData(
-        [plyfile.PlyElement.describe(verts, "vertex"),
-         plyfile.PlyElement.describe(faces, "face", len_types={"vertex_indices": "u1"})]
+        [
+            plyfile.PlyElement.describe(verts, "vertex"),
+            plyfile.PlyElement.describe(faces, "face", len_types={"vertex_indices": "u1"}),
+        ]
     ).write(str(ply))
     return ply
 

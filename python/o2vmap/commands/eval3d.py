@@ -30,7 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "scene folder or <scene>_vh_clean_2.labels.ply; custom: folder with vertices.ply, labels.txt, classes.txt "
         "(e.g. a sim scene's gt/)",
     )
-    parser.add_argument("--gt-vertices", type=Path, default=None, metavar="V.ply", help="vertices PLY (see --gt-labels)")
+    parser.add_argument(
+        "--gt-vertices", type=Path, default=None, metavar="V.ply", help="vertices PLY (see --gt-labels)"
+    )
     parser.add_argument(
         "--gt-labels",
         type=Path,

@@ -106,9 +106,7 @@ def thin(points: np.ndarray, spacing: float) -> np.ndarray:
     return points[np.sort(first)]
 
 
-def sample_object_surface(
-    sim: Simulator, index: int, spacing: float = SPACING, views: int = VIEWS
-) -> np.ndarray:
+def sample_object_surface(sim: Simulator, index: int, spacing: float = SPACING, views: int = VIEWS) -> np.ndarray:
     """Surface points of ``sim.objects[index]`` (see the module docstring), float64 ``(M, 3)`` world.
 
     Args:

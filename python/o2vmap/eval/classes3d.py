@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 
 import numpy as np
@@ -108,7 +108,7 @@ class Protocol3D:
         }
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_protocol(name: str) -> Protocol3D:
     """One of the built-in protocols (:data:`BUILTIN_PROTOCOLS`), read from the package data.
 

@@ -2,7 +2,7 @@
 
 A :class:`GroundTruth3D` is a set of vertices in the run's world frame with one protocol class each (-1 =
 ignored). The dataset readers (:mod:`~o2vmap.eval.gt3d_replica`, :mod:`~o2vmap.eval.gt3d_scannet`,
-:mod:`~o2vmap.eval.gt3d_custom`) produce it; PLY files are read with ``plyfile`` (the ``eval3d`` extra).
+:mod:`~o2vmap.eval.gt3d_custom`) produce it; PLY files are read by :mod:`o2vmap.io.ply_read` (ASCII and binary).
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from o2vmap.eval.classes3d import Protocol3D
+from o2vmap.io.ply_read import PlyData, PlyError
+from o2vmap.io.ply_read import read_ply as read_ply_file
 
 
 @dataclass(frozen=True)
@@ -47,16 +49,8 @@ class GroundTruth3D:
             raise ValueError("vertices: not all coordinates are finite")
 
 
-def _plyfile() -> Any:
-    try:
-        import plyfile
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise RuntimeError("reading PLY ground truth needs plyfile: pip install 'o2vmap[eval3d]'") from exc
-    return plyfile
-
-
-def read_ply(path: str | os.PathLike[str], what: str) -> Any:
-    """A parsed PLY file (``plyfile.PlyData``).
+def read_ply(path: str | os.PathLike[str], what: str) -> PlyData:
+    """A parsed PLY file with a ``vertex`` element holding x, y, z.
 
     Args:
         path: The file.
@@ -69,24 +63,22 @@ def read_ply(path: str | os.PathLike[str], what: str) -> Any:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{what}: file not found: {p}")
-    plyfile = _plyfile()
     try:
-        data = plyfile.PlyData.read(str(p))
-    except Exception as exc:  # plyfile raises several types for malformed files
-        raise ValueError(f"{what}: {p}: not a readable PLY file ({type(exc).__name__}: {exc})") from None
-    names = [e.name for e in data.elements]
-    if "vertex" not in names:
-        raise ValueError(f"{what}: {p}: no 'vertex' element (found {names})")
+        data = read_ply_file(p)
+    except PlyError as exc:
+        raise ValueError(f"{what}: not a readable PLY file: {exc}") from None
+    if "vertex" not in data:
+        raise ValueError(f"{what}: {p}: no 'vertex' element (found {list(data.elements)})")
     props = {q.name for q in data["vertex"].properties}
     if not {"x", "y", "z"} <= props:
         raise ValueError(f"{what}: {p}: vertices need x, y, z properties (found {sorted(props)})")
     return data
 
 
-def ply_vertices(data: Any) -> np.ndarray:
+def ply_vertices(data: PlyData) -> np.ndarray:
     """float64 ``(V, 3)`` x, y, z of a parsed PLY's vertices."""
     v = data["vertex"]
-    return np.stack([np.asarray(v[c], dtype=np.float64) for c in ("x", "y", "z")], axis=1).reshape(-1, 3)
+    return np.stack([np.asarray(v[c], dtype=np.float64).reshape(-1) for c in ("x", "y", "z")], axis=1)
 
 
 def read_int_lines(path: str | os.PathLike[str], what: str) -> np.ndarray:

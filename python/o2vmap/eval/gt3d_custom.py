@@ -40,8 +40,10 @@ def custom_paths(
     """
     base = None if folder is None else Path(folder)
     if base is not None and not base.is_dir():
-        raise ValueError(f"--gt: for the custom protocol, expected a folder with {VERTICES_FILE}, {LABELS_FILE} and "
-                         f"{CLASSES_FILE}, got {base}")
+        raise ValueError(
+            f"--gt: for the custom protocol, expected a folder with {VERTICES_FILE}, {LABELS_FILE} and "
+            f"{CLASSES_FILE}, got {base}"
+        )
     out = []
     for given, name, flag in (
         (vertices, VERTICES_FILE, "--gt-vertices"),

@@ -25,6 +25,7 @@ import numpy as np
 
 from o2vmap.eval.classes3d import Protocol3D, load_protocol
 from o2vmap.eval.gt3d import GroundTruth3D, labels_for_vertices, ply_vertices, read_int_lines, read_ply
+from o2vmap.io.ply_read import PlyElement
 
 _LOG = logging.getLogger(__name__)
 
@@ -98,22 +99,19 @@ def _check_class_names(info: dict[str, Any], protocol: Protocol3D, path: Path) -
     return problems
 
 
-def face_lists(face: Any, path: Path) -> tuple[np.ndarray, np.ndarray]:
+def face_lists(face: PlyElement, path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Flattened ``(vertex index, face number)`` pairs of a PLY face element's vertex lists (any polygon size)."""
-    names = [q.name for q in face.properties]
+    names = [q.name for q in face.properties if q.count_type is not None]
     key = next((n for n in ("vertex_indices", "vertex_index") if n in names), None)
     if key is None:
-        raise ValueError(f"--gt: {path}: faces have no vertex_indices list (found {names})")
-    lists = face[key]
-    if lists.dtype != object:  # a fixed-size list read as a 2-D array
-        arr = np.asarray(lists, dtype=np.int64).reshape(len(lists), -1)
-        return arr.reshape(-1), np.repeat(np.arange(arr.shape[0]), arr.shape[1])
-    lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-    flat = np.concatenate(list(lists)).astype(np.int64) if len(lists) else np.zeros(0, np.int64)
-    return flat, np.repeat(np.arange(len(lists)), lengths)
+        raise ValueError(f"--gt: {path}: faces have no vertex_indices list (found {[q.name for q in face.properties]})")
+    flat, rows = face.list_rows(key)
+    return flat.astype(np.int64), rows
 
 
-def vertex_objects(num_vertices: int, face_vertices: np.ndarray, face_of: np.ndarray, face_objects: np.ndarray) -> np.ndarray:
+def vertex_objects(
+    num_vertices: int, face_vertices: np.ndarray, face_of: np.ndarray, face_objects: np.ndarray
+) -> np.ndarray:
     """Object id of each vertex from its faces; -1 where its faces disagree (ambiguous) or it has none.
 
     Args:
@@ -154,7 +152,7 @@ def read_replica_gt(gt: str | os.PathLike[str]) -> GroundTruth3D:
     warnings = _check_class_names(info, protocol, info_path)
     data = read_ply(mesh_path, "--gt")
     vertices = ply_vertices(data)
-    if "face" not in [e.name for e in data.elements]:
+    if "face" not in data:
         raise ValueError(f"--gt: {mesh_path}: no 'face' element (the semantic mesh stores object ids per face)")
     face = data["face"]
     if "object_id" not in [q.name for q in face.properties]:

@@ -113,7 +113,9 @@ def scannet200_ids(ply: Path, num_vertices: int, tsv: Path, valid: set[int]) -> 
     """
     scene = ply.name[: -len(LABELS_SUFFIX)] if ply.name.endswith(LABELS_SUFFIX) else ply.stem.split("_vh_clean")[0]
     segs_path = ply.parent / f"{scene}{SEGS_SUFFIX}"
-    agg_path = next((ply.parent / f"{scene}{s}" for s in AGGREGATION_SUFFIXES if (ply.parent / f"{scene}{s}").is_file()), None)
+    agg_path = next(
+        (ply.parent / f"{scene}{s}" for s in AGGREGATION_SUFFIXES if (ply.parent / f"{scene}{s}").is_file()), None
+    )
     if not segs_path.is_file() or agg_path is None:
         raise FileNotFoundError(
             f"--gt: scannet200 needs {scene}{SEGS_SUFFIX} and {scene}{AGGREGATION_SUFFIXES[0]} beside {ply} (the PLY's "
@@ -146,7 +148,9 @@ def scannet200_ids(ply: Path, num_vertices: int, tsv: Path, valid: set[int]) -> 
     return ids, [str(segs_path), str(agg_path), str(tsv)]
 
 
-def read_scannet_gt(gt: str | os.PathLike[str], protocol_name: str, tsv: str | os.PathLike[str] | None = None) -> GroundTruth3D:
+def read_scannet_gt(
+    gt: str | os.PathLike[str], protocol_name: str, tsv: str | os.PathLike[str] | None = None
+) -> GroundTruth3D:
     """Read a ScanNet scene's labelled mesh into ``scannet20`` or ``scannet200`` (see the module docstring).
 
     Args:
@@ -168,7 +172,7 @@ def read_scannet_gt(gt: str | os.PathLike[str], protocol_name: str, tsv: str | o
     if protocol_name == "scannet20":
         if "label" not in [q.name for q in data["vertex"].properties]:
             raise ValueError(f"--gt: {ply}: vertices have no 'label' property (NYU40 id per vertex)")
-        raw = np.asarray(data["vertex"]["label"], dtype=np.int64)
+        raw = np.asarray(data["vertex"]["label"], dtype=np.int64).reshape(-1)
     else:
         valid = {int(r) for r in protocol.raw_ids if r is not None}
         raw, more = scannet200_ids(ply, vertices.shape[0], find_tsv(ply, tsv), valid)
