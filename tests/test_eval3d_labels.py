@@ -101,3 +101,33 @@ def test_template_needs_one_placeholder() -> None:
     for bad in ("no placeholder", "{} and {}", "{0}", "{name}"):
         with pytest.raises(ValueError, match="template"):
             check_template(bad)
+
+
+def test_leaf_cell_points_fill_each_leaf_at_the_finest_side() -> None:
+    from o2vmap.eval.labels3d import leaf_cell_points
+
+    centres = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    sizes = np.array([0.16, 0.08, 0.32])
+    labels = np.array([3, 1, 2])
+    points, out = leaf_cell_points(centres, sizes, labels)
+    # plain reference: per leaf, the centres of its (size / 0.08)^3 cells
+    ref_points, ref_labels = [], []
+    for c, s, lab in zip(centres, sizes, labels, strict=True):
+        n = int(round(s / 0.08))
+        for i in range(n):
+            for j in range(n):
+                for k in range(n):
+                    ref_points.append(c - s / 2 + (np.array([i, j, k]) + 0.5) * s / n)
+                    ref_labels.append(lab)
+    order = np.lexsort(np.round(points, 9).T[::-1])
+    ref = np.array(ref_points)
+    ref_order = np.lexsort(np.round(ref, 9).T[::-1])
+    np.testing.assert_allclose(points[order], ref[ref_order], atol=1e-12)
+    assert out[order].tolist() == np.array(ref_labels)[ref_order].tolist()
+    assert points.shape[0] == 8 + 1 + 64
+    # every point lies inside its leaf
+    assert np.all(np.abs(points[out == 3]) < 0.08)
+    # a cap on the count coarsens the grid
+    few, _ = leaf_cell_points(centres, sizes, labels, max_points=20)
+    assert few.shape[0] == 1 + 1 + 8
+    assert leaf_cell_points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, int))[0].shape == (0, 3)

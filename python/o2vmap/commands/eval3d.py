@@ -53,7 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--points",
         default="leaves",
         choices=POINT_SOURCES,
-        help="labelled points: leaf voxel centres (default) or the field's mesh vertices (runs with a field)",
+        help="labelled points: observed leaf voxels sampled at the finest leaf side (default), one point per leaf "
+        "centre, or the field's mesh vertices (runs with a field)",
     )
     parser.add_argument(
         "--ignore-background", action="store_true", help="leave the protocol's wall/floor/ceiling classes out"

@@ -133,7 +133,8 @@ def evaluate_map(
         gt: The scene's ground truth (:func:`load_ground_truth`), in the map's world frame.
         template: Prompt template of the class names.
         k: Neighbours per ground-truth vertex.
-        source: Labelled points: ``leaves`` (leaf voxel centres) or ``surface`` (field mesh vertices).
+        source: Labelled points: ``leaves`` (observed leaves sampled at the finest leaf side), ``centres`` (one per
+            leaf) or ``surface`` (field mesh vertices); see :mod:`o2vmap.eval.labels3d`.
         ignore_background: See :func:`score_prediction`.
 
     Returns:

@@ -2,17 +2,20 @@
 
 Labelled points (``source``):
 
-- ``leaves`` (default): the centre of every leaf voxel that holds a language observation. The leaf is where
-  o2vmap stores a feature, so its class is exactly what the map answers there; it needs no neural field, and its
-  position is within half a leaf side (8 cm for a 16 cm base voxel, 4 cm once split) of the surface it saw.
+- ``leaves`` (default): every leaf voxel that holds a language observation, sampled on a grid of the finest leaf
+  side in the map (8 cm with 16 cm base voxels split once): an unsplit leaf gives its 8 cell centres, a split
+  child its own centre. The leaf is where o2vmap stores a feature, so each point carries exactly what the map
+  answers there; it needs no field; and every part of the map weighs by its volume, not by how often it was split.
+- ``centres``: one point per observed leaf, at its centre. Objects smaller than three leaves then lose every
+  k = 5 vote to the bigger leaves around them (measured on the built-in scenes: 0.10 to 0.20 lower mIoU).
 - ``surface``: the vertices of the field's marching-cubes mesh, each with the class of the leaf it lies in (needs a
-  run mapped with the field; same classes, placed on the reconstructed surface instead of the leaf centre).
+  run mapped with the field; same classes, placed on the reconstructed surface).
 
-A point's class is the argmax over the protocol's classes of the map's relevance to ``template.format(name)``
-(:meth:`o2vmap.mapper.Mapper.voxel_relevance`'s LERF relevancy; the canonical negatives are shared by all
-classes, so this is also the argmax of the cosine); leaves never observed get no class (-1) and are left out.
-A ground-truth vertex takes the majority class of its ``k`` nearest labelled points (a KD-tree); ties go to the
-smallest class index (as ``torch.mode`` does in OVO's ``match_labels_to_vtx``).
+A leaf's class is the argmax over the protocol's classes of the map's relevance to ``template.format(name)``
+(:meth:`o2vmap.mapper.Mapper.voxel_relevance`'s LERF relevancy at the leaf's best scale per class); leaves never
+observed get no class (-1) and are left out. A ground-truth vertex takes the majority class of its ``k`` nearest
+labelled points (a KD-tree); ties go to the smallest class index (as ``torch.mode`` does in OVO's
+``match_labels_to_vtx``).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ DEFAULT_TEMPLATE = "This is a photo of a {}"
 DEFAULT_K = 5
 """Neighbours per ground-truth vertex (OVO's ``match_labels_to_vtx``)."""
 
-POINT_SOURCES: tuple[str, ...] = ("leaves", "surface")
+POINT_SOURCES: tuple[str, ...] = ("leaves", "centres", "surface")
 """Where the labelled points come from (see the module docstring)."""
 
 
@@ -41,7 +44,7 @@ class LabelledPoints:
     labels: np.ndarray
     """int64 ``(N,)`` class index, -1 = no class (left out of the transfer)."""
     source: str
-    """``leaves`` or ``surface``."""
+    """``leaves``, ``centres`` or ``surface``."""
 
 
 def check_template(template: str) -> str:
@@ -118,7 +121,7 @@ def labelled_points(
         mapper: A :class:`o2vmap.mapper.Mapper`.
         class_names: The protocol's classes.
         template: Prompt template.
-        source: ``leaves`` or ``surface``.
+        source: ``leaves``, ``centres`` or ``surface``.
 
     Raises:
         ValueError: Unknown ``source``, or ``surface`` on a run without a field.
@@ -126,7 +129,7 @@ def labelled_points(
     if source not in POINT_SOURCES:
         raise ValueError(f"source: expected one of {', '.join(POINT_SOURCES)}, got {source!r}")
     leaf_ids, leaf_labels = leaf_classes(mapper, class_names, template)
-    if source == "leaves":
+    if source in ("leaves", "centres"):
         snap = mapper.leaf_snapshot()
         pos = np.searchsorted(leaf_ids, snap.leaf_ids)
         pos = np.clip(pos, 0, max(leaf_ids.size - 1, 0))
@@ -134,7 +137,12 @@ def labelled_points(
         if leaf_ids.size:
             hit = leaf_ids[pos] == snap.leaf_ids
             labels[hit] = leaf_labels[pos[hit]]
-        return LabelledPoints(np.asarray(snap.centers, dtype=np.float64), labels, source)
+        centres = np.asarray(snap.centers, dtype=np.float64)
+        if source == "centres":
+            return LabelledPoints(centres, labels, source)
+        keep = labels >= 0
+        points, cell_labels = leaf_cell_points(centres[keep], np.asarray(snap.sizes)[keep], labels[keep])
+        return LabelledPoints(points, cell_labels, source)
     if getattr(mapper, "trainer", None) is None:
         raise ValueError("source: 'surface' needs a run mapped with the neural field (field.enabled = true)")
     mesh = mapper.mesh()
@@ -146,6 +154,52 @@ def labelled_points(
         hit = (leaf_of >= 0) & (leaf_ids[pos] == leaf_of)
         labels[hit] = leaf_labels[pos[hit]]
     return LabelledPoints(vertices.astype(np.float64), labels, source)
+
+
+def leaf_cell_points(
+    centres: np.ndarray, sizes: np.ndarray, labels: np.ndarray, cell: float | None = None, max_points: int = 5_000_000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points on a grid of side ``cell`` filling each leaf (its cell centres), each with its leaf's label.
+
+    Args:
+        centres: ``(L, 3)`` leaf centres.
+        sizes: ``(L,)`` leaf sides.
+        labels: ``(L,)`` leaf labels.
+        cell: Grid side; the smallest leaf side when None (then coarser if more than ``max_points`` points).
+        max_points: Bound on the number of points (the cell grows by factors of 2 until it holds).
+
+    Returns:
+        ``(points (N, 3) float64, labels (N,) int64)``; a leaf of side ``s`` gives ``round(s / cell)^3`` points
+        (at least 1).
+    """
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    s = np.asarray(sizes, dtype=np.float64).reshape(-1)
+    lab = np.asarray(labels, dtype=np.int64).reshape(-1)
+    if not c.shape[0] == s.size == lab.size:
+        raise ValueError(f"centres {c.shape}, sizes {s.shape} and labels {lab.shape} must have one row per leaf")
+    if s.size == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    if np.any(s <= 0):
+        raise ValueError("sizes: leaf sides must be positive")
+    side = float(s.min()) if cell is None else float(cell)
+    if not side > 0:
+        raise ValueError(f"cell: expected > 0, got {cell}")
+    sides, inverse = np.unique(s, return_inverse=True)
+
+    def per_axis(step: float) -> np.ndarray:
+        return np.maximum(1, np.rint(sides / step)).astype(np.int64)
+
+    while cell is None and int((per_axis(side)[inverse] ** 3).sum()) > max_points:
+        side *= 2.0
+    counts = per_axis(side)
+    points, out_labels = [], []
+    for g, (size, n) in enumerate(zip(sides, counts, strict=True)):  # per distinct leaf side, not per leaf
+        members = inverse == g
+        grid = (np.arange(n) + 0.5) / n - 0.5
+        offsets = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), axis=-1).reshape(-1, 3) * size
+        points.append((c[members][:, None, :] + offsets[None, :, :]).reshape(-1, 3))
+        out_labels.append(np.repeat(lab[members], offsets.shape[0]))
+    return np.concatenate(points), np.concatenate(out_labels)
 
 
 def majority_vote(neighbour_labels: np.ndarray) -> np.ndarray:
