@@ -131,3 +131,23 @@ def test_leaf_cell_points_fill_each_leaf_at_the_finest_side() -> None:
     few, _ = leaf_cell_points(centres, sizes, labels, max_points=20)
     assert few.shape[0] == 1 + 1 + 8
     assert leaf_cell_points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, int))[0].shape == (0, 3)
+
+
+def test_surface_points_take_the_class_of_their_leaf() -> None:
+    from o2vmap.eval.labels3d import labelled_points
+
+    rel = np.array([[0.9, 0.1, 0.2], [0.1, 0.8, 0.3]])  # leaves 10, 11, 12 (the fake map lists them reversed)
+    mapper = _fake_mapper(rel, np.array([True, True, False]))
+    vertices = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]], dtype=np.float32)
+    leaf_of = {0.0: 10, 1.0: 11, 2.0: 12, 3.0: -1}
+    mapper.voxel_map.leaf_of_points = lambda p: np.array([leaf_of[float(x)] for x in p[:, 0]], dtype=np.int64)
+    mapper.trainer = None
+    with pytest.raises(ValueError, match="needs a run mapped with the neural field"):
+        labelled_points(mapper, ["c0", "c1"], "a {}", "surface")
+    mapper.trainer = object()
+    mapper.mesh = lambda: SimpleNamespace(vertices=vertices)
+    out = labelled_points(mapper, ["c0", "c1"], "a {}", "surface")
+    assert out.source == "surface" and out.points.shape == (4, 3)
+    assert out.labels.tolist() == [0, 1, -1, -1]  # leaf 12 never observed, the last vertex in no leaf
+    with pytest.raises(ValueError, match="source: expected one of"):
+        labelled_points(mapper, ["c0", "c1"], "a {}", "mesh")

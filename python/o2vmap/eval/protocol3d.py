@@ -13,7 +13,11 @@ the predicted class (-1 = no prediction):
 - each named split (Replica: ``head``, ``common``, ``tail``): mIoU and mAcc over its classes, NaN-masked alike.
 
 This is OVO's ``eval_utils.iou_acc_from_confmat`` / ``eval_semantics`` rule. Confusion matrices of several scenes
-add up (``sum`` them, then :func:`scores_from_confusion`), which is how a dataset-level number is formed.
+add up (``sum`` them, then :func:`scores_from_confusion`), which is how a dataset-level number is formed. One
+difference on purpose: OVO's script turns ground-truth ids outside its id map into -1 (skipped for ScanNet, whose
+ignore list is [-1], but not for Replica, whose list is [51]) and leaves unclassified predictions at -1, and numpy's
+negative indexing then counts them in the last class's row or column; here such vertices are ignored (ground
+truth) or counted as misses without a false positive (prediction).
 """
 
 from __future__ import annotations
