@@ -29,7 +29,7 @@ from o2vmap.agent.tools import (  # noqa: E402
     relevancy_confidence,
 )
 from o2vmap.agent.viewpoint import look_at  # noqa: E402
-from o2vmap.commands.common import run_poses  # noqa: E402
+from o2vmap.io.run_access import run_poses  # noqa: E402
 from o2vmap.io.run_folder import read_run_info  # noqa: E402
 
 

@@ -148,7 +148,7 @@ def test_export_mesh_points_instances(run_dir: Path, tmp_path: Path, scene: Path
 
 
 def test_leaf_instances_in_chunks_match_the_dense_answer(run_dir: Path) -> None:
-    from o2vmap.commands.common import load_run_for_queries
+    from o2vmap.io.run_access import load_run_for_queries
     from o2vmap.commands.export import leaf_instances
 
     mapper, _ = load_run_for_queries(run_dir)
@@ -230,11 +230,10 @@ def test_crash_during_save_keeps_the_previous_run(
     run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from o2vmap.io import run_folder
-    from o2vmap.mapper import Mapper
 
     copy = tmp_path / "run"
     shutil.copytree(run_dir, copy)
-    mapper = Mapper.load(copy)
+    mapper, _ = run_folder.load_mapper(copy)
     before = read_run_info(copy).generation
     real = run_folder.atomic_write_json
 
@@ -245,10 +244,10 @@ def test_crash_during_save_keeps_the_previous_run(
 
     monkeypatch.setattr(run_folder, "atomic_write_json", failing)
     with pytest.raises(OSError):
-        mapper.save(copy)
+        run_folder.save_mapper(mapper, copy)
     monkeypatch.setattr(run_folder, "atomic_write_json", real)
     assert read_run_info(copy).generation == before
-    assert Mapper.load(copy).frames_added == FRAMES
+    assert run_folder.load_mapper(copy)[0].frames_added == FRAMES
 
 
 def _broken(run_dir: Path, tmp_path: Path) -> tuple[Path, dict]:

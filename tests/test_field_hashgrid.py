@@ -186,11 +186,10 @@ def test_saved_field_state_with_a_grid_continues_identically() -> None:
     import io
 
     from o2vmap.io.atomic import torch_bytes
-    from o2vmap.io.run_folder import _load_trainer_state, _trainer_state
 
     def saved(trainer: object) -> dict[str, object]:
-        # through bytes, as the run folder does (an in-memory state dict shares the live moment tensors)
-        return torch.load(io.BytesIO(torch_bytes(_trainer_state(trainer))), weights_only=True)
+        # through bytes, as the run folder does
+        return torch.load(io.BytesIO(torch_bytes(trainer.state_dict())), weights_only=True)
 
     first = _grid_trainer()
     first.step(**_frame(0.0))
@@ -198,7 +197,7 @@ def test_saved_field_state_with_a_grid_continues_identically() -> None:
     assert state["grid_optimizer"] is not None
     # the run folder saves the voxel map beside the field state
     second = _grid_trainer(voxel_map=_core.VoxelMap.from_bytes(first.voxel_map.to_bytes()))
-    _load_trainer_state(second, state)
+    second.load_state_dict(state)
     for trainer in (first, second):
         trainer.step(**_frame(0.05))
     assert torch.equal(first.field.color_grid.table, second.field.color_grid.table)
@@ -211,7 +210,7 @@ def test_saved_field_state_with_a_grid_continues_identically() -> None:
     mixed = saved(plain) | {"field": _grid_trainer().field.state_dict()}
     with pytest.raises(ValueError, match="color grid"):
         # a run saved without a grid does not load into a config with one
-        _load_trainer_state(_grid_trainer(), mixed)
+        _grid_trainer().load_state_dict(mixed)
 
 
 def test_grid_with_plain_adam_tables_still_trains_the_tables() -> None:

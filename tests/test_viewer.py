@@ -31,7 +31,7 @@ pytest.importorskip("viser", reason="the viewer needs viser (pip install 'o2vmap
 import o2vmap  # noqa: E402
 from agent_run import FRAMES, build_run  # noqa: E402
 from cdp_browser import HeadlessChromium, find_chromium  # noqa: E402
-from o2vmap.commands.common import load_run_for_queries  # noqa: E402
+from o2vmap.io.run_access import load_run_for_queries  # noqa: E402
 from test_cli_run import _objects, _visible_class  # noqa: E402
 
 REQUIRE_BROWSER = "O2V_REQUIRE_BROWSER"

@@ -19,7 +19,6 @@ import time
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -78,6 +77,7 @@ class Mapper:
         segmenter: Segmenter | None = None,
         embedder: Embedder | None = None,
         classes: Mapping[int, str] | None = None,
+        state: Mapping[str, Any] | None = None,
     ) -> None:
         """Build the map, the field and (unless injected) the perception models.
 
@@ -87,9 +87,12 @@ class Mapper:
             embedder: An embedder to use instead of building ``config.perception.embedder``.
             classes: Class name per ground-truth instance id; required by the ``oracle`` embedder (which makes
                 simulated features from ground truth).
+            state: Start from a :meth:`state_dict` (its map, field and counters) instead of an empty map; the
+                same as :meth:`from_state`.
 
         Raises:
             TypeError: ``config`` is not a :class:`MapperConfig`.
+            MapperStateError: ``state`` is malformed or does not fit ``config`` (the error's ``key`` names the part).
         """
         if config is None:
             config = MapperConfig()
@@ -129,12 +132,8 @@ class Mapper:
         self.classes = {int(k): str(v) for k, v in (classes or {}).items()}
         if getattr(embedder, "name", "") == "oracle" and not self.classes:
             raise ValueError("classes: the oracle embedder needs the class name of each ground-truth instance id")
-        self.map = _core.VoxelMap(feature_dim=int(embedder.dim), **config.core_kwargs())
-        self.trainer: Any = None
-        if config.field.enabled:
-            from o2vmap.field.trainer import FieldTrainer
-
-            self.trainer = FieldTrainer(self.map, config.field)
+        restored = None if state is None else _State(state)
+        self.map, self.trainer = _map_and_trainer(config, int(embedder.dim), restored)
         self.text = TextEncoder(embedder, config.query.negatives)
         self.frames_added = 0
         self.semantic_frames = 0
@@ -144,6 +143,8 @@ class Mapper:
         self._view_cache: tuple[tuple[Any, ...], RelevanceSamples] | None = None
         self._pending: list[tuple[Frame, Future[Any]]] = []
         self._executor: ThreadPoolExecutor | None = None
+        if restored is not None:
+            self._set_counters(restored)
 
     # ------------------------------------------------------------------ mapping
 
@@ -518,24 +519,176 @@ class Mapper:
         with self._lock:
             return extract_mesh(self.trainer.field)
 
-    # ------------------------------------------------------------------ persistence
+    # ------------------------------------------------------------------ state
 
-    def save(self, run_dir: str | Path, run: dict[str, Any] | None = None) -> Any:
-        """Save into a run folder atomically (see :mod:`o2vmap.io.run_folder`); returns its :class:`RunInfo`."""
-        from o2vmap.io.run_folder import save_mapper
+    def state_dict(self) -> dict[str, Any]:
+        """The mapper's state as plain data: what :meth:`from_state` needs to continue or query the map.
 
-        return save_mapper(self, run_dir, run=run)
+        Pending background perception is integrated first (:meth:`flush`); the rest is read under the mapper's
+        lock, so the parts agree with each other, and is a snapshot (frames added later do not change it). The
+        config, the perception models and the class names are not part of it (give them to :meth:`from_state`).
+
+        Returns:
+            ``map``: the core map as ``bytes`` (its own versioned, checksummed format, :meth:`VoxelMap.to_bytes`);
+            ``trainer``: :meth:`o2vmap.field.trainer.FieldTrainer.state_dict` (None without a field);
+            ``frames_added``, ``semantic_frames``: ints; ``totals``: seconds per stage (floats).
+        """
+        self.flush()
+        with self._lock:
+            return {
+                "map": self.map.to_bytes(),
+                "trainer": None if self.trainer is None else self.trainer.state_dict(),
+                "frames_added": int(self.frames_added),
+                "semantic_frames": int(self.semantic_frames),
+                "totals": {str(k): float(v) for k, v in self.totals.items()},
+            }
 
     @classmethod
-    def load(cls, run_dir: str | Path, **models: Any) -> Mapper:
-        """Load a mapper from a run folder (``models``: ``segmenter`` / ``embedder`` / ``classes`` to inject).
+    def from_state(
+        cls,
+        config: MapperConfig,
+        state: Mapping[str, Any],
+        *,
+        segmenter: Segmenter | None = None,
+        embedder: Embedder | None = None,
+        classes: Mapping[int, str] | None = None,
+    ) -> Mapper:
+        """A mapper continuing from a :meth:`state_dict`: its map and field are built once, from the state.
+
+        Args:
+            config: The settings the state was made with (its ``field`` part must match the saved field).
+            state: What :meth:`state_dict` returned; ``map`` may also be a ``VoxelMap``, which the mapper takes
+                over (not copied).
+            segmenter: A segmenter to use instead of building ``config.perception.segmenter``.
+            embedder: An embedder to use instead of building ``config.perception.embedder`` (its ``dim`` must be
+                the map's ``feature_dim``).
+            classes: Class name per ground-truth instance id (see :class:`Mapper`).
+
+        Returns:
+            The mapper, with the saved counters (``frames_added``, ...).
 
         Raises:
-            o2vmap.io.run_folder.RunFolderError: Missing, corrupt or other-version run files.
-        """
-        from o2vmap.io.run_folder import load_mapper
+            MapperStateError: A missing or malformed part, a map that does not decode, a feature size other than
+                the embedder's, or a field state that does not fit ``config.field`` (``key`` names the part).
 
-        return load_mapper(run_dir, **models)[0]
+        Example:
+            >>> state = mapper.state_dict()  # doctest: +SKIP
+            >>> again = Mapper.from_state(mapper.config, state)  # doctest: +SKIP
+            >>> again.query("mug")[0].id == mapper.query("mug")[0].id  # doctest: +SKIP
+            True
+        """
+        return cls(config, segmenter=segmenter, embedder=embedder, classes=classes, state=state)
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Replace the map, the field and the counters by those of a :meth:`state_dict` (same config).
+
+        Perception still pending for frames of the replaced state is dropped. :meth:`from_state` builds a mapper
+        from a state without building an empty map and field first.
+
+        Raises:
+            MapperStateError: As :meth:`from_state`; the mapper is unchanged then.
+        """
+        checked = _State(state)
+        voxel_map, trainer = _map_and_trainer(self.config, int(self.embedder.dim), checked)
+        with self._lock:
+            for _, future in self._pending:
+                future.cancel()
+            self._pending.clear()
+            self.map, self.trainer = voxel_map, trainer
+            self._set_counters(checked)
+            self.last_frame = None
+            self._view_cache = None
+
+    def _set_counters(self, state: _State) -> None:
+        self.frames_added = state.frames_added
+        self.semantic_frames = state.semantic_frames
+        self.totals = dict(state.totals)
+
+
+class MapperStateError(ValueError):
+    """A mapper state (:meth:`Mapper.state_dict`) that is malformed or does not fit the config.
+
+    Attributes:
+        key: The part of the state at fault: ``map``, ``trainer``, ``frames_added``, ``semantic_frames``,
+            ``totals`` or ``state`` (the whole).
+    """
+
+    def __init__(self, key: str, message: str) -> None:
+        """Name the part (``key``) and say what is wrong with it."""
+        super().__init__(f"state[{key!r}]: {message}" if key != "state" else f"state: {message}")
+        self.key = key
+
+
+class _State:
+    """A checked :meth:`Mapper.state_dict` (types and ranges of every part; the map and field not decoded yet)."""
+
+    def __init__(self, state: Mapping[str, Any]) -> None:
+        if not isinstance(state, Mapping):
+            raise MapperStateError("state", f"expected a dict (Mapper.state_dict()), got {type(state).__name__}")
+        for key in ("map", "frames_added"):
+            if key not in state:
+                raise MapperStateError(key, "missing")
+        self.map = state["map"]
+        if not isinstance(self.map, (bytes, bytearray, memoryview, _core.VoxelMap)):
+            raise MapperStateError("map", f"expected the core map's bytes or a VoxelMap, got {type(self.map).__name__}")
+        self.trainer = state.get("trainer")
+        if self.trainer is not None and not isinstance(self.trainer, Mapping):
+            raise MapperStateError("trainer", f"expected a dict or None, got {type(self.trainer).__name__}")
+        self.frames_added = _count(state, "frames_added")
+        self.semantic_frames = _count(state, "semantic_frames") if "semantic_frames" in state else 0
+        if self.semantic_frames > self.frames_added:
+            raise MapperStateError(
+                "semantic_frames", f"{self.semantic_frames} semantic frames of {self.frames_added} frames added"
+            )
+        totals = state.get("totals", {})
+        if not isinstance(totals, Mapping) or not all(
+            isinstance(k, str) and _finite_number(v) for k, v in totals.items()
+        ):
+            raise MapperStateError("totals", f"expected seconds per stage (str -> finite number), got {totals!r}")
+        self.totals = {k: float(v) for k, v in totals.items()}
+
+
+def _count(state: Mapping[str, Any], key: str) -> int:
+    value = state[key]
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < 0:
+        raise MapperStateError(key, f"expected an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _finite_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float, np.number)) and bool(np.isfinite(value))
+
+
+def _map_and_trainer(config: MapperConfig, feature_dim: int, state: _State | None) -> tuple[Any, Any]:
+    """The core map and the field trainer (None when the field is off): new and empty, or built from ``state``."""
+    if state is None:
+        voxel_map = _core.VoxelMap(feature_dim=feature_dim, **config.core_kwargs())
+    elif isinstance(state.map, _core.VoxelMap):
+        voxel_map = state.map
+    else:
+        try:
+            voxel_map = _core.VoxelMap.from_bytes(bytes(state.map))
+        except ValueError as exc:  # O2vFormatError
+            raise MapperStateError("map", f"cannot decode the core map: {exc}") from exc
+    if state is not None:
+        saved_dim = int(voxel_map.config.get("feature_dim", feature_dim))
+        if saved_dim != feature_dim:
+            raise MapperStateError("map", f"feature_dim {saved_dim} differs from the embedder's {feature_dim}")
+    if not config.field.enabled:
+        if state is not None and state.trainer is not None:
+            raise MapperStateError("trainer", "the state has a field but config.field.enabled is False")
+        return voxel_map, None
+    from o2vmap.field.trainer import FieldTrainer
+
+    trainer = FieldTrainer(voxel_map, config.field)
+    if state is not None:
+        if state.trainer is None:
+            raise MapperStateError("trainer", "config.field.enabled is True but the state has no field")
+        try:
+            trainer.load_state_dict(state.trainer)
+        except ValueError as exc:
+            raise MapperStateError("trainer", str(exc)) from exc
+    return voxel_map, trainer
 
 
 def _done(value: Any) -> Future[Any]:

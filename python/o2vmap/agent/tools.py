@@ -105,14 +105,14 @@ class MapTools:
     def from_run(cls, run_dir: str | os.PathLike[str]) -> MapTools:
         """Load a run folder once (no segmentation model is built) with its camera and recorded poses.
 
-        Recorded poses are those of the frames the run has mapped (:func:`o2vmap.commands.common.run_poses`: the
+        Recorded poses are those of the frames the run has mapped (:func:`o2vmap.io.run_access.run_poses`: the
         dataset's frame selection, cut at the run's position) when the dataset is still where it was, else the
         field's keyframe window (logged), else none.
 
         Raises:
             o2vmap.io.run_folder.RunFolderError: A missing, corrupt or other-version run folder.
         """
-        from o2vmap.commands.common import load_run_for_queries
+        from o2vmap.io.run_access import load_run_for_queries
 
         mapper, info = load_run_for_queries(Path(run_dir))
         camera = info.run.get("intrinsics")
@@ -375,9 +375,9 @@ class MapTools:
 def _recorded_poses(mapper: Any, info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
     """``(poses, frame numbers)`` of the run's mapped frames, else ``(keyframe poses, None)``, else ``(None, None)``.
 
-    The mapped frames come from :func:`o2vmap.commands.common.run_poses` (which logs why when it finds none).
+    The mapped frames come from :func:`o2vmap.io.run_access.run_poses` (which logs why when it finds none).
     """
-    from o2vmap.commands.common import run_poses
+    from o2vmap.io.run_access import run_poses
 
     poses, frames = run_poses(info)
     if len(poses):

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from o2vmap.commands.common import load_run_for_queries
+from o2vmap.io.run_access import load_run_for_queries
 from o2vmap.viz.scene_data import relevance_at
 
 INSTANCE_CHUNK_ELEMENTS = 1 << 22

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from o2vmap.commands.common import parse_frames
+from o2vmap.io.frame_selection import parse_frames
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -225,8 +225,19 @@ def _map(
     try:
         progress.stage("load")
         for i in range(position, len(frames)):
-            frame = frames[i]
-            stats = mapper.add_frame(frame)
+            try:
+                frame = frames[i]
+                stats = mapper.add_frame(frame)
+            except (ValueError, TypeError, OSError):
+                # a frame that cannot be read or mapped (a truncated image, depth of the wrong size, ...): save
+                # what was mapped before it, then let the caller report the frame's error (--resume retries it)
+                progress.close()
+                if pending:
+                    try:
+                        save("save (error)")
+                    except Exception as error:  # report the frame's error; the failed save goes to the log
+                        log.error("could not save the frames before the error: %s", error)
+                raise
             position = i + 1
             session_frames += 1
             pending.append(stats)

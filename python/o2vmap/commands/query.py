@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from o2vmap.commands.common import load_run_for_queries
+from o2vmap.io.run_access import load_run_for_queries
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

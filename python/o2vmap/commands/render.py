@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from o2vmap.commands.common import load_run_for_queries, open_run_dataset, parse_size, read_pose_file
+from o2vmap.commands.common import parse_size, read_pose_file
+from o2vmap.io.run_access import load_run_for_queries, open_run_dataset
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from o2vmap.commands.common import load_run_for_queries
+from o2vmap.io.run_access import load_run_for_queries
 
 VIEWER_EXTRA = "pip install 'o2vmap[viewer]'"
 """How to install what the viewer needs (named in the error when viser is missing)."""

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -222,6 +225,97 @@ class FieldTrainer:
         """
         return render(self.field, pose, K, width, height, self.config, background=self.background_color)
 
+    # ---- state ----
+
+    def state_dict(self) -> dict[str, Any]:
+        """The trainer's whole state as plain data (tensors, lists, numbers), e.g. for ``torch.save``.
+
+        Unlike torch's ``state_dict``, the tensors are copies: the state is a snapshot that later steps do not
+        change (so it can be written while the trainer trains on). The voxel map the field is built on is not
+        part of it (the map is saved beside it).
+
+        Returns:
+            ``field`` (the module's state dict: corner tables, color grid, decoders), ``optimizer``,
+            ``table_optimizer`` and ``grid_optimizer`` (None when not used), ``table_capacity``, ``frames_seen``,
+            ``total_iterations``, ``color_sum`` (3 floats), ``color_count`` and ``keyframes`` (one dict per
+            keyframe window entry: ``pose``, ``K``, ``u``, ``v``, ``depth``, ``rgb`` tensors and ``measured``, -1
+            for all pixels).
+        """
+        return {
+            "field": {name: t.detach().clone() for name, t in self.field.state_dict().items()},
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "table_optimizer": None if self.table_optimizer is None else self.table_optimizer.state_dict(),
+            "grid_optimizer": None if self.grid_optimizer is None else self.grid_optimizer.state_dict(),
+            "table_capacity": int(self.field.tables.capacity),
+            "frames_seen": int(self.frames_seen),
+            "total_iterations": int(self.total_iterations),
+            "color_sum": [float(x) for x in self.color_sum],
+            "color_count": int(self.color_count),
+            "keyframes": [
+                {
+                    **{name: torch.from_numpy(np.array(getattr(kf, name))) for name in _KEYFRAME_ARRAYS},
+                    "measured": -1 if kf.measured is None else int(kf.measured),
+                }
+                for kf in self.keyframes
+            ],
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore a state from :meth:`state_dict` (same config; the voxel map must be the saved one).
+
+        The tables grow to the saved capacity first; everything kept is copied, so one state can be loaded into
+        several trainers. States saved before the background color or hole rays existed load with gray 0.5 and
+        all keyframe pixels measured.
+
+        Args:
+            state: What :meth:`state_dict` returned (or its ``torch.load`` of a saved copy).
+
+        Raises:
+            ValueError: A missing key, a value of the wrong type, or a state that does not fit this trainer's
+                config (table capacity, ``optim.row_adam``, ``color_grid.levels``, parameter shapes); the
+                message names the key.
+        """
+        if not isinstance(state, Mapping):
+            raise ValueError(f"field state: expected a dict, got {type(state).__name__}")
+        required = ("field", "optimizer", "table_capacity", "frames_seen", "total_iterations", "keyframes")
+        missing = [k for k in required if k not in state]
+        if missing:
+            raise ValueError(f"field state: missing {', '.join(map(repr, missing))}")
+        capacity = _state_int(state, "table_capacity")
+        frames_seen = _state_int(state, "frames_seen")
+        total_iterations = _state_int(state, "total_iterations")
+        color_count = _state_int(state, "color_count") if "color_count" in state else 0
+        color_sum = np.asarray(state.get("color_sum", [0.0, 0.0, 0.0]), np.float64)
+        if color_sum.shape != (3,) or not np.all(np.isfinite(color_sum)):
+            raise ValueError(f"field state: 'color_sum': expected 3 finite numbers, got {state.get('color_sum')!r}")
+        for key, used, what in (
+            ("table_optimizer", self.table_optimizer, "table optimiser does not match optim.row_adam"),
+            ("grid_optimizer", self.grid_optimizer, "color grid optimiser does not match color_grid.levels"),
+        ):
+            if (state.get(key) is None) != (used is None):
+                raise ValueError(f"field state: {key!r}: the saved {what} of the config")
+        keyframes = [_keyframe(saved, i) for i, saved in enumerate(_state_list(state, "keyframes"))]
+        self.field.tables.grow(capacity, self.optimizer)
+        if self.field.tables.capacity != capacity:
+            raise ValueError(
+                f"field state: 'table_capacity': {capacity} saved, the config's tables grow to "
+                f"{self.field.tables.capacity} (tables.initial_capacity differs?)"
+            )
+        try:
+            self.field.load_state_dict(state["field"])
+            self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+            if self.table_optimizer is not None:
+                self.table_optimizer.load_state_dict(state["table_optimizer"])
+            if self.grid_optimizer is not None:
+                self.grid_optimizer.load_state_dict(state["grid_optimizer"])
+        except (RuntimeError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"field state: does not fit this field's config ({exc})") from exc
+        self.frames_seen = frames_seen
+        self.total_iterations = total_iterations
+        self.color_sum = color_sum
+        self.color_count = color_count
+        self.keyframes = keyframes
+
     # ---- internals ----
 
     def _prepare(self, rgb: object, depth: object, pose: object, K: object) -> _Keyframe:
@@ -360,3 +454,54 @@ class FieldTrainer:
         if self.grid_optimizer is not None and grid is not None and out.grid_rows is not None:
             self.grid_optimizer.step([grid.table], out.grid_rows.rows, [out.grid_rows.grad()])
         return parts
+
+
+_KEYFRAME_ARRAYS = ("pose", "K", "u", "v", "depth", "rgb")
+"""The arrays of a :class:`_Keyframe` that a trainer state holds (``alloc`` is dropped once allocated)."""
+
+
+def _state_int(state: Mapping[str, Any], key: str) -> int:
+    """``state[key]`` as a non-negative int (ValueError naming the key otherwise)."""
+    value = state[key]
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < 0:
+        raise ValueError(f"field state: {key!r}: expected an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _state_list(state: Mapping[str, Any], key: str) -> list[Any]:
+    """``state[key]`` as a list (ValueError naming the key otherwise)."""
+    value = state[key]
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"field state: {key!r}: expected a list, got {type(value).__name__}")
+    return list(value)
+
+
+def _keyframe(saved: Any, position: int) -> _Keyframe:
+    """A keyframe from its saved tensors (copied); states saved before hole rays have no ``measured``."""
+    where = f"field state: 'keyframes'[{position}]"
+    if not isinstance(saved, Mapping):
+        raise ValueError(f"{where}: expected a dict, got {type(saved).__name__}")
+    arrays: dict[str, np.ndarray] = {}
+    for name in _KEYFRAME_ARRAYS:
+        value = saved.get(name)
+        if not isinstance(value, (torch.Tensor, np.ndarray)):
+            raise ValueError(f"{where}: {name!r}: expected an array, got {type(value).__name__}")
+        arrays[name] = value.detach().cpu().numpy().copy() if isinstance(value, torch.Tensor) else np.array(value)
+    n = arrays["u"].shape[0] if arrays["u"].ndim == 1 else -1
+    shapes_ok = (
+        arrays["pose"].shape == (4, 4)
+        and arrays["K"].shape == (3, 3)
+        and n >= 0
+        and all(arrays[k].shape == (n,) for k in ("v", "depth"))
+        and arrays["rgb"].shape == (n, 3)
+    )
+    if not shapes_ok:
+        raise ValueError(f"{where}: array shapes disagree ({ {k: a.shape for k, a in arrays.items()} })")
+    measured = saved.get("measured", -1)
+    if isinstance(measured, torch.Tensor):
+        measured = measured.item()
+    if isinstance(measured, bool) or not isinstance(measured, (int, np.integer)) or not -1 <= int(measured) <= n:
+        raise ValueError(f"{where}: 'measured': expected -1 or a pixel count in [0, {n}], got {measured!r}")
+    return _Keyframe(**arrays, measured=None if int(measured) < 0 else int(measured))

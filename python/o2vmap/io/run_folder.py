@@ -2,27 +2,41 @@
 
 Layout (``RUN_DIR/``)::
 
-    manifest.json           format name + version, generation, file names and SHA-256, mapper state, run info
+    manifest.json           format name + version, generation, file names and SHA-256, mapper counters, run info
     config.json             the effective MapperConfig (for people; the manifest holds the copy that is loaded)
     map.gNNNNNN.o2vmap      the core VoxelMap (its own versioned, checksummed format: voxels, queues, instances)
-    field.gNNNNNN.pt        torch state: field tables + decoders, Adam state, keyframe window, trainer counters
-    instances.json          the retrieval map's instance list
+    field.gNNNNNN.pt        the field trainer's state (``torch.save`` of :meth:`FieldTrainer.state_dict`)
+    instances.json          the retrieval map's instance list (for people)
     stats.jsonl             per-frame stats, one JSON object a line (the manifest says how many lines are valid)
 
-A save writes the generation's map and field files under new names, then the JSON files (each atomically:
-temporary file + ``os.replace``), then ``manifest.json`` last; only then are older generations deleted. The manifest
-is the commit point: a crash at any moment leaves the previous manifest and the files it names intact.
+The objects own their state (:meth:`o2vmap.mapper.Mapper.state_dict` / :meth:`~o2vmap.mapper.Mapper.from_state`);
+this module moves it to and from files: :func:`save_mapper` and :func:`load_mapper` are the API.
+
+A save first removes the temporary files an interrupted save left (``.NAME.XXXX.tmp``), then writes the
+generation's map and field files under new names, then the JSON files (each atomically: temporary file +
+``os.replace``), then ``manifest.json`` last; only then are older generations deleted. The manifest is the commit
+point: a crash at any moment leaves the previous manifest and the files it names intact.
+
+A manifest is checked whole before anything it names is read: every field's type and range, and the file names,
+which must be plain names of the expected pattern inside the folder (``map.g000003.o2vmap`` for generation 3), so a
+manifest cannot make the loader read another folder's files or any other path.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import math
 import os
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from o2vmap.io.atomic import atomic_write_bytes, atomic_write_json, sha256_file, torch_bytes
+from o2vmap.io.atomic import atomic_write_bytes, atomic_write_json, temporary_files, torch_bytes
+from o2vmap.io.frame_selection import parse_frames
 
 if TYPE_CHECKING:
     from o2vmap.mapper import Mapper
@@ -33,6 +47,13 @@ RUN_FORMAT_VERSION = 1
 """The run folder format this code writes and reads."""
 MANIFEST = "manifest.json"
 STATS = "stats.jsonl"
+FILE_PATTERNS: dict[str, re.Pattern[str]] = {
+    "map": re.compile(r"map\.g(\d{6,})\.o2vmap"),
+    "field": re.compile(r"field\.g(\d{6,})\.pt"),
+}
+"""The name each ``files`` key of a manifest must have (the group is the generation)."""
+_JSON_FILES = (MANIFEST, "config.json", "instances.json", STATS)
+_LOG = logging.getLogger(__name__)
 
 
 class RunFolderError(ValueError):
@@ -67,7 +88,8 @@ def read_run_info(run_dir: str | os.PathLike[str]) -> RunInfo:
         The manifest's contents.
 
     Raises:
-        RunFolderError: No folder, no manifest, unreadable JSON, another format or version.
+        RunFolderError: No folder, no manifest, unreadable JSON, another format or version, a field of the wrong
+            type or range, or a file name that is not a plain name of its pattern (the message names the key).
     """
     root = Path(run_dir)
     if not root.is_dir():
@@ -79,30 +101,17 @@ def read_run_info(run_dir: str | os.PathLike[str]) -> RunInfo:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RunFolderError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(manifest, dict) or manifest.get("format") != RUN_FORMAT:
-        raise RunFolderError(f"{path}: not an o2vmap run manifest (format != {RUN_FORMAT!r})")
-    version = manifest.get("version")
-    if version != RUN_FORMAT_VERSION:
-        raise RunFolderError(
-            f"{path}: run format version {version!r}, this o2vmap reads version {RUN_FORMAT_VERSION} "
-            f"(written by o2vmap {manifest.get('o2vmap_version', '?')})"
-        )
-    for key in ("generation", "files", "sha256", "state", "config"):
-        if key not in manifest:
-            raise RunFolderError(f"{path}: missing key {key!r}")
-    state = manifest["state"]
-    return RunInfo(
-        path=root,
-        generation=int(manifest["generation"]),
-        frames_added=int(state.get("frames_added", 0)),
-        stats_lines=int(manifest.get("stats_lines", 0)),
-        run=dict(manifest.get("run", {})),
-        manifest=manifest,
-    )
+    except OSError as exc:
+        raise RunFolderError(f"{path}: cannot read ({exc})") from exc
+    return _check_manifest(manifest, root)
 
 
 def read_stats(run_dir: str | os.PathLike[str], info: RunInfo | None = None) -> list[dict[str, Any]]:
-    """The valid per-frame stats of a run (lines past the manifest's count, e.g. after a crash, are ignored)."""
+    """The valid per-frame stats of a run (lines past the manifest's count, e.g. after a crash, are ignored).
+
+    Raises:
+        RunFolderError: Fewer lines than the manifest counts, or a line that is not a JSON object.
+    """
     info = info or read_run_info(run_dir)
     path = Path(run_dir) / STATS
     if not path.is_file() or info.stats_lines == 0:
@@ -110,7 +119,38 @@ def read_stats(run_dir: str | os.PathLike[str], info: RunInfo | None = None) -> 
     lines = path.read_text(encoding="utf-8").splitlines()
     if len(lines) < info.stats_lines:
         raise RunFolderError(f"{path}: {len(lines)} lines, the manifest expects {info.stats_lines}")
-    return [json.loads(line) for line in lines[: info.stats_lines]]
+    stats = []
+    for number, line in enumerate(lines[: info.stats_lines], start=1):
+        try:
+            value = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise RunFolderError(f"{path}: line {number}: not valid JSON ({exc})") from exc
+        if not isinstance(value, dict):
+            raise RunFolderError(f"{path}: line {number}: expected a JSON object, got {_short(value)}")
+        stats.append(value)
+    return stats
+
+
+def remove_temporary_files(run_dir: str | os.PathLike[str]) -> list[Path]:
+    """Delete what interrupted saves left in a run folder: the temporary files of its atomic writes.
+
+    Only temporaries of the run folder's own files (``.manifest.json.XXXX.tmp``, ``.map.g000003.o2vmap.XXXX.tmp``,
+    ...) are removed; nothing else in the folder is touched. :func:`save_mapper` calls it before it writes.
+
+    Args:
+        run_dir: The run folder.
+
+    Returns:
+        The removed files.
+    """
+    removed = []
+    for path, target in temporary_files(run_dir):
+        if target in _JSON_FILES or any(p.fullmatch(target) for p in FILE_PATTERNS.values()):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    if removed:
+        _LOG.info("%s: removed %d temporary files of an interrupted save", run_dir, len(removed))
+    return removed
 
 
 def save_mapper(
@@ -121,44 +161,47 @@ def save_mapper(
 ) -> RunInfo:
     """Save a mapper into a run folder (atomic; see the module docstring).
 
-    Pending background perception is integrated first (:meth:`Mapper.flush`).
+    The mapper's :meth:`~o2vmap.mapper.Mapper.state_dict` (pending background perception is integrated first) is
+    written as the map and field files; the manifest holds its counters, the config and ``run``.
 
     Args:
         mapper: The mapper.
         run_dir: The run folder (created).
-        run: Free-form JSON-able run info stored in the manifest (default: the previous manifest's).
+        run: Free-form JSON-able run info stored in the manifest (default: the previous manifest's); the keys
+            o2vmap reads (``dataset``, ``classes``, ``intrinsics``, ``position``, ``total``) are checked.
         new_stats: Per-frame stats mapped since the last save, appended to ``stats.jsonl``.
 
     Returns:
         The new manifest's contents.
+
+    Raises:
+        RunFolderError: ``run`` has a known key of the wrong type (nothing is written then).
+        OSError: A file cannot be written (the message names it); the previous save stays intact.
     """
     import o2vmap
 
     root = Path(run_dir)
+    if run is not None:
+        _check_run(run, root / MANIFEST)
     root.mkdir(parents=True, exist_ok=True)
+    remove_temporary_files(root)
     previous: RunInfo | None = None
     if (root / MANIFEST).is_file():
         try:
             previous = read_run_info(root)
-        except RunFolderError:
-            previous = None
-    mapper.flush()
+        except RunFolderError as exc:
+            _LOG.warning("%s: the previous manifest is unreadable, starting at generation 1 (%s)", root, exc)
     generation = (previous.generation if previous else 0) + 1
-    files = {"map": f"map.g{generation:06d}.o2vmap"}
-    with mapper._lock:
-        atomic_write_bytes(root / files["map"], mapper.map.to_bytes())
-        if mapper.trainer is not None:
-            files["field"] = f"field.g{generation:06d}.pt"
-            atomic_write_bytes(root / files["field"], torch_bytes(_trainer_state(mapper.trainer)))
-        instances = mapper.instances()
-        state = {
-            "frames_added": int(mapper.frames_added),
-            "semantic_frames": int(mapper.semantic_frames),
-            "totals": {k: float(v) for k, v in mapper.totals.items()},
-        }
+    state = mapper.state_dict()
+    blobs = {"map": bytes(state["map"])}
+    if state["trainer"] is not None:
+        blobs["field"] = torch_bytes(state["trainer"])
+    files = {key: _file_name(key, generation) for key in blobs}
+    for key, data in blobs.items():
+        atomic_write_bytes(root / files[key], data)
     config = mapper.config.to_dict()
     atomic_write_json(root / "config.json", config)
-    atomic_write_json(root / "instances.json", instances)
+    atomic_write_json(root / "instances.json", mapper.instances())
     stats_lines = _write_stats(root, previous.stats_lines if previous else 0, new_stats or [])
     manifest = {
         "format": RUN_FORMAT,
@@ -166,13 +209,14 @@ def save_mapper(
         "o2vmap_version": o2vmap.__version__,
         "generation": generation,
         "files": files,
-        "sha256": {key: sha256_file(root / name) for key, name in files.items()},
+        "sha256": {key: hashlib.sha256(data).hexdigest() for key, data in blobs.items()},
         "stats_lines": stats_lines,
-        "state": state,
+        "state": {k: state[k] for k in ("frames_added", "semantic_frames", "totals")},
         "summary": _json_safe(mapper.summary()),
         "config": config,
         "run": run if run is not None else (previous.run if previous else {}),
     }
+    _check_manifest(manifest, root)  # what is written loads
     atomic_write_json(root / MANIFEST, manifest)
     keep = set(files.values())
     for path in list(root.glob("map.g*.o2vmap")) + list(root.glob("field.g*.pt")):
@@ -188,7 +232,7 @@ def load_mapper(
     embedder: Any = None,
     classes: dict[int, str] | None = None,
 ) -> tuple[Mapper, RunInfo]:
-    """Load a mapper saved by :func:`save_mapper`.
+    """Load a mapper saved by :func:`save_mapper` (:meth:`~o2vmap.mapper.Mapper.from_state` of its files).
 
     Args:
         run_dir: The run folder.
@@ -200,57 +244,209 @@ def load_mapper(
         ``(mapper, info)``.
 
     Raises:
-        RunFolderError: A missing, truncated, corrupt or other-version file (the message names it).
+        RunFolderError: A malformed manifest, or a missing, truncated, corrupt or other-version file (the message
+            names it).
     """
+    import io
+
     import torch
 
-    from o2vmap import _core
     from o2vmap.config import MapperConfig
-    from o2vmap.mapper import Mapper
+    from o2vmap.mapper import Mapper, MapperStateError
 
     info = read_run_info(run_dir)
     root, manifest = info.path, info.manifest
     files, digests = manifest["files"], manifest["sha256"]
-    for key, name in files.items():
-        path = root / name
-        if not path.is_file():
-            raise RunFolderError(f"{path}: missing ({key} file named by {MANIFEST})")
-        if key in digests and sha256_file(path) != digests[key]:
-            raise RunFolderError(f"{path}: checksum mismatch (the {key} file is truncated or corrupted)")
     try:
         config = MapperConfig.from_dict(manifest["config"])
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:
         raise RunFolderError(f"{root / MANIFEST}: config: {exc}") from exc
-    try:
-        voxel_map = _core.VoxelMap.load(str(root / files["map"]))
-    except (_core.O2vFormatError, ValueError, OSError) as exc:
-        raise RunFolderError(f"{root / files['map']}: cannot load the map: {exc}") from exc
+    if config.field.enabled != ("field" in files):
+        has = "names a field file" if "field" in files else "names no field file"
+        raise RunFolderError(f"{root / MANIFEST}: files: config.field.enabled is {config.field.enabled} but it {has}")
+    data = {key: _read_checked(root, key, name, digests.get(key)) for key, name in files.items()}
+    trainer_state = None
+    if "field" in data:
+        try:
+            trainer_state = torch.load(io.BytesIO(data["field"]), map_location=config.field.device, weights_only=True)
+        except Exception as exc:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
+            raise RunFolderError(f"{root / files['field']}: cannot load the field: {exc}") from exc
     if classes is None:
         classes = {int(k): str(v) for k, v in info.run.get("classes", {}).items()}
-    mapper = Mapper(config, segmenter=segmenter, embedder=embedder, classes=classes)
-    dim = int(voxel_map.config.get("feature_dim", mapper.embedder.dim))
-    if dim != int(mapper.embedder.dim):
-        raise RunFolderError(
-            f"{root / files['map']}: feature_dim {dim} differs from the embedder's {mapper.embedder.dim}"
-        )
-    mapper.map = voxel_map
-    mapper.trainer = None
-    if config.field.enabled:
-        if "field" not in files:
-            raise RunFolderError(f"{root / MANIFEST}: the config enables the field but no field file is saved")
-        from o2vmap.field.trainer import FieldTrainer
-
-        mapper.trainer = FieldTrainer(voxel_map, config.field)
-        try:
-            state = torch.load(root / files["field"], map_location=config.field.device, weights_only=True)
-            _load_trainer_state(mapper.trainer, state)
-        except (RuntimeError, KeyError, ValueError, OSError) as exc:
-            raise RunFolderError(f"{root / files['field']}: cannot load the field: {exc}") from exc
-    st = manifest["state"]
-    mapper.frames_added = int(st["frames_added"])
-    mapper.semantic_frames = int(st.get("semantic_frames", 0))
-    mapper.totals = {k: float(v) for k, v in st.get("totals", {}).items()}
+    state = {"map": data["map"], "trainer": trainer_state, **manifest["state"]}
+    try:
+        mapper = Mapper.from_state(config, state, segmenter=segmenter, embedder=embedder, classes=classes)
+    except MapperStateError as exc:
+        if exc.key in ("map", "trainer"):
+            what, name = ("map", files["map"]) if exc.key == "map" else ("field", files["field"])
+            raise RunFolderError(f"{root / name}: cannot load the {what}: {exc}") from exc
+        raise RunFolderError(f"{root / MANIFEST}: {exc}") from exc
     return mapper, info
+
+
+def _file_name(key: str, generation: int) -> str:
+    """The name of a generation's ``map`` or ``field`` file."""
+    return {"map": f"map.g{generation:06d}.o2vmap", "field": f"field.g{generation:06d}.pt"}[key]
+
+
+def _read_checked(root: Path, key: str, name: str, digest: str | None) -> bytes:
+    """The bytes of a file the manifest names (its name already checked), with its SHA-256 checked."""
+    path = root / name
+    if not path.is_file():
+        raise RunFolderError(f"{path}: missing ({key} file named by {MANIFEST})")
+    if path.resolve().parent != root.resolve():
+        raise RunFolderError(f"{path}: links outside the run folder ({key} file named by {MANIFEST})")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RunFolderError(f"{path}: cannot read the {key} file ({exc})") from exc
+    if digest is not None and hashlib.sha256(data).hexdigest() != digest:
+        raise RunFolderError(f"{path}: checksum mismatch (the {key} file is truncated or corrupted)")
+    return data
+
+
+# ---------------------------------------------------------------------------------------------- manifest checks
+
+
+def _check_manifest(manifest: Any, root: Path) -> RunInfo:
+    """Check every field of a manifest; the :class:`RunInfo` it describes."""
+    where = root / MANIFEST
+    if not isinstance(manifest, dict) or manifest.get("format") != RUN_FORMAT:
+        raise RunFolderError(f"{where}: not an o2vmap run manifest (format != {RUN_FORMAT!r})")
+    version = manifest.get("version")
+    if version != RUN_FORMAT_VERSION or isinstance(version, bool):
+        raise RunFolderError(
+            f"{where}: run format version {version!r}, this o2vmap reads version {RUN_FORMAT_VERSION} "
+            f"(written by o2vmap {manifest.get('o2vmap_version', '?')})"
+        )
+    for key in ("generation", "files", "sha256", "state", "config"):
+        if key not in manifest:
+            raise RunFolderError(f"{where}: missing key {key!r}")
+    if "o2vmap_version" in manifest and not isinstance(manifest["o2vmap_version"], str):
+        raise _wrong(where, "o2vmap_version", "a string", manifest["o2vmap_version"])
+    generation = _integer(manifest, "generation", where, "generation", minimum=1)
+    files = _check_files(manifest["files"], generation, where)
+    digests = manifest["sha256"]
+    if not isinstance(digests, dict):
+        raise _wrong(where, "sha256", "an object", digests)
+    for key, digest in digests.items():
+        if key not in files:
+            raise _wrong(where, f"sha256.{key}", f"a key of files ({', '.join(files)})", digest)
+        if not isinstance(digest, str) or re.fullmatch(r"[0-9a-f]{64}", digest) is None:
+            raise _wrong(where, f"sha256.{key}", "64 lowercase hex digits", digest)
+    stats_lines = _integer(manifest, "stats_lines", where, "stats_lines", minimum=0, default=0)
+    state = manifest["state"]
+    if not isinstance(state, dict):
+        raise _wrong(where, "state", "an object", state)
+    frames_added = _integer(state, "frames_added", where, "state.frames_added", minimum=0)
+    semantic = _integer(state, "semantic_frames", where, "state.semantic_frames", minimum=0, default=0)
+    if semantic > frames_added:
+        raise _wrong(where, "state.semantic_frames", f"at most state.frames_added ({frames_added})", semantic)
+    totals = state.get("totals", {})
+    if not isinstance(totals, dict) or not all(isinstance(k, str) and _is_finite(v) for k, v in totals.items()):
+        raise _wrong(where, "state.totals", "an object of finite numbers (seconds per stage)", totals)
+    if not isinstance(manifest["config"], dict):
+        raise _wrong(where, "config", "an object", manifest["config"])
+    if "summary" in manifest and not isinstance(manifest["summary"], dict):
+        raise _wrong(where, "summary", "an object", manifest["summary"])
+    run = manifest.get("run", {})
+    _check_run(run, where)
+    return RunInfo(
+        path=root,
+        generation=generation,
+        frames_added=frames_added,
+        stats_lines=stats_lines,
+        run=dict(run),
+        manifest=manifest,
+    )
+
+
+def _check_files(files: Any, generation: int, where: Path) -> dict[str, str]:
+    """``files``: ``map`` (and ``field``) named as plain names of their pattern, of this generation."""
+    if not isinstance(files, dict):
+        raise _wrong(where, "files", "an object", files)
+    if "map" not in files:
+        raise RunFolderError(f"{where}: files.map: missing")
+    for key, name in files.items():
+        if key not in FILE_PATTERNS:
+            raise RunFolderError(f"{where}: files.{key}: unknown file key (known: {', '.join(FILE_PATTERNS)})")
+        if not isinstance(name, str):
+            raise _wrong(where, f"files.{key}", "a file name", name)
+        if name in ("", ".", "..") or "/" in name or "\\" in name or "\0" in name or os.path.isabs(name):
+            raise RunFolderError(
+                f"{where}: files.{key}: {_short(name)} is not a plain file name inside the run folder (no paths)"
+            )
+        match = FILE_PATTERNS[key].fullmatch(name)
+        if match is None or int(match.group(1)) != generation:
+            expected = f"{_file_name(key, generation)!r} (generation {generation})"
+            raise _wrong(where, f"files.{key}", expected, name)
+    return files
+
+
+def _check_run(run: Any, where: Path) -> None:
+    """The keys of the run info that o2vmap reads: ``dataset``, ``classes``, ``intrinsics``, ``position``, ``total``."""
+    if not isinstance(run, dict):
+        raise _wrong(where, "run", "an object", run)
+    dataset = run.get("dataset")
+    if dataset is not None:
+        if not isinstance(dataset, dict) or not isinstance(dataset.get("path"), str):
+            raise _wrong(where, "run.dataset", "null or an object with a 'path' string", dataset)
+        for key in ("format", "frames"):
+            if dataset.get(key) is not None and not isinstance(dataset[key], str):
+                raise _wrong(where, f"run.dataset.{key}", "a string or null", dataset[key])
+        try:
+            parse_frames(dataset.get("frames"))
+        except ValueError as exc:
+            raise RunFolderError(f"{where}: run.dataset.frames: {exc}") from exc
+    classes = run.get("classes", {})
+    if not isinstance(classes, dict) or not all(
+        isinstance(k, str) and re.fullmatch(r"-?\d+", k) and isinstance(v, str) for k, v in classes.items()
+    ):
+        raise _wrong(where, "run.classes", "an object of instance id -> class name", classes)
+    intrinsics = run.get("intrinsics")
+    if intrinsics is not None:
+        ok = isinstance(intrinsics, dict) and all(_is_finite(intrinsics.get(k)) for k in ("fx", "fy", "cx", "cy"))
+        ok = ok and all(
+            isinstance(intrinsics.get(k), int) and not isinstance(intrinsics[k], bool) for k in ("width", "height")
+        )
+        if not ok or min(intrinsics["width"], intrinsics["height"], intrinsics["fx"], intrinsics["fy"]) <= 0:
+            raise _wrong(
+                where, "run.intrinsics", "width, height (integers > 0), fx, fy (> 0), cx, cy (finite)", intrinsics
+            )
+    position = _integer(run, "position", where, "run.position", minimum=0, default=None)
+    total = _integer(run, "total", where, "run.total", minimum=0, default=None)
+    if position is not None and total is not None and position > total:
+        raise _wrong(where, "run.position", f"at most run.total ({total})", position)
+
+
+def _integer(obj: dict[str, Any], key: str, where: Path, name: str, *, minimum: int, default: Any = ...) -> Any:
+    """``obj[key]`` as an int >= ``minimum`` (``default`` when absent and given); RunFolderError naming ``name``."""
+    if key not in obj:
+        if default is ...:
+            raise RunFolderError(f"{where}: {name}: missing")
+        return default
+    value = obj[key]
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise _wrong(where, name, f"an integer >= {minimum}", value)
+    return value
+
+
+def _wrong(where: Path, name: str, what: str, value: Any) -> RunFolderError:
+    """``WHERE: NAME: expected WHAT, got VALUE``."""
+    return RunFolderError(f"{where}: {name}: expected {what}, got {_short(value)}")
+
+
+def _is_finite(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr`` of a value, cut to ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# ---------------------------------------------------------------------------------------------- writing helpers
 
 
 def _write_stats(root: Path, valid: int, new: list[dict[str, Any]]) -> int:
@@ -264,11 +460,9 @@ def _write_stats(root: Path, valid: int, new: list[dict[str, Any]]) -> int:
 
 def _json_safe(value: Any) -> Any:
     """Numbers, strings, lists and dicts only (numpy scalars and arrays converted; NaN kept as None)."""
-    import math
-
     import numpy as np
 
-    if isinstance(value, dict):
+    if isinstance(value, Mapping):
         return {str(k): _json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_json_safe(v) for v in value]
@@ -280,64 +474,3 @@ def _json_safe(value: Any) -> Any:
         value = float(value)
         return None if not math.isfinite(value) else value
     return value
-
-
-def _trainer_state(trainer: Any) -> dict[str, Any]:
-    import torch
-
-    return {
-        "field": trainer.field.state_dict(),
-        "optimizer": trainer.optimizer.state_dict(),
-        "table_optimizer": None if trainer.table_optimizer is None else trainer.table_optimizer.state_dict(),
-        "grid_optimizer": None if trainer.grid_optimizer is None else trainer.grid_optimizer.state_dict(),
-        "table_capacity": int(trainer.field.tables.capacity),
-        "frames_seen": int(trainer.frames_seen),
-        "total_iterations": int(trainer.total_iterations),
-        "color_sum": [float(x) for x in trainer.color_sum],
-        "color_count": int(trainer.color_count),
-        "keyframes": [
-            {
-                **{
-                    name: torch.from_numpy(getattr(kf, name).copy()) for name in ("pose", "K", "u", "v", "depth", "rgb")
-                },
-                "measured": -1 if kf.measured is None else int(kf.measured),
-            }
-            for kf in trainer.keyframes
-        ],
-    }
-
-
-def _load_trainer_state(trainer: Any, state: dict[str, Any]) -> None:
-    capacity = int(state["table_capacity"])
-    trainer.field.tables.grow(capacity, trainer.optimizer)
-    if trainer.field.tables.capacity != capacity:
-        raise ValueError(f"table capacity {trainer.field.tables.capacity} != saved {capacity} (config differs?)")
-    trainer.field.load_state_dict(state["field"])
-    trainer.optimizer.load_state_dict(state["optimizer"])
-    saved_rows = state.get("table_optimizer")
-    if (saved_rows is None) != (trainer.table_optimizer is None):
-        raise ValueError("field state: the saved table optimiser does not match optim.row_adam of the config")
-    if saved_rows is not None:
-        trainer.table_optimizer.load_state_dict(saved_rows)
-    saved_grid = state.get("grid_optimizer")
-    if (saved_grid is None) != (trainer.grid_optimizer is None):
-        raise ValueError("field state: the saved color grid optimiser does not match color_grid.levels of the config")
-    if saved_grid is not None:
-        trainer.grid_optimizer.load_state_dict(saved_grid)
-    trainer.frames_seen = int(state["frames_seen"])
-    trainer.total_iterations = int(state["total_iterations"])
-    # runs saved before the background color existed have no sums: the trainer then renders gray 0.5
-    import numpy as np
-
-    trainer.color_sum = np.asarray(state.get("color_sum", [0.0, 0.0, 0.0]), np.float64)
-    trainer.color_count = int(state.get("color_count", 0))
-    trainer.keyframes = [_keyframe(kf) for kf in state["keyframes"]]
-
-
-def _keyframe(saved: dict[str, Any]) -> Any:
-    """A trainer keyframe from its saved tensors (runs saved before hole rays have no ``measured``)."""
-    from o2vmap.field.trainer import _Keyframe
-
-    arrays = {k: v.numpy() for k, v in saved.items() if k != "measured"}
-    measured = int(saved.get("measured", -1))
-    return _Keyframe(**arrays, measured=None if measured < 0 else measured)

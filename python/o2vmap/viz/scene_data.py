@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from o2vmap.commands.common import run_poses
+from o2vmap.io.run_access import run_poses
 from o2vmap.io.ply import colormap
 
 # the 12 edges of a box as pairs of corner indices; corner k takes the upper bound on axis j where bit j of k is set
@@ -208,7 +208,7 @@ def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -
     """Gather what the viewer draws from a loaded run.
 
     Args:
-        mapper: A :class:`o2vmap.mapper.Mapper` (e.g. from :func:`o2vmap.commands.common.load_run_for_queries`).
+        mapper: A :class:`o2vmap.mapper.Mapper` (e.g. from :func:`o2vmap.io.run_access.load_run_for_queries`).
         info: Its :class:`~o2vmap.io.run_folder.RunInfo` (camera trajectory and intrinsics); None for none.
         with_mesh: Extract the field's mesh (marching cubes) when the run has a field.
 
