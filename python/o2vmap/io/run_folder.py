@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -260,7 +261,7 @@ def load_mapper(
     try:
         config = MapperConfig.from_dict(manifest["config"])
     except (TypeError, ValueError, AttributeError, KeyError) as exc:
-        raise RunFolderError(f"{root / MANIFEST}: config: {exc}") from exc
+        raise RunFolderError(f"{root / MANIFEST}: config: {_first_line(exc)}") from exc
     if config.field.enabled != ("field" in files):
         has = "names a field file" if "field" in files else "names no field file"
         raise RunFolderError(f"{root / MANIFEST}: files: config.field.enabled is {config.field.enabled} but it {has}")
@@ -270,7 +271,10 @@ def load_mapper(
         try:
             trainer_state = torch.load(io.BytesIO(data["field"]), map_location=config.field.device, weights_only=True)
         except Exception as exc:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
-            raise RunFolderError(f"{root / files['field']}: cannot load the field: {exc}") from exc
+            reason = _first_line(exc)
+            if isinstance(exc, pickle.UnpicklingError):
+                reason = "corrupt, or not a saved field state (the weights-only unpickler refused it)"
+            raise RunFolderError(f"{root / files['field']}: cannot load the field: {reason}") from exc
     if classes is None:
         classes = {int(k): str(v) for k, v in info.run.get("classes", {}).items()}
     state = {"map": data["map"], "trainer": trainer_state, **manifest["state"]}
@@ -279,8 +283,10 @@ def load_mapper(
     except MapperStateError as exc:
         if exc.key in ("map", "trainer"):
             what, name = ("map", files["map"]) if exc.key == "map" else ("field", files["field"])
-            raise RunFolderError(f"{root / name}: cannot load the {what}: {exc}") from exc
-        raise RunFolderError(f"{root / MANIFEST}: {exc}") from exc
+            raise RunFolderError(f"{root / name}: cannot load the {what}: {_first_line(exc)}") from exc
+        raise RunFolderError(f"{root / MANIFEST}: {_first_line(exc)}") from exc
+    except (TypeError, ValueError) as exc:  # the saved config does not build a mapper (e.g. an unknown backend)
+        raise RunFolderError(f"{root / MANIFEST}: config: {_first_line(exc)}") from exc
     return mapper, info
 
 
@@ -438,6 +444,13 @@ def _wrong(where: Path, name: str, what: str, value: Any) -> RunFolderError:
 
 def _is_finite(value: Any) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _first_line(exc: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's message, cut to ``limit`` characters (torch's run on for pages)."""
+    lines = str(exc).strip().splitlines()
+    text = lines[0] if lines else type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _short(value: Any, limit: int = 80) -> str:
