@@ -148,8 +148,8 @@ def test_export_mesh_points_instances(run_dir: Path, tmp_path: Path, scene: Path
 
 
 def test_leaf_instances_in_chunks_match_the_dense_answer(run_dir: Path) -> None:
-    from o2vmap.io.run_access import load_run_for_queries
     from o2vmap.commands.export import leaf_instances
+    from o2vmap.io.run_access import load_run_for_queries
 
     mapper, _ = load_run_for_queries(run_dir)
     snap = mapper.leaf_snapshot()
@@ -326,3 +326,55 @@ def test_config_file_and_overrides(tmp_path: Path) -> None:
         build_config(None, bad)
     with pytest.raises(ValueError, match="ablation"):
         build_config(None, None, ["ablation=nope"])
+
+
+@pytest.mark.parametrize("fault", ["truncated color", "depth of another size"])
+def test_a_dataset_error_saves_the_frames_before_it(
+    fault: str, scene: Path, run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    broken = tmp_path / "scene"
+    shutil.copytree(scene, broken)
+    if fault == "truncated color":
+        bad = broken / "rgb" / "000005.png"
+        bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    else:
+        bad = broken / "depth" / "000005.png"
+        cv2.imwrite(str(bad), np.zeros((HEIGHT // 2, WIDTH // 2), np.uint16))
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert cli.main(_map_args(broken, out, "--save-every", "0")) == 1
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("o2vmap: error:")]
+    assert len(errors) == 1 and str(bad) in errors[0] and "Traceback" not in err, err
+    # the five frames before the bad one were saved (with --save-every 0 nothing else would have been)
+    info = read_run_info(out)
+    assert info.frames_added == 5 and info.run["position"] == 5
+    assert [s["frame"] for s in read_stats(out)] == list(range(5))
+    assert "could not save" not in (out / "log.txt").read_text()
+    # once the file is repaired, --resume maps the rest: the same map as the uninterrupted run
+    shutil.copy(scene / bad.relative_to(broken), bad)
+    assert cli.main(["map", str(broken), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert read_run_info(out).frames_added == FRAMES
+    assert json.loads((out / "instances.json").read_text()) == json.loads((run_dir / "instances.json").read_text())
+
+
+def test_a_save_past_the_file_size_limit_names_the_file(scene: Path, tmp_path: Path) -> None:
+    """As on a full disk: the map file cannot be written ("File too large"); one error line names it, exit 1."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    code = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (32768, 32768))\n"
+        "from o2vmap import cli\n"
+        f"sys.exit(cli.main({_map_args(scene, out)!r}))\n"
+    )
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(sys.path)}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    errors = [line for line in done.stderr.splitlines() if line.startswith("o2vmap: error:")]
+    assert done.returncode == 1 and len(errors) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert "File too large" in errors[0] and f"{out}/map.g000001.o2vmap" in errors[0], errors
+    assert not list(out.glob(".*.tmp")) and not (out / "manifest.json").exists()

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from o2vmap.io.run_access import run_poses
 from o2vmap.io.ply import colormap
+from o2vmap.io.run_access import run_poses
 
 # the 12 edges of a box as pairs of corner indices; corner k takes the upper bound on axis j where bit j of k is set
 _EDGES = np.array(
