@@ -176,6 +176,8 @@ def test_trainer_refuses_states_that_do_not_fit() -> None:
         ("no grid optimiser", lambda s: s.update(grid_optimizer=None), "color grid"),
         ("no row optimiser", lambda s: s.update(table_optimizer=None), "optim.row_adam"),
         ("capacity", lambda s: s.update(table_capacity=3), "'table_capacity'"),
+        ("capacity off the doubling", lambda s: s.update(table_capacity=s["table_capacity"] + 1), "'table_capacity'"),
+        ("extra tensor", lambda s: s["field"].update({"extra": torch.zeros(1)}), "extra \\['extra'\\]"),
         ("parameter shape", lambda s: s["field"].update({"tables.geometry": torch.zeros(2, 2)}), "does not fit"),
     ]
     for case, mutate, message in rows:
@@ -184,7 +186,9 @@ def test_trainer_refuses_states_that_do_not_fit() -> None:
         fresh = FieldTrainer(_core.VoxelMap.from_bytes(trainer.voxel_map.to_bytes()), trainer.config)
         with pytest.raises(ValueError, match=message):
             fresh.load_state_dict(state)
-        assert fresh.frames_seen == 0 and not fresh.keyframes, case  # refused before anything changed
+        # refused before anything changed
+        assert fresh.frames_seen == 0 and not fresh.keyframes, case
+        assert fresh.field.tables.capacity == trainer.config.tables.initial_capacity, case
     with pytest.raises(ValueError, match="expected a dict"):
         trainer.load_state_dict([good])  # type: ignore[arg-type]
 

@@ -263,8 +263,8 @@ class FieldTrainer:
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same config; the voxel map must be the saved one).
 
-        The tables grow to the saved capacity first; everything kept is copied, so one state can be loaded into
-        several trainers. States saved before the background color or hole rays existed load with gray 0.5 and
+        Everything is checked (keys, types, shapes) before the trainer changes; then the tables grow to the saved
+        capacity and the state is copied in, so one state can be loaded into several trainers. States saved before the background color or hole rays existed load with gray 0.5 and
         all keyframe pixels measured.
 
         Args:
@@ -295,12 +295,16 @@ class FieldTrainer:
             if (state.get(key) is None) != (used is None):
                 raise ValueError(f"field state: {key!r}: the saved {what} of the config")
         keyframes = [_keyframe(saved, i) for i, saved in enumerate(_state_list(state, "keyframes"))]
-        self.field.tables.grow(capacity, self.optimizer)
-        if self.field.tables.capacity != capacity:
+        reach = self.field.tables.capacity  # the tables grow by doubling: the saved capacity must be on the way
+        while reach < capacity:
+            reach *= 2
+        if reach != capacity:
             raise ValueError(
-                f"field state: 'table_capacity': {capacity} saved, the config's tables grow to "
-                f"{self.field.tables.capacity} (tables.initial_capacity differs?)"
+                f"field state: 'table_capacity': {capacity} saved, the config's tables grow to {reach} "
+                "(tables.initial_capacity differs?)"
             )
+        self._check_field_state(state["field"], capacity)
+        self.field.tables.grow(capacity, self.optimizer)
         try:
             self.field.load_state_dict(state["field"])
             self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
@@ -315,6 +319,25 @@ class FieldTrainer:
         self.color_sum = color_sum
         self.color_count = color_count
         self.keyframes = keyframes
+
+    def _check_field_state(self, saved: Any, capacity: int) -> None:
+        """The saved module state has this field's tensors, of its shapes once the tables hold ``capacity`` rows."""
+        if not isinstance(saved, Mapping):
+            raise ValueError(f"field state: 'field': expected a dict of tensors, got {type(saved).__name__}")
+        own = self.field.state_dict()
+        if set(saved) != set(own):
+            missing, extra = sorted(set(own) - set(saved)), sorted(set(saved) - set(own))
+            raise ValueError(
+                f"field state: 'field': does not fit this field's config (missing {missing}, extra {extra})"
+            )
+        for name, tensor in own.items():
+            shape = (
+                (capacity, *tensor.shape[1:]) if name in ("tables.geometry", "tables.color") else tuple(tensor.shape)
+            )
+            value = saved[name]
+            if not isinstance(value, torch.Tensor) or tuple(value.shape) != tuple(shape):
+                got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+                raise ValueError(f"field state: 'field': {name!r} does not fit this field's config: {got} != {shape}")
 
     # ---- internals ----
 
