@@ -357,10 +357,15 @@ def test_mapper_imports_nothing_from_io() -> None:
 
 
 def test_nothing_below_the_commands_imports_them() -> None:
+    from o2vmap.cli import _COMMANDS
+
+    # the subcommand modules the CLI registers are its top layer wherever they live (e.g. o2vmap.demo)
+    entry_points = {module for _, module, _ in _COMMANDS}
     offenders = {}
     for path in PACKAGE.rglob("*.py"):
         relative = path.relative_to(PACKAGE)
-        if relative.parts[0] == "commands" or relative == Path("cli.py"):
+        module = ".".join(("o2vmap", *relative.with_suffix("").parts))
+        if relative.parts[0] == "commands" or relative == Path("cli.py") or module in entry_points:
             continue
         bad = {n for n in _imports(path) if n.startswith(("o2vmap.commands", "o2vmap.cli"))}
         if bad:
