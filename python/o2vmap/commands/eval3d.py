@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from o2vmap.commands.common import load_run_for_queries
+from o2vmap.io.run_access import load_run_for_queries
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
