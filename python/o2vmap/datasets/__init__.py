@@ -1,7 +1,7 @@
 """Dataset readers, writers and the built-in simulator; every format is read once, at the edge.
 
-``load(path)`` opens any supported folder (format detected from its contents) as a lazy :class:`Dataset` of
-:class:`Frame` objects. The simulator lives in :mod:`o2vmap.datasets.sim` (needs the ``sim`` extra: pybullet).
+``load(path)`` opens any supported folder or ROS bag (format detected from its contents) as a lazy
+:class:`Dataset` of :class:`Frame` objects. ROS bags need the ``ros`` extra (``rosbags``). The simulator lives in :mod:`o2vmap.datasets.sim` (needs the ``sim`` extra: pybullet).
 """
 
 from __future__ import annotations
@@ -11,8 +11,10 @@ from o2vmap.datasets.detect import FORMATS, detect_format, load
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.frame import Frame
 from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.datasets.nerfstudio import NerfstudioWriter, read_nerfstudio, write_nerfstudio
 from o2vmap.datasets.o2v import O2VWriter, read_o2v, write_o2v
 from o2vmap.datasets.replica import read_replica
+from o2vmap.datasets.rosbag import RosbagDataset, read_rosbag
 from o2vmap.datasets.scannet import read_scannet
 from o2vmap.datasets.sevenscenes import read_sevenscenes
 from o2vmap.datasets.tum import read_tum
@@ -25,14 +27,19 @@ __all__ = [
     "FrameRecord",
     "GroundTruth",
     "Intrinsics",
+    "NerfstudioWriter",
     "O2VWriter",
+    "RosbagDataset",
     "Skipped",
     "detect_format",
     "load",
+    "read_nerfstudio",
     "read_o2v",
     "read_replica",
+    "read_rosbag",
     "read_scannet",
     "read_sevenscenes",
     "read_tum",
+    "write_nerfstudio",
     "write_o2v",
 ]

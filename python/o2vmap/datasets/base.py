@@ -142,7 +142,7 @@ class Dataset(Sequence[Frame]):
     def __getitem__(self, item: int | slice) -> Frame | Dataset:
         """A frame by position, or a sliced view of the dataset."""
         if isinstance(item, slice):
-            view = object.__new__(Dataset)
+            view = object.__new__(type(self))
             view.__dict__.update(self.__dict__)
             view._records = self._records[item]
             view.skipped = list(self.skipped)
