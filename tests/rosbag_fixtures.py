@@ -320,7 +320,9 @@ def write_bag(path: Path, frames: Sequence[Any], spec: BagSpec) -> Path:
             depth_msg = m.compressed(td, dname, data, f"{original}; compressedDepth png")
         queue.append((td + spec.depth_delay, depth_topic, depth_msg, depth_type))
         if spec.camera_info and "depth_info" in names:
-            info = m.camera_info(td, dname, dframe_src.intrinsics)
+            # depth aligned to color has the color camera's model (its pixel grid); a depth camera its own
+            model, d = spec.distortion if spec.distortion and spec.depth_frames is None else ("plumb_bob", None)
+            info = m.camera_info(td, dname, dframe_src.intrinsics, model, d)
             queue.append((td + spec.depth_delay, names["depth_info"], info, "sensor_msgs/msg/CameraInfo"))
         if spec.distractors:
             gray = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY)

@@ -2,8 +2,8 @@
 
 Each depth pixel ``(u, v)`` with depth ``z`` is a point ``z K_d^-1 (u, v, 1)`` of the depth camera; the rigid
 transform ``T_color_depth`` moves it into the color camera, whose ``K_c`` projects it. A depth pixel covers a small
-square; its two opposite corners, projected at the same depth, bound the color pixels it lands on (as librealsense's
-``align`` does), so a depth camera of lower resolution than the color camera leaves no one-pixel holes. Where several
+square; its four corners, projected at the same depth, bound the color pixels it lands on (librealsense's
+``align`` projects two of them), so a depth camera of lower resolution than the color camera leaves no one-pixel holes. Where several
 points land on one color pixel the nearest wins (a z-buffer), so a foreground edge hides what is behind it. The
 result is the depth along the color camera's optical axis, in metres, 0 where no point landed.
 
@@ -72,15 +72,15 @@ def register_depth(
         y = (v + dv - kd.cy) / kd.fy * z
         return _project(x, y, z, m, color_intrinsics)
 
-    cx0, cy0, z0 = corner(-0.5, -0.5)
-    cx1, cy1, z1 = corner(0.5, 0.5)
+    corners = [corner(du, dv) for du, dv in ((-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5))]
     ccx, ccy, zc = corner(0.0, 0.0)
-    ok = (z0 > 1e-6) & (z1 > 1e-6) & (zc > 1e-6)
-    # color pixels whose centre lies inside the projected footprint; at least the pixel under the centre
-    j0 = np.ceil(np.minimum(cx0, cx1))
-    j1 = np.floor(np.maximum(cx0, cx1))
-    i0 = np.ceil(np.minimum(cy0, cy1))
-    i1 = np.floor(np.maximum(cy0, cy1))
+    ok = (zc > 1e-6) & np.all([c[2] > 1e-6 for c in corners], axis=0)
+    # color pixels whose centre lies inside the bounding box of the projected corners; at least the pixel under
+    # the centre
+    j0 = np.ceil(np.min([c[0] for c in corners], axis=0))
+    j1 = np.floor(np.max([c[0] for c in corners], axis=0))
+    i0 = np.ceil(np.min([c[1] for c in corners], axis=0))
+    i1 = np.floor(np.max([c[1] for c in corners], axis=0))
     empty_x, empty_y = j1 < j0, i1 < i0
     j0 = np.where(empty_x, np.rint(ccx), j0)
     j1 = np.where(empty_x, np.rint(ccx), j1)
