@@ -58,9 +58,9 @@ def open_run_dataset(info: Any) -> Any:
     if not ds:
         raise ValueError(f"{info.path}: the run records no dataset (use --pose FILE)")
     path = Path(ds["path"])
-    if not path.is_dir():
+    if not path.exists():
         raise ValueError(f"{info.path}: its dataset {path} is gone (use --pose FILE)")
-    return load(path, format=ds.get("format"))
+    return load(path, format=ds.get("format"), **(ds.get("options") or {}))
 
 
 def run_poses(info: Any) -> tuple[np.ndarray, np.ndarray]:

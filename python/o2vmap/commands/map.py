@@ -24,7 +24,11 @@ from o2vmap.commands.common import parse_frames
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``o2vmap map``."""
-    parser.add_argument("dataset", type=Path, help="dataset folder (o2v, Replica, ScanNet, TUM, 7-Scenes)")
+    parser.add_argument(
+        "dataset",
+        type=Path,
+        help="dataset folder (o2v, Replica, ScanNet, TUM, 7-Scenes, nerfstudio) or ROS bag (.bag, ROS 2 folder, .mcap)",
+    )
     parser.add_argument("--format", default=None, help="dataset format (default: detected from the folder)")
     parser.add_argument(
         "--preset", default="cpu", choices=("cpu", "paper", "default"), help="config preset (default cpu)"
@@ -57,6 +61,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rerun-every", type=int, default=5, metavar="N", help="log the map to rerun every N frames (default 5)"
     )
+    bag = parser.add_argument_group("ROS bags (detected when unambiguous; see o2vmap.datasets.rosbag)")
+    for option, what in _BAG_OPTIONS:
+        bag.add_argument(f"--{option}", default=None, metavar="NAME", help=what)
+    bag.add_argument(
+        "--sync-tolerance",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="largest color-depth stamp difference of a frame (default 0.02)",
+    )
+
+
+_BAG_OPTIONS = (
+    ("color-topic", "color image topic (sensor_msgs/Image or CompressedImage)"),
+    ("depth-topic", "depth image topic (16UC1, 32FC1 or compressedDepth)"),
+    ("camera-info-topic", "the color camera's sensor_msgs/CameraInfo topic"),
+    ("depth-camera-info-topic", "the depth camera's CameraInfo (only for depth not registered to color)"),
+    ("pose-topic", "PoseStamped / PoseWithCovarianceStamped / TransformStamped / Odometry topic instead of /tf"),
+    ("world-frame", "TF frame the poses are expressed in (default: the root of the camera's TF tree)"),
+    ("camera-frame", "the color camera's optical TF frame (default: the color images' frame_id)"),
+)
+
+
+def dataset_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The reader options given on the command line (ROS bag topics and frames), by ``load()`` keyword."""
+    names = [option.replace("-", "_") for option, _ in _BAG_OPTIONS] + ["sync_tolerance"]
+    return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
 
 
 class _Progress:
@@ -107,8 +138,9 @@ def run(args: argparse.Namespace) -> int:
     if args.save_every < 0:
         raise ValueError(f"--save-every: expected >= 0, got {args.save_every}")
     out: Path = args.out
-    if not Path(args.dataset).is_dir():
-        raise FileNotFoundError(f"DATASET: folder not found: {args.dataset}")
+    if not Path(args.dataset).exists():
+        raise FileNotFoundError(f"DATASET: folder or bag not found: {args.dataset}")
+    options = dataset_options(args)
     if args.resume:
         info = read_run_info(out)
         if args.config is not None or args.overrides:
@@ -118,7 +150,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--resume: {out} was mapped from {saved.get('path')}, not {args.dataset}")
         if args.frames is not None and args.frames != saved.get("frames"):
             raise ValueError(f"--frames: the run used {saved.get('frames')!r}; resume it with the same selection")
+        if options and options != saved.get("options", {}):
+            raise ValueError(f"--resume: the run read its dataset with {saved.get('options', {})}; drop the options")
         frames_text, fmt = saved.get("frames"), saved.get("format")
+        options = dict(saved.get("options", {}))
     else:
         if (out / MANIFEST).exists():
             raise ValueError(f"--out: {out} already holds a run; pass --resume to continue it or choose another folder")
@@ -135,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         with run_log(out) as log:
+            args.dataset_options = options
             return _map(args, out, (selection, frames_text, fmt), config, log, rerun)
     finally:
         if rerun is not None:
@@ -174,7 +210,8 @@ def _map(
     from o2vmap.mapper import Mapper
 
     selection, frames_text, fmt = frames
-    dataset = load(args.dataset, format=fmt)
+    options = getattr(args, "dataset_options", {})
+    dataset = load(args.dataset, format=fmt, **options)
     frames = dataset[selection]
     classes = (
         {int(i): str(o.get("class", "")) for i, o in dataset.ground_truth.objects.items()}
@@ -183,7 +220,12 @@ def _map(
     )
     intr = dataset.intrinsics
     run_info = {
-        "dataset": {"path": str(Path(args.dataset).resolve()), "format": dataset.format, "frames": frames_text},
+        "dataset": {
+            "path": str(Path(args.dataset).resolve()),
+            "format": dataset.format,
+            "frames": frames_text,
+            **({"options": options} if options else {}),
+        },
         "classes": {str(k): v for k, v in classes.items()},
         "intrinsics": {
             "width": intr.width,
