@@ -16,10 +16,9 @@ import pytest
 pytest.importorskip("rosbags", reason="reading bags needs rosbags (pip install 'o2vmap[ros]')")
 pytest.importorskip("pybullet", reason="the simulated scene needs pybullet (pip install 'o2vmap[sim]')")
 
-from rosbag_fixtures import BagSpec, write_bag  # noqa: E402
-
 from o2vmap import cli  # noqa: E402
 from o2vmap.io.run_folder import read_run_info, read_stats  # noqa: E402
+from rosbag_fixtures import BagSpec, write_bag  # noqa: E402
 
 FRAMES, WIDTH, HEIGHT = 8, 64, 48
 SETTINGS = [
