@@ -1,4 +1,4 @@
-"""``o2vmap sim make OUT_DIR --scene NAME --frames N --seed S --size WxH``: render a simulated scene."""
+"""``o2vmap sim make OUT_DIR --scene NAME --frames N --seed S --size WxH [--format o2v|nerfstudio]``."""
 
 from __future__ import annotations
 
@@ -38,12 +38,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser: The subcommand's parser.
     """
     scenes = "; ".join(f"{name}: {spec.description}" for name, spec in SCENES.items())
-    parser.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to create (o2v format with gt/)")
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to create (with gt/)")
     parser.add_argument("--scene", default="tabletop", choices=sorted(SCENES), help=f"scene to render ({scenes})")
     parser.add_argument("--frames", type=int, default=60, help="number of frames along the camera path")
     parser.add_argument("--seed", type=int, default=0, help="seed for object placement and the path's phase")
     parser.add_argument("--size", type=parse_size, default=(320, 240), help="image size WxH (default 320x240)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists and is not empty")
+    parser.add_argument(
+        "--format",
+        default="o2v",
+        choices=("o2v", "nerfstudio"),
+        help="folder layout: o2v (default) or nerfstudio (transforms.json; o2vmap's gt/ beside it)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,15 +70,28 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"OUT_DIR {out} exists and is not empty (pass --overwrite to replace it)")
     width, height = args.size
     start = time.perf_counter()
-    root = make_scene(
-        args.out_dir,
-        args.scene,
-        frames=args.frames,
-        seed=args.seed,
-        width=width,
-        height=height,
-        overwrite=args.overwrite,
-    )
+    if getattr(args, "format", "o2v") == "nerfstudio":
+        from o2vmap.datasets.nerfstudio import write_nerfstudio
+        from o2vmap.datasets.sim import Simulator
+
+        with Simulator(args.scene, args.seed, width, height) as sim:
+            root = write_nerfstudio(
+                out,
+                sim.frames(args.frames),
+                objects=sim.objects_json(),
+                queries=sim.queries_json(),
+                overwrite=args.overwrite,
+            )
+    else:
+        root = make_scene(
+            args.out_dir,
+            args.scene,
+            frames=args.frames,
+            seed=args.seed,
+            width=width,
+            height=height,
+            overwrite=args.overwrite,
+        )
     elapsed = time.perf_counter() - start
     print(
         f"wrote {args.frames} frames of scene {args.scene!r} (seed {args.seed}, {width}x{height}) to {root}"
