@@ -1,17 +1,20 @@
-"""``o2vmap export RUN_DIR (--mesh OUT.ply | --points OUT.ply) [--query TEXT] [--instances OUT.json]``.
+"""``o2vmap export RUN_DIR (--mesh OUT.ply|OUT.glb | --points OUT.ply) [--query TEXT] [--instances OUT.json]``.
 
-- ``--mesh``: the neural field's marching-cubes mesh with vertex colors; with ``--query`` the colors come from
-  the relevance of each vertex's leaf voxel (JET colormap) and a float ``relevance`` property is added.
+- ``--mesh``: the neural field's marching-cubes mesh with vertex colors, as PLY or binary glTF (``.glb``, trimesh:
+  :mod:`o2vmap.io.export_glb`); with ``--query`` the colors come from the relevance of each vertex's leaf voxel (JET
+  colormap) and a float ``relevance`` property (glTF: the ``_RELEVANCE`` vertex attribute) is added.
 - ``--points``: one point per leaf voxel center with ``instance`` (int, -1 = none: the instance whose box holds the
   center and whose feature is closest to the leaf's), ``observed`` (uchar), ``label`` (int, -1 = unobserved: the
   argmax over the label list of the leaf's relevance to each label, as the 3D evaluation predicts labels) with
   ``label_relevance`` (float, the winning relevance), the label list as ``comment label <i> <name>`` header lines
   and, with ``--query``, ``relevance`` (float) and its colormap as colors. The label list is ``--labels`` or, by
   default, the run's class list (simulated scenes record one); without either, no label properties are written.
-- ``--instances``: the instance list (id, centroid, extent, points, frames; with ``--query`` a ``score`` and
+  The schema: :mod:`o2vmap.io.export_points`.
+- ``--instances``: the instance list (id, centroid, extent, points, frames; an axis-aligned and an oriented box and
+  the top labels of the label list, :mod:`o2vmap.io.export_instances`; with ``--query`` a ``score`` and
   ``relevancy`` each, best first).
 
-All files are binary little-endian PLY / JSON written atomically.
+All files are binary little-endian PLY / glTF / JSON written atomically.
 """
 
 from __future__ import annotations
@@ -34,7 +37,9 @@ TIE_TOLERANCE = 1e-5
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``o2vmap export``."""
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="run folder written by 'o2vmap map'")
-    parser.add_argument("--mesh", type=Path, default=None, metavar="OUT.ply", help="write the field's mesh")
+    parser.add_argument(
+        "--mesh", type=Path, default=None, metavar="OUT.ply|OUT.glb", help="write the field's mesh (PLY or glTF)"
+    )
     parser.add_argument("--points", type=Path, default=None, metavar="OUT.ply", help="write leaf voxel centers")
     parser.add_argument("--query", default=None, metavar="TEXT", help="color / score everything by this text")
     parser.add_argument("--instances", type=Path, default=None, metavar="OUT.json", help="write the instance list")
@@ -131,15 +136,16 @@ def leaf_instances(
 
 def run(args: argparse.Namespace) -> int:
     """Write the requested exports; returns the exit code."""
-    from o2vmap.io.atomic import atomic_write_json
+    from o2vmap.io.export_glb import GLB_SUFFIXES, write_glb
+    from o2vmap.io.export_points import write_points_ply
     from o2vmap.io.ply import colormap, write_ply
 
     if args.mesh is None and args.points is None and args.instances is None:
         raise ValueError("export: pass at least one of --mesh, --points, --instances")
-    for name in ("mesh", "points"):
-        path = getattr(args, name)
-        if path is not None and path.suffix.lower() != ".ply":
-            raise ValueError(f"--{name}: expected a .ply file, got {path}")
+    if args.mesh is not None and args.mesh.suffix.lower() not in (".ply", *GLB_SUFFIXES):
+        raise ValueError(f"--mesh: expected a .ply or .glb file, got {args.mesh}")
+    if args.points is not None and args.points.suffix.lower() != ".ply":
+        raise ValueError(f"--points: expected a .ply file, got {args.points}")
     mapper, info = load_run_for_queries(args.run_dir)
     labels = parse_labels(args.labels, info.run.get("classes"))
     relevance = None
@@ -148,41 +154,61 @@ def run(args: argparse.Namespace) -> int:
         relevance = (leaf_ids, rel)
     if args.mesh is not None:
         mesh = mapper.mesh()
-        props: dict[str, Any] = {"rgb": mesh.colors}
+        colors, extra = mesh.colors, {}
         if relevance is not None:
             leaf = mapper.map.leaf_of_points(np.ascontiguousarray(mesh.vertices, np.float32))
             vertex_rel = relevance_at(*relevance, leaf)
-            props = {"rgb": colormap(vertex_rel), "relevance": vertex_rel}
-        write_ply(args.mesh, mesh.vertices, props, faces=mesh.faces, comment="o2vmap field mesh")
+            colors, extra = colormap(vertex_rel), {"relevance": vertex_rel}
+        if args.mesh.suffix.lower() in GLB_SUFFIXES:
+            write_glb(args.mesh, mesh.vertices, mesh.faces, colors, extra)
+        else:
+            write_ply(args.mesh, mesh.vertices, {"rgb": colors, **extra}, faces=mesh.faces, comment="o2vmap field mesh")
         print(f"wrote {args.mesh} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
-    if args.points is not None:
+    leaves = None
+    if args.points is not None or args.instances is not None:
         leaf_ids = np.asarray(mapper.map.leaf_ids(), np.int64)
-        centers = mapper.map.nodes()[0][leaf_ids] if leaf_ids.size else np.zeros((0, 3), np.float32)
+        nodes = mapper.map.nodes()
+        centers = nodes[0][leaf_ids] if leaf_ids.size else np.zeros((0, 3), np.float32)
+        sizes = np.asarray(nodes[1])[leaf_ids] if leaf_ids.size else np.zeros(0, np.float32)
         fused = mapper.map.fused_features()  # (L, S, D): read once, used for instances and the observed mask
         seen = _rows(np.asarray(fused[0], np.int64), leaf_ids, fused[2].any(axis=1))
-        props = {"instance": leaf_instances(mapper, leaf_ids, centers, fused=fused), "observed": seen}
-        comments = ["o2vmap leaf voxel centers"]
-        if labels:
-            label, label_rel = leaf_labels(mapper, leaf_ids, labels, seen)
-            props |= {"label": label, "label_relevance": label_rel}
-            comments += [f"label {i} {name}" for i, name in enumerate(labels)]
-        if relevance is not None:
-            point_rel = relevance_at(*relevance, leaf_ids)
-            props |= {"rgb": colormap(point_rel), "relevance": point_rel}
-        write_ply(args.points, centers, props, comment=comments)
+        leaves = (leaf_ids, centers, seen, leaf_instances(mapper, leaf_ids, centers, fused=fused), sizes)
+    if args.points is not None:
+        assert leaves is not None
+        leaf_ids, centers, seen, instance, _ = leaves
+        label, label_rel = leaf_labels(mapper, leaf_ids, labels, seen) if labels else (None, None)
+        point_rel = relevance_at(*relevance, leaf_ids) if relevance is not None else None
+        write_points_ply(args.points, centers, instance, seen, labels, label, label_rel, point_rel)
         print(f"wrote {args.points} ({len(leaf_ids)} points{f', {len(labels)} labels' if labels else ''})")
     if args.instances is not None:
-        items = mapper.instances()
-        if args.query is not None:
-            hits = {h.id: h for h in mapper.query(args.query, top_k=max(1, len(items)))}
-            for item in items:
-                hit = hits.get(item["id"])
-                item["score"] = None if hit is None else float(hit.score)
-                item["relevancy"] = None if hit is None else float(hit.relevancy)
-            items.sort(key=lambda it: -np.inf if it["score"] is None else -it["score"])
-        atomic_write_json(args.instances, {"query": args.query, "instances": items})
-        print(f"wrote {args.instances} ({len(items)} instances)")
+        assert leaves is not None
+        _write_instances(args, mapper, labels, leaves)
     return 0
+
+
+def _write_instances(args: argparse.Namespace, mapper: Any, labels: list[str], leaves: tuple[np.ndarray, ...]) -> None:
+    """The instance list with boxes, top labels and, with ``--query``, the query's scores (best first)."""
+    from o2vmap.eval.metrics3d import PROMPT_TEMPLATE
+    from o2vmap.io.atomic import atomic_write_json
+    from o2vmap.io.export_instances import add_boxes_and_labels
+
+    items = mapper.instances()
+    position = {item["id"]: k for k, item in enumerate(items)}
+    table = np.full((len(labels), len(items)), np.nan)
+    for c, name in enumerate(labels):  # per label, not per instance
+        for hit in mapper.query(PROMPT_TEMPLATE.format(name), top_k=max(1, len(items))):
+            table[c, position[hit.id]] = hit.relevancy
+    _, centers, _, instance, sizes = leaves
+    add_boxes_and_labels(items, np.asarray(centers), instance, np.asarray(sizes), labels, table)
+    if args.query is not None:
+        hits = {h.id: h for h in mapper.query(args.query, top_k=max(1, len(items)))}
+        for item in items:
+            hit = hits.get(item["id"])
+            item["score"] = None if hit is None else float(hit.score)
+            item["relevancy"] = None if hit is None else float(hit.relevancy)
+        items.sort(key=lambda it: -np.inf if it["score"] is None else -it["score"])
+    atomic_write_json(args.instances, {"query": args.query, "labels": labels, "instances": items})
+    print(f"wrote {args.instances} ({len(items)} instances)")
 
 
 def _rows(ids: np.ndarray, wanted: np.ndarray, values: np.ndarray) -> np.ndarray:
