@@ -109,7 +109,8 @@ class BagSpec:
     """``16UC1``, ``32FC1``, ``cd16`` / ``cd32`` (compressedDepth of 16UC1 / 32FC1)."""
     poses: str = "tf"
     """``tf`` (map -> base_link + the static chain), ``pose_stamped`` (the optical frame's own pose, no TF),
-    ``odometry`` / ``transform_stamped`` (odom -> base_link + the static chain on /tf_static), ``none``."""
+    ``odometry`` / ``transform_stamped`` (odom -> base_link + the static chain on /tf_static), ``pose_stamped_body``
+    (a PoseStamped of base_link + the static chain), ``none``."""
     names: dict[str, str] = field(default_factory=lambda: dict(REALSENSE))
     extra_color: str | None = None
     """A second color topic (same images)."""
@@ -337,6 +338,9 @@ def write_bag(path: Path, frames: Sequence[Any], spec: BagSpec) -> Path:
             elif spec.poses == "pose_stamped":
                 msg = m.pose_stamped(t, "world", world_optical)
                 queue.append((t + 0.002, "/orb_slam/camera_pose", msg, "geometry_msgs/msg/PoseStamped"))
+            elif spec.poses == "pose_stamped_body":  # the body's pose; the camera hangs below it on /tf_static
+                msg = m.pose_stamped(t, "world", world_optical @ np.linalg.inv(chain))
+                queue.append((t + 0.002, "/robot/pose", msg, "geometry_msgs/msg/PoseStamped"))
             elif spec.poses == "odometry":
                 msg = m.odometry(t, "odom", "base_link", world_optical @ np.linalg.inv(chain))
                 queue.append((t + 0.002, "/odom", msg, "nav_msgs/msg/Odometry"))
@@ -344,7 +348,7 @@ def write_bag(path: Path, frames: Sequence[Any], spec: BagSpec) -> Path:
                 msg = m.transform(t, "odom", "base_link", world_optical @ np.linalg.inv(chain))
                 queue.append((t + 0.002, "/vicon/base", msg, "geometry_msgs/msg/TransformStamped"))
     static = []
-    if spec.poses in ("tf", "odometry", "transform_stamped"):
+    if spec.poses in ("tf", "odometry", "transform_stamped", "pose_stamped_body"):
         static = [m.transform(spec.start, p, c, matrix(t, q)) for p, c, t, q in spec.chain]
     if spec.depth_static is not None:
         p, c, t, q = spec.depth_static

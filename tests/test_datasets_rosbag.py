@@ -258,6 +258,14 @@ def test_pose_topic_needs_a_link_to_the_camera(tmp_path: Path, frames: list[Fram
     assert len(ds) == FRAMES and np.abs(ds.poses - np.stack([f.pose for f in frames])).max() < 1e-6
 
 
+def test_pose_stamped_of_the_body_with_pose_frame(tmp_path: Path, frames: list[Frame]) -> None:
+    bag = _bag(tmp_path, frames, BagSpec(storage="mcap", poses="pose_stamped_body"))
+    source = np.stack([f.pose for f in frames])
+    ds = load(bag, pose_frame="base_link")  # PoseStamped names no frame: the user says whose poses these are
+    assert np.abs(ds.poses - source).max() < 1e-6 and "base_link" in ds.topics["poses"]
+    assert np.abs(load(bag).poses - source).max() > 0.1  # by default a PoseStamped is the camera's own pose
+
+
 def test_random_access_slices_and_pickling_match_streaming(tmp_path: Path, frames: list[Frame]) -> None:
     ds = read_rosbag(_bag(tmp_path, frames, BagSpec(storage="ros1", depth="cd16")), lookahead=2)
     sequential = []

@@ -81,6 +81,7 @@ _BAG_OPTIONS = (
     ("pose-topic", "PoseStamped / PoseWithCovarianceStamped / TransformStamped / Odometry topic instead of /tf"),
     ("world-frame", "TF frame the poses are expressed in (default: the root of the camera's TF tree)"),
     ("camera-frame", "the color camera's optical TF frame (default: the color images' frame_id)"),
+    ("pose-frame", "the frame a PoseStamped --pose-topic describes, linked to the camera by the TF (default: camera)"),
 )
 
 

@@ -446,14 +446,19 @@ def _index(reader: Any, root: Path, options: dict[str, Any]) -> RosbagDataset:
     if depth_topic == color_topic:
         raise DatasetError(f"{bag}: --color-topic and --depth-topic are the same topic {color_topic}")
     color_info = find_camera_info(bag, topics, color_topic, options["camera_info_topic"], "--camera-info-topic")
-    depth_info = find_camera_info(
-        bag,
-        topics,
-        depth_topic,
-        options["depth_camera_info_topic"],
-        "--depth-camera-info-topic",
-        exclude=(color_info,) if color_info else (),
-    )
+    try:
+        depth_info = find_camera_info(
+            bag,
+            topics,
+            depth_topic,
+            options["depth_camera_info_topic"],
+            "--depth-camera-info-topic",
+            exclude=(color_info,) if color_info else (),
+        )
+    except DatasetError:
+        if options["depth_camera_info_topic"] is not None:
+            raise
+        depth_info = None  # ambiguous: needed only if the depth is not registered (then that error says so)
     pose_topic = options["pose_topic"]
     if pose_topic is not None and pose_topic not in topics.poses:
         what = f"a {types[pose_topic]} topic" if pose_topic in types else "not a topic of this bag"
