@@ -14,18 +14,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.geometry import Intrinsics, backproject_depth, check_pose
 
 MAX_FOOTPRINT = 4
 """Largest footprint side (color pixels) of one depth pixel; a larger scale ratio leaves gaps instead."""
 
 
-def _project(x: np.ndarray, y: np.ndarray, z: np.ndarray, m: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, ...]:
-    px = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
-    py = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
-    pz = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
-    safe = np.where(pz > 1e-6, pz, 1.0)
-    return k.fx * px / safe + k.cx, k.fy * py / safe + k.cy, pz
+def _project(points: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates ``(x, y)`` and depth ``z`` of camera-frame points ``(N, 3)``."""
+    z = points[:, 2]
+    safe = np.where(z > 1e-6, z, 1.0)
+    return k.fx * points[:, 0] / safe + k.cx, k.fy * points[:, 1] / safe + k.cy, z
 
 
 def register_depth(
@@ -43,7 +42,7 @@ def register_depth(
         float32 ``(H_c, W_c)`` metres along the color camera's axis, 0 where no depth landed.
 
     Raises:
-        ValueError: ``depth`` does not match ``depth_intrinsics``, or ``color_from_depth`` is not a 4x4 finite matrix.
+        ValueError: ``depth`` does not match ``depth_intrinsics``, or ``color_from_depth`` is not a rigid transform.
 
     Example:
         >>> k = Intrinsics(4, 3, 2.0, 2.0, 1.5, 1.0)
@@ -54,26 +53,23 @@ def register_depth(
     d = np.asarray(depth)
     if d.shape != (depth_intrinsics.height, depth_intrinsics.width):
         raise ValueError(
-            f"depth: expected {depth_intrinsics.width}x{depth_intrinsics.height} for the depth intrinsics, got"
-            f" {d.shape[1] if d.ndim == 2 else d.shape}x{d.shape[0] if d.ndim == 2 else ''}"
+            f"depth: expected shape ({depth_intrinsics.height}, {depth_intrinsics.width}) for the depth intrinsics,"
+            f" got {d.shape}"
         )
-    m = np.asarray(color_from_depth, np.float64)
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise ValueError(f"color_from_depth: expected a finite 4x4 transform, got shape {m.shape}")
+    m = check_pose(color_from_depth, "color_from_depth")
     out = np.zeros((color_intrinsics.height, color_intrinsics.width), np.float32)
-    v, u = np.nonzero(np.isfinite(d) & (d > 0))
-    if v.size == 0:
+    # each measured pixel's centre in the color camera (the one back-projection: o2vmap.geometry)
+    centres, pixels = backproject_depth(d.astype(np.float32, copy=False), depth_intrinsics.matrix(), m)
+    if pixels.size == 0:
         return out
-    z = d[v, u].astype(np.float64)
     kd = depth_intrinsics
-
-    def corner(du: float, dv: float) -> tuple[np.ndarray, ...]:
-        x = (u + du - kd.cx) / kd.fx * z
-        y = (v + dv - kd.cy) / kd.fy * z
-        return _project(x, y, z, m, color_intrinsics)
-
-    corners = [corner(du, dv) for du, dv in ((-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5))]
-    ccx, ccy, zc = corner(0.0, 0.0)
+    z = d.reshape(-1)[pixels].astype(np.float64)
+    centre = centres.astype(np.float64)
+    # a pixel step at depth z, along the depth camera's x and y axes, seen in the color camera
+    step_u = (z / kd.fx)[:, None] * m[:3, 0][None, :]
+    step_v = (z / kd.fy)[:, None] * m[:3, 1][None, :]
+    corners = [_project(centre + du * step_u + dv * step_v, color_intrinsics) for du, dv in _CORNERS]
+    ccx, ccy, zc = _project(centre, color_intrinsics)
     ok = (zc > 1e-6) & np.all([c[2] > 1e-6 for c in corners], axis=0)
     # color pixels whose centre lies inside the bounding box of the projected corners; at least the pixel under
     # the centre
@@ -107,3 +103,6 @@ def register_depth(
     first = np.r_[True, flat[1:] != flat[:-1]]
     out.reshape(-1)[flat[first]] = zs[first].astype(np.float32)
     return out
+
+
+_CORNERS = ((-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5))

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from o2vmap.datasets.errors import DatasetError
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.geometry import Intrinsics
 
 SUPPORTED_MODELS = {"plumb_bob": 5, "rational_polynomial": 8}
 """Distortion model -> number of coefficients OpenCV reads."""

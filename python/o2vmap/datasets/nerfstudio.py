@@ -52,9 +52,9 @@ from o2vmap.datasets.images import (
     read_instances,
     write_png,
 )
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.o2v import read_ground_truth
-from o2vmap.datasets.poses import InvalidPoses, accept_pose, pose_problem
+from o2vmap.datasets.poses import InvalidPoses, accept_pose
+from o2vmap.geometry import Intrinsics, pose_problem
 
 FORMAT = "nerfstudio"
 TRANSFORMS = "transforms.json"

@@ -45,7 +45,6 @@ from o2vmap.datasets.depth_registration import register_depth
 from o2vmap.datasets.distortion import check_distortion, undistort
 from o2vmap.datasets.errors import DatasetError
 from o2vmap.datasets.frame import Frame
-from o2vmap.datasets.intrinsics import Intrinsics
 from o2vmap.datasets.rosbag_messages import (
     COMPRESSED_IMAGE,
     IMAGE,
@@ -62,6 +61,7 @@ from o2vmap.datasets.rosbag_messages import (
 from o2vmap.datasets.rosbag_sync import DEFAULT_SYNC_TOLERANCE, check_tolerance, pair_nearest
 from o2vmap.datasets.rosbag_tf import Edge, TransformBuffer, make_edge
 from o2vmap.datasets.rosbag_topics import BagTopics, choose_color, choose_depth, classify, find_camera_info
+from o2vmap.geometry import Intrinsics
 
 FORMAT = "rosbag"
 DEFAULT_LOOKAHEAD = 4

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from o2vmap.datasets.errors import DatasetError
-from o2vmap.datasets.intrinsics import Intrinsics
+from o2vmap.geometry import Intrinsics
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
