@@ -31,11 +31,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MAP_SETTINGS = [
     "perception.segmenter=felzenszwalb",
-    "perception.segmenter_options={}",
     "perception.embedder=conse",
-    'perception.embedder_options={"device": "cpu"}',
     "semantic_every=30",
     "field.sampling.num_rays=256",
+    "field.color_grid.levels=0",
     "field.optim.first_frame_iters=5",
     "field.optim.iters_per_frame=1",
     "field.optim.max_keyframes=20",
@@ -105,6 +104,7 @@ def map_child(bag: Path, frames: int, out: Path) -> dict:
     from o2vmap import cli
 
     args = ["map", str(bag), "--out", str(out), "--quiet", "--save-every", "0", "--frames", f"0:{frames}"]
+    args += ["--preset", "default"]
     args += [a for s in MAP_SETTINGS for a in ("--set", s)]
     start = time.perf_counter()
     code = cli.main(args)

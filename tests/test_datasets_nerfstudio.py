@@ -143,16 +143,16 @@ def test_sim_make_nerfstudio_then_map(tmp_path: Path, capsys: pytest.CaptureFixt
     run = tmp_path / "run"
     settings = [
         "perception.segmenter=gt",
-        "perception.segmenter_options={}",
         "perception.embedder=oracle",
-        "perception.embedder_options={}",
         "perception.min_mask_area=0",
         "core.instance_min_points=5",
         "field.sampling.num_rays=256",
+        "field.color_grid.levels=0",
         "field.optim.first_frame_iters=20",
         "field.optim.iters_per_frame=2",
     ]
-    args = ["map", str(out), "--out", str(run), "--quiet"] + [a for s in settings for a in ("--set", s)]
+    args = ["map", str(out), "--out", str(run), "--quiet", "--preset", "default"]
+    args += [a for s in settings for a in ("--set", s)]
     assert cli.main(args) == 0
     capsys.readouterr()
     assert cli.main(["query", str(run), "table", "--json"]) == 0

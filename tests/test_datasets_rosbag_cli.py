@@ -23,13 +23,12 @@ from rosbag_fixtures import BagSpec, write_bag  # noqa: E402
 FRAMES, WIDTH, HEIGHT = 8, 64, 48
 SETTINGS = [
     "perception.segmenter=felzenszwalb",
-    'perception.segmenter_options={"min_size": 40}',
     "perception.embedder=conse",
-    'perception.embedder_options={"device": "cpu"}',
     "perception.min_mask_area=0",
     "core.instance_min_points=5",
     "semantic_every=2",
     "field.sampling.num_rays=256",
+    "field.color_grid.levels=0",
     "field.optim.first_frame_iters=30",
     "field.optim.iters_per_frame=2",
     "field.mesh.subdivisions=4",
@@ -47,7 +46,7 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[list, Path]:
 
 
 def _map(bag: Path, out: Path, *extra: str) -> int:
-    args = ["map", str(bag), "--out", str(out), "--quiet", "--save-every", "0"]
+    args = ["map", str(bag), "--out", str(out), "--quiet", "--save-every", "0", "--preset", "default"]
     for item in SETTINGS:
         args += ["--set", item]
     return cli.main(args + list(extra))

@@ -22,14 +22,13 @@ from o2vmap.io.ply import read_ply_header  # noqa: E402
 FRAMES, WIDTH, HEIGHT = 8, 64, 48
 SETTINGS = [
     "perception.segmenter=gt",
-    "perception.segmenter_options={}",
     "perception.embedder=oracle",
-    "perception.embedder_options={}",
     "perception.background=false",
     "perception.min_mask_area=0",
     "core.instance_min_points=5",
     "semantic_every=2",
     "field.sampling.num_rays=256",
+    "field.color_grid.levels=0",
     "field.optim.first_frame_iters=30",
     "field.optim.iters_per_frame=2",
     "field.mesh.subdivisions=4",
@@ -43,7 +42,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
     scene = make_scene(tmp_path_factory.mktemp("scene") / "tabletop", "tabletop", FRAMES, 0, WIDTH, HEIGHT)
     out = tmp_path_factory.mktemp("runs") / "run"
-    args = ["map", str(scene), "--out", str(out), "--quiet"] + [a for s in SETTINGS for a in ("--set", s)]
+    args = ["map", str(scene), "--out", str(out), "--quiet", "--preset", "default"]
+    args += [a for s in SETTINGS for a in ("--set", s)]
     assert cli.main(args) == 0
     return out, scene
 
