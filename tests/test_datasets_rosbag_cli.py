@@ -103,6 +103,22 @@ def test_map_cli_errors_name_the_topics(source: tuple[list, Path], tmp_path: Pat
     assert _map(bag, tmp_path / "run") == 1
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("o2vmap: error:")]
     assert len(err) == 1 and "/camera/color/image_raw" in err[0] and "/camera2/color/image_raw" in err[0]
+    # chosen topics are kept in the run: the poses (render, viewer, agent) and --resume reopen the bag the same way
+    from o2vmap.commands.common import run_poses
+
+    run = tmp_path / "chosen"
+    choice = ["--color-topic", "/camera2/color/image_raw", "--camera-info-topic", "/camera/color/camera_info"]
+    assert _map(bag, run, "--frames", "0:2", *choice) == 0
+    info = read_run_info(run)
+    assert info.run["dataset"]["options"] == {
+        "color_topic": "/camera2/color/image_raw",
+        "camera_info_topic": "/camera/color/camera_info",
+    }
+    poses, _ = run_poses(info)
+    assert np.abs(poses - np.stack([f.pose for f in frames[:2]])).max() < 1e-6
+    capsys.readouterr()
+    assert cli.main(["map", str(bag), "--out", str(run), "--resume", "--color-topic", "/camera/color/image_raw"]) == 1
+    assert "--resume: the run read its dataset with" in capsys.readouterr().err
     assert _map(bag, tmp_path / "run2", "--color-topic", "/nope") == 1
     assert "--color-topic '/nope' is not a topic of this bag" in capsys.readouterr().err
     assert _map(bag, tmp_path / "run3", "--sync-tolerance", "-1") == 1
