@@ -215,18 +215,22 @@ class TransformBuffer:
         """Whether ``frame`` appears in any edge."""
         return frame in self.edges or any(e.parent == frame for e in self.edges.values())
 
-    def chain(self, target: str, source: str) -> list[Edge] | None:
-        """The edges linking ``source`` to ``target`` (None when they are in different trees)."""
-        if target == source:
-            return []
+    def _branches(self, target: str, source: str) -> tuple[list[Edge], list[Edge]] | None:
+        """The edges from ``target`` and from ``source`` up to their lowest common ancestor (None: not linked)."""
         up_source = self.path_to_root(source)
         up_target = self.path_to_root(target)
         ancestors_source = [source] + [e.parent for e in up_source]
         ancestors_target = [target] + [e.parent for e in up_target]
-        common = next((f for f in ancestors_source if f in set(ancestors_target)), None)
+        in_target = set(ancestors_target)
+        common = next((f for f in ancestors_source if f in in_target), None)
         if common is None:
             return None
-        return up_target[: ancestors_target.index(common)] + up_source[: ancestors_source.index(common)]
+        return up_target[: ancestors_target.index(common)], up_source[: ancestors_source.index(common)]
+
+    def chain(self, target: str, source: str) -> list[Edge] | None:
+        """The edges linking ``source`` to ``target`` (None when they are in different trees)."""
+        branches = self._branches(target, source)
+        return None if branches is None else branches[0] + branches[1]
 
     def lookup(self, target: str, source: str, stamps: np.ndarray, max_gap: float | None = None) -> Lookup:
         """``T_target_source`` at each stamp (ns): maps ``source``-frame points into ``target``.
@@ -246,17 +250,11 @@ class TransformBuffer:
         """
         stamps = np.asarray(stamps, np.int64).reshape(-1)
         n = stamps.shape[0]
-        if target == source:
-            return Lookup(np.broadcast_to(np.eye(4), (n, 4, 4)).copy(), np.ones(n, bool), [""] * n, [])
-        up_source = self.path_to_root(source)
-        up_target = self.path_to_root(target)
-        ancestors_source = [source] + [e.parent for e in up_source]
-        ancestors_target = [target] + [e.parent for e in up_target]
-        common = next((f for f in ancestors_source if f in set(ancestors_target)), None)
-        if common is None:
+        branches = self._branches(target, source)
+        if branches is None:
             raise DatasetError(
-                f"no TF chain links {source!r} to {target!r} (their roots are {ancestors_source[-1]!r} and"
-                f" {ancestors_target[-1]!r})"
+                f"no TF chain links {source!r} to {target!r} (their roots are {self.root_of(source)!r} and"
+                f" {self.root_of(target)!r})"
             )
         gap = None if max_gap is None else int(round(max_gap * 1e9))
         valid = np.ones(n, bool)
@@ -267,16 +265,14 @@ class TransformBuffer:
             for edge in reversed(path):  # T_common_frame = T_common_a @ ... @ T_parent_frame
                 m, ok = edge.at(stamps, gap)
                 total = total @ m
-                for i in np.flatnonzero(valid & ~ok):
+                for i in np.flatnonzero(valid & ~ok):  # only the frames without a pose get a reason
                     reasons[i] = _why(edge, int(stamps[i]), gap)
                 valid[:] &= ok
             return total
 
-        t_common_source = along(up_source[: ancestors_source.index(common)])
-        t_common_target = along(up_target[: ancestors_target.index(common)])
-        matrices = rigid_inverse(t_common_target) @ t_common_source
-        chain = up_target[: ancestors_target.index(common)] + up_source[: ancestors_source.index(common)]
-        return Lookup(matrices, valid, reasons, chain)
+        to_target, to_source = branches
+        matrices = rigid_inverse(along(to_target)) @ along(to_source)
+        return Lookup(matrices, valid, reasons, to_target + to_source)
 
     def describe(self) -> str:
         """One line per edge."""
