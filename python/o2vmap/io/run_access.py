@@ -59,9 +59,12 @@ def open_run_dataset(info: RunInfo) -> Dataset:
     if not isinstance(ds, dict) or not isinstance(ds.get("path"), str):
         raise ValueError(f"{info.path}: manifest run.dataset is not an object with a path: {ds!r}")
     path = Path(ds["path"])
-    if not path.is_dir():
+    if not path.exists():  # a folder, or a file (a ROS bag)
         raise ValueError(f"{info.path}: its dataset {path} is gone (use --pose FILE)")
-    return load(path, format=ds.get("format"))
+    options = ds.get("options") or {}
+    if not isinstance(options, dict):
+        raise ValueError(f"{info.path}: manifest run.dataset.options is not an object: {options!r}")
+    return load(path, format=ds.get("format"), **options)
 
 
 def run_poses(info: RunInfo) -> tuple[np.ndarray, np.ndarray]:
