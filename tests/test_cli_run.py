@@ -23,9 +23,7 @@ from o2vmap.io.run_folder import read_run_info, read_stats  # noqa: E402
 FRAMES, WIDTH, HEIGHT = 8, 64, 48
 SETTINGS = [
     "perception.segmenter=gt",
-    "perception.segmenter_options={}",
     "perception.embedder=oracle",
-    "perception.embedder_options={}",
     "perception.background=false",
     "perception.min_mask_area=0",
     "core.instance_min_points=5",

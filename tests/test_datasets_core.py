@@ -138,16 +138,20 @@ def test_o2v_malformed_folders(tmp_path: Path) -> None:
     (root / "poses.txt").write_text("\n".join([poses[0], poses[1].replace(" ", " x ", 1), poses[2]]) + "\n")
     with pytest.raises(DatasetError, match=r"poses\.txt:2: cannot parse"):
         read_o2v(root)
-    # a non-rigid pose raises by default, is skipped (and reported) on request; a non-finite one is skipped
+    # a non-rigid pose raises by default, is skipped (and reported) on request; a non-finite one is refused (o2v
+    # has no lost-tracking marker: skipping it would shift every later frame of a selection)
     shear = " ".join(["1", "0.5"] + ["0"] * 3 + ["1"] + ["0"] * 4 + ["1", "0", "0", "0", "0", "1"])
     (root / "poses.txt").write_text("\n".join([poses[0], shear, poses[2]]) + "\n")
     with pytest.raises(DatasetError, match=r"poses\.txt:2: invalid camera-to-world pose"):
         read_o2v(root)
     ds = read_o2v(root, invalid_poses="skip")
     assert list(ds.indices) == [0, 2] and "poses.txt:2" in ds.skipped[0].source
-    (root / "poses.txt").write_text("\n".join([poses[0], " ".join(["inf"] * 16), poses[2]]) + "\n")
-    ds = read_o2v(root)
-    assert list(ds.indices) == [0, 2] and "non-finite" in ds.skipped[0].reason
+    for bad in (" ".join(["inf"] * 16), " ".join(["nan"] + poses[1].split()[1:])):
+        (root / "poses.txt").write_text("\n".join([poses[0], bad, poses[2]]) + "\n")
+        with pytest.raises(DatasetError, match=r"poses\.txt:2: invalid camera-to-world pose: non-finite"):
+            read_o2v(root)
+        with pytest.raises(DatasetError, match=r"poses\.txt:2: .*non-finite"):
+            read_o2v(root, invalid_poses="skip")
     (root / "poses.txt").write_text("\n".join(poses) + "\n")
     # missing image: skipped and reported, or an error naming the file when strict
     (root / "depth" / "000001.png").unlink()

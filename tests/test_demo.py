@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("pybullet", reason="the demo builds a sim scene (pip install 'o2vmap[sim]')")
 
 from o2vmap.cli import main  # noqa: E402
-from o2vmap.demo import parse_size  # noqa: E402
+from o2vmap.commands.arguments import parse_size  # noqa: E402
 
 
 def test_demo_writes_report_pngs_and_mesh(tmp_path: Path) -> None:
@@ -29,7 +29,7 @@ def test_demo_writes_report_pngs_and_mesh(tmp_path: Path) -> None:
 
 
 def test_demo_rejects_bad_sizes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(ValueError, match="size"):
-        parse_size("320by240")
+    with pytest.raises(ValueError, match="--size"):
+        parse_size("320by240", "--size", minimum=8)
     assert main(["demo", "--out", str(tmp_path), "--size", "4x4"]) == 1
     assert "size" in capsys.readouterr().err

@@ -361,15 +361,20 @@ def test_background_perception_gives_the_same_map() -> None:
         np.testing.assert_array_equal(a, b)
 
 
-def test_backend_options_of_another_backend_give_a_clear_error() -> None:
-    # the cpu preset's MobileSAM options stay behind when only the segmenter name is changed
+def test_each_backend_keeps_its_own_settings() -> None:
+    # the cpu preset's MobileSAM settings stay with MobileSAM when only the segmenter name is changed
     config = MapperConfig.preset("cpu")
+    config.perception.segmenter = "felzenszwalb"
+    config.perception.segmenters.felzenszwalb.scale = 300.0
+    assert config.perception.segmenter_config().scale == 300.0
+    assert config.perception.segmenters.mobilesam.points_per_side == 8
     config.perception.segmenter = "gt"
-    with pytest.raises(ValueError, match=r"perception\.segmenter_options: \['device', 'points_per_side'\]"):
+    assert config.perception.segmenter_config() is None and config.perception.segmenter_kwargs() == {}
+    # a config changed in place is checked again when the mapper is built, naming the key
+    config.perception.embedder = "nope"  # type: ignore[assignment]
+    with pytest.raises(ValueError, match=r"perception\.embedder: expected one of 'auto', 'clip', 'conse'"):
         Mapper(config)
     config = MapperConfig.preset("cpu")
-    config.perception.segmenter = "gt"
-    config.perception.segmenter_options = {}
-    config.perception.embedder_options = {"no_such_option": 1}
-    with pytest.raises(ValueError, match=r"perception\.embedder_options: \['no_such_option'\]"):
+    config.perception.segmenters.mobilesam.points_per_side = 0
+    with pytest.raises(ValueError, match=r"perception\.segmenters\.mobilesam\.points_per_side: expected"):
         Mapper(config)

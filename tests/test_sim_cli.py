@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -10,18 +9,19 @@ import numpy as np
 import pytest
 
 from o2vmap.cli import main
+from o2vmap.commands.arguments import parse_size
 from o2vmap.datasets import load
-from o2vmap.datasets.sim_cli import parse_size
 
 pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip install 'o2vmap[sim]')")
 
 
 def test_parse_size() -> None:
-    assert parse_size("320x240") == (320, 240)
-    assert parse_size("64X48") == (64, 48)
-    for bad in ("320", "axb", "4x4", "1x2x3"):
-        with pytest.raises(argparse.ArgumentTypeError):
-            parse_size(bad)
+    assert parse_size("320x240", "--size", minimum=8) == (320, 240)
+    assert parse_size("64X48", "--size", minimum=8) == (64, 48)
+    assert parse_size(None, "--size") is None
+    for bad in ("320", "axb", "4x4", "1x2x3", "-8x8", ""):
+        with pytest.raises(ValueError, match="--size: expected WxH"):
+            parse_size(bad, "--size", minimum=8)
 
 
 def test_sim_make_writes_a_scene(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -57,9 +57,8 @@ def test_sim_make_writes_a_scene(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 
 def test_sim_make_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit):
-        main(["sim", "make", str(tmp_path / "x"), "--size", "big"])
-    assert "expected WxH" in capsys.readouterr().err
+    assert main(["sim", "make", str(tmp_path / "x"), "--size", "big"]) == 1
+    assert "--size: expected WxH" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["sim", "make", str(tmp_path / "x"), "--scene", "kitchen"])
     assert "invalid choice" in capsys.readouterr().err

@@ -14,11 +14,40 @@ Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset`
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, fields
 from dataclasses import field as _field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+from o2vmap.config_schema import (
+    Checked,
+    ConfigError,
+    Cosine,
+    MinLength,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    Range,
+    Share,
+    build,
+    validate,
+)
 from o2vmap.field.config import FieldConfig
+from o2vmap.perception.config import (
+    EMBEDDER_CONFIGS,
+    EMBEDDER_NAMES,
+    SEGMENTER_CONFIGS,
+    SEGMENTER_NAMES,
+    ClipConfig,
+    ConseConfig,
+    EmbedderName,
+    EmbedderSettings,
+    MobileSamConfig,
+    SamConfig,
+    SegmenterName,
+    SegmenterSettings,
+)
 from o2vmap.perception.relevancy import DEFAULT_NEGATIVES
 
 ABLATIONS: tuple[str, ...] = ("full", "no-voting", "no-split")
@@ -27,37 +56,45 @@ ABLATIONS: tuple[str, ...] = ("full", "no-voting", "no-split")
 PRESETS: tuple[str, ...] = ("cpu", "paper")
 """Names accepted by :meth:`MapperConfig.preset`."""
 
+UInt32 = Annotated[int, Range(ge=0, le=2**32 - 1)]
+"""An integer the core stores in 32 unsigned bits."""
+
 
 @dataclass
-class CoreConfig:
-    """Settings of the Rust ``VoxelMap`` (keyword arguments of its constructor)."""
+class CoreConfig(Checked):
+    """Settings of the Rust ``VoxelMap`` (keyword arguments of its constructor; ranges as the core checks them)."""
 
-    voxel_size: float = 0.16
+    voxel_size: Annotated[float, Range(gt=0.001, le=100)] = 0.16
     """Edge of a base voxel in meters (the paper: 16 cm)."""
-    max_depth: int = 1
+    max_depth: Annotated[int, Range(ge=0, le=6)] = 1
     """Octree levels below a base voxel (1: one split into 8 children of half the edge; 0: never split)."""
-    num_scales: int = 3
+    num_scales: Annotated[int, Range(ge=1, le=16)] = 3
     """Label maps per frame: each pixel keeps its top ``num_scales`` masks by score (the paper: 3)."""
-    queue_capacity: int = 4
+    queue_capacity: Annotated[int, Range(ge=1, le=64)] = 4
     """Entries per (voxel, scale) feature queue."""
-    merge_threshold: float = 0.85
+    merge_threshold: Cosine = 0.85
     """Cosine at or above which an observation merges into its closest queue entry (else a new entry)."""
-    split_threshold: float = 0.75
+    split_threshold: Cosine = 0.75
     """A voxel splits when two masks of one scale in one frame have feature cosine below this."""
-    split_min_pixels: int = 4
+    split_min_pixels: UInt32 = 4
     """Pixels each of the two disagreeing masks needs in a voxel for it to split."""
-    feature_precision: str = "f16"
+    feature_precision: Literal["f16", "f32"] = "f16"
     """Storage precision of queue features: ``"f16"`` or ``"f32"``."""
-    depth_min: float = 0.05
+    depth_min: NonNegativeFloat = 0.05
     """Depth pixels nearer than this (meters) are not integrated."""
-    depth_max: float = 12.0
-    """Depth pixels farther than this (meters) are not integrated."""
-    instance_alpha: float = 3.0
+    depth_max: PositiveFloat = 12.0
+    """Depth pixels farther than this (meters) are not integrated; more than ``depth_min``."""
+    instance_alpha: NonNegativeFloat = 3.0
     """Retrieval map: a mask merges into instance i when cos / max(distance, eps) > alpha (1/m)."""
-    instance_distance_eps: float = 0.1
+    instance_distance_eps: PositiveFloat = 0.1
     """Retrieval map: smallest centroid distance (m) used in the merge rule."""
-    instance_min_points: int = 20
+    instance_min_points: UInt32 = 20
     """Retrieval map: masks with fewer 3D points are not instance candidates."""
+
+    def cross_checks(self) -> Iterable[tuple[str, str]]:
+        """``depth_min < depth_max``."""
+        if not self.depth_min < self.depth_max:
+            yield "depth_min", f"expected depth_min < depth_max ({self.depth_max:g}), got {self.depth_min:g}"
 
 
 @dataclass
@@ -70,39 +107,113 @@ class MapperFieldConfig(FieldConfig):
 
 
 @dataclass
-class PerceptionConfig:
-    """Segmenter and embedder, built by name when the caller does not inject them."""
+class PerceptionConfig(Checked):
+    """Segmenter and embedder, chosen by name, built from their typed settings unless the caller injects them.
 
-    segmenter: str = "mobilesam"
-    """Segmenter name for :func:`o2vmap.perception.make_segmenter` (``mobilesam``, ``sam``, ``felzenszwalb``,
-    ``gt``)."""
-    segmenter_options: dict[str, Any] = _field(default_factory=dict)
-    """Keyword arguments of the segmenter's config dataclass."""
-    embedder: str = "auto"
-    """Embedder name for :func:`o2vmap.perception.make_embedder` (``auto``, ``clip``, ``conse``, ``oracle``)."""
-    embedder_options: dict[str, Any] = _field(default_factory=dict)
-    """Keyword arguments of the embedder's config dataclass."""
-    max_side: int = 0
+    ``segmenter`` / ``embedder`` name the backends; ``segmenters.<name>`` / ``embedders.<name>`` hold each
+    backend's settings (e.g. ``--set perception.segmenter=felzenszwalb --set
+    perception.segmenters.felzenszwalb.scale=300``). Settings of the backends not chosen are kept but unused.
+    """
+
+    segmenter: SegmenterName = "mobilesam"
+    """Segmenter backend: ``mobilesam``, ``sam``, ``felzenszwalb`` or ``gt`` (ground-truth instance masks; no
+    settings)."""
+    embedder: EmbedderName = "auto"
+    """Embedder backend: ``auto`` (``clip`` when open_clip weights are found locally, else ``conse``), ``clip``,
+    ``conse`` or ``oracle`` (SIMULATED features from ground truth)."""
+    segmenters: SegmenterSettings = _field(default_factory=SegmenterSettings)
+    """Settings of each segmenter backend, by name (``perception.segmenters.mobilesam.points_per_side``, ...)."""
+    embedders: EmbedderSettings = _field(default_factory=EmbedderSettings)
+    """Settings of each embedder backend, by name (``perception.embedders.clip.model_name``, ...)."""
+    max_side: NonNegativeInt = 0
     """Segment a copy of the image downscaled so its longer side is at most this (masks are resized back with
     nearest neighbour); 0: segment at full resolution."""
-    min_mask_area: float = 0.001
-    """Masks covering less than this share of the image are dropped before label maps and instances."""
-    instance_point_stride: int = 2
+    min_mask_area: Annotated[float, Range(ge=0, lt=1)] = 0.001
+    """Masks covering less than this share of the image (in [0, 1)) are dropped before label maps and
+    instances."""
+    instance_point_stride: PositiveInt = 2
     """Every ``stride``-th pixel (in u and v) of a mask back-projects to the instance candidate's 3D points."""
     background: bool = False
     """Run perception in one worker thread so the field's steps do not wait for it; results are integrated in
     frame order (the map after :meth:`~o2vmap.mapper.Mapper.flush` is the same as with synchronous perception)."""
-    max_pending: int = 1
+    max_pending: NonNegativeInt = 1
     """With ``background``: frames whose perception may still be running before ``add_frame`` waits for the
     oldest (bounds the lag of semantics behind geometry)."""
 
+    def segmenter_config(self) -> Any:
+        """The chosen segmenter's settings (None for ``gt``)."""
+        return self.segmenters.of(self.segmenter)
+
+    def segmenter_kwargs(self) -> dict[str, Any]:
+        """The chosen segmenter's settings as keyword arguments of ``make_segmenter(self.segmenter, ...)``."""
+        chosen = self.segmenter_config()
+        return {} if chosen is None else asdict(chosen)
+
+    def embedder_kwargs(self) -> dict[str, Any]:
+        """The chosen embedder's settings as keyword arguments of ``make_embedder(self.embedder, ...)``.
+
+        For ``auto``: the ``clip`` settings plus the ``conse`` ones ``clip`` does not have (``make_embedder``
+        takes one value per field; :func:`o2vmap.perception.build_embedder` takes both sets as they are).
+        """
+        if self.embedder == "auto":
+            return asdict(self.embedders.conse) | asdict(self.embedders.clip)
+        return asdict(self.embedders.of(self.embedder))
+
+    @classmethod
+    def upgrade_dict(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """Rewrite the older form (``segmenter_options`` / ``embedder_options`` dicts) into per-backend settings.
+
+        Run folders written before the typed backend settings keep loading: ``segmenter_options`` become the
+        fields of ``segmenters.<segmenter>``, ``embedder_options`` those of ``embedders.<embedder>`` (for
+        ``auto``: each field goes to ``clip`` and / or ``conse``, whichever has it).
+
+        Raises:
+            ConfigError: Options for ``gt`` or fields the backend does not have (naming the key).
+        """
+        data = dict(data)
+        if "segmenter_options" in data:
+            options = data.pop("segmenter_options")
+            name = data.get("segmenter", cls.segmenter)
+            _move_options(data, "segmenter_options", options, "segmenters", {name: SEGMENTER_CONFIGS.get(name)}, name)
+        if "embedder_options" in data:
+            options = data.pop("embedder_options")
+            name = data.get("embedder", cls.embedder)
+            kinds = dict(zip(("clip", "conse"), EMBEDDER_CONFIGS["auto"], strict=True)) if name == "auto" else None
+            if kinds is None:
+                kinds = {name: EMBEDDER_CONFIGS[name][0] if name in EMBEDDER_CONFIGS else None}
+            _move_options(data, "embedder_options", options, "embedders", kinds, name)
+        return data
+
+
+def _move_options(
+    data: dict[str, Any], old_key: str, options: Any, table: str, kinds: dict[str, type | None], name: str
+) -> None:
+    """Put the old free-form ``options`` of backend ``name`` into ``data[table][<each backend in kinds>]``."""
+    if not isinstance(options, dict):
+        raise ConfigError(old_key, f"expected a mapping of the backend's settings, got {options!r}")
+    if not options:
+        return
+    if name not in (SEGMENTER_NAMES if table == "segmenters" else EMBEDDER_NAMES):
+        return  # the name check reports it
+    sections = data.setdefault(table, {})
+    if not isinstance(sections, dict):
+        raise ConfigError(table, f"expected a section, got {sections!r}")
+    for key, value in options.items():
+        owners = [b for b, kind in kinds.items() if kind is not None and key in {f.name for f in fields(kind)}]
+        if not owners:
+            raise ConfigError(f"{old_key}.{key}", f"not a setting of the {name} {table[:-1]}")
+        for backend in owners:
+            section = sections.setdefault(backend, {})
+            if isinstance(section, dict):
+                section[key] = value
+
 
 @dataclass
-class QueryConfig:
+class QueryConfig(Checked):
     """Text queries, relevance and segmentation."""
 
-    negatives: tuple[str, ...] = DEFAULT_NEGATIVES
-    """Canonical negative phrases of the LERF relevancy."""
+    negatives: Annotated[tuple[Annotated[str, MinLength(1)], ...], MinLength(1)] = DEFAULT_NEGATIVES
+    """Canonical negative phrases of the LERF relevancy (at least one, none empty)."""
     render_source: Literal["auto", "field", "depth", "voxels"] = "auto"
     """Where per-pixel samples come from: ``field`` (rendered near-surface samples and weights), ``depth`` (the
     back-projected measured depth, one sample of weight 1 per pixel), ``voxels`` (the midpoint of the first
@@ -111,17 +222,22 @@ class QueryConfig:
     segment_rule: Literal["threshold", "instance", "both"] = "threshold"
     """``threshold``: pixels whose relevance reaches the adaptive threshold (see ``segment_ratio``);
     ``instance``: pixels whose surface point lies in the top instance's box; ``both``: both conditions."""
-    segment_floor: float = 0.5
+    segment_floor: Share = 0.5
     """Absolute relevance floor of ``threshold`` (0.5 = no better than the closest negative phrase)."""
-    segment_ratio: float = 0.5
+    segment_ratio: Share = 0.5
     """Threshold = max(floor, median + ratio * (max - median)) of the relevancy over all observed leaves."""
-    instance_box_margin: float = 0.05
+    instance_box_margin: NonNegativeFloat = 0.05
     """Meters added on every side of the top instance's box for the ``instance`` rule."""
 
 
 @dataclass
-class MapperConfig:
-    """All settings of the online mapper."""
+class MapperConfig(Checked):
+    """All settings of the online mapper.
+
+    Every value is checked when the config is built (and again by :meth:`validate`, e.g. when the
+    :class:`~o2vmap.mapper.Mapper` is built from a config changed in place): a bad one raises a ``ValueError``
+    naming its dotted key, the value and what is expected.
+    """
 
     core: CoreConfig = _field(default_factory=CoreConfig)
     """The Rust voxel map (before the ablation is applied)."""
@@ -131,40 +247,24 @@ class MapperConfig:
     """Segmentation and language features."""
     query: QueryConfig = _field(default_factory=QueryConfig)
     """Queries, relevance and segmentation."""
-    semantic_every: int = 10
+    semantic_every: PositiveInt = 10
     """Segmentation + embedding + integration run on every ``semantic_every``-th frame (the first included)."""
-    field_allocate_stride: int = 4
+    field_allocate_stride: PositiveInt = 4
     """Without the field, every ``stride``-th depth pixel (in u and v) of non-semantic frames allocates voxels."""
     ablation: Literal["full", "no-voting", "no-split"] = "full"
     """``full``; ``no-voting``: last observation wins (``queue_capacity=1, merge_threshold=1.0``: the single entry
     is replaced by every new observation); ``no-split``: voxels never split (``max_depth=0``)."""
-    num_threads: int = 0
+    num_threads: Annotated[int, Range(ge=0, le=4096)] = 0
     """Threads of the core and of torch (0: leave both at their defaults)."""
 
-    def __post_init__(self) -> None:
-        """Check the settings (ValueError naming the field)."""
-        if self.ablation not in ABLATIONS:
-            raise ValueError(f"ablation: expected one of {', '.join(ABLATIONS)}, got {self.ablation!r}")
-        if int(self.semantic_every) < 1:
-            raise ValueError(f"semantic_every: expected >= 1, got {self.semantic_every}")
-        if int(self.field_allocate_stride) < 1:
-            raise ValueError(f"field_allocate_stride: expected >= 1, got {self.field_allocate_stride}")
-        if self.query.render_source not in ("auto", "field", "depth", "voxels"):
-            raise ValueError(f"query.render_source: unknown source {self.query.render_source!r}")
-        if self.query.segment_rule not in ("threshold", "instance", "both"):
-            raise ValueError(f"query.segment_rule: unknown rule {self.query.segment_rule!r}")
-        if not self.query.negatives:
-            raise ValueError("query.negatives: expected at least one negative phrase")
-        if not 0.0 <= self.perception.min_mask_area < 1.0:
-            raise ValueError(
-                f"perception.min_mask_area: expected a share in [0, 1), got {self.perception.min_mask_area}"
-            )
-        if int(self.perception.instance_point_stride) < 1:
-            raise ValueError(
-                f"perception.instance_point_stride: expected >= 1, got {self.perception.instance_point_stride}"
-            )
-        if int(self.perception.max_side) < 0:
-            raise ValueError(f"perception.max_side: expected >= 0, got {self.perception.max_side}")
+    def validate(self) -> MapperConfig:
+        """Check every value again (after changes in place); returns the config.
+
+        Raises:
+            ValueError: A bad value (:class:`~o2vmap.config_schema.ConfigError`, naming its dotted key).
+        """
+        validate(self)
+        return self
 
     def core_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``o2vmap._core.VoxelMap`` with the ablation applied.
@@ -184,11 +284,10 @@ class MapperConfig:
         """A deep copy with top-level fields changed (e.g. ``config.replace(ablation="no-split")``)."""
         out = copy.deepcopy(self)
         for key, value in changes.items():
-            if not hasattr(out, key):
+            if key not in {f.name for f in fields(out)}:
                 raise TypeError(f"MapperConfig has no field {key!r}")
             setattr(out, key, value)
-        out.__post_init__()
-        return out
+        return out.validate()
 
     def to_dict(self) -> dict[str, Any]:
         """All settings as plain JSON-able values (for reports and saved maps)."""
@@ -196,45 +295,16 @@ class MapperConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MapperConfig:
-        """Rebuild a config written by :meth:`to_dict` (unknown keys raise TypeError naming them)."""
-        from o2vmap.field.config import (
-            ColorGridConfig,
-            DecoderConfig,
-            EncodingConfig,
-            MeshConfig,
-            OptimConfig,
-            RenderConfig,
-            SamplingConfig,
-            TableConfig,
-        )
+        """Rebuild a config written by :meth:`to_dict`, or its older form (run folders of earlier versions).
 
-        data = copy.deepcopy(data)
-        fd = data.pop("field", {})
-        sub = {
-            "tables": TableConfig,
-            "encoding": EncodingConfig,
-            "decoder": DecoderConfig,
-            "color_grid": ColorGridConfig,
-            "sampling": SamplingConfig,
-            "render": RenderConfig,
-            "optim": OptimConfig,
-            "mesh": MeshConfig,
-        }
-        for key, kind in sub.items():
-            if key in fd:
-                fd[key] = kind(**fd[key])
-        if "decoder" in fd:
-            fd["decoder"].skips = tuple(fd["decoder"].skips)
-        query = data.pop("query", {})
-        if "negatives" in query:
-            query["negatives"] = tuple(query["negatives"])
-        return cls(
-            core=CoreConfig(**data.pop("core", {})),
-            field=MapperFieldConfig(**fd),
-            perception=PerceptionConfig(**data.pop("perception", {})),
-            query=QueryConfig(**query),
-            **data,
-        )
+        The older form has ``perception.segmenter_options`` / ``embedder_options`` dicts (see
+        :meth:`PerceptionConfig.upgrade_dict`).
+
+        Raises:
+            ValueError: An unknown key or a bad value (:class:`~o2vmap.config_schema.ConfigError`, naming its
+                dotted key).
+        """
+        return build(cls, copy.deepcopy(data))
 
     @classmethod
     def preset(cls, name: str, **changes: Any) -> MapperConfig:
@@ -272,9 +342,9 @@ def _cpu_preset() -> MapperConfig:
         field=fc,
         perception=PerceptionConfig(
             segmenter="mobilesam",
-            segmenter_options={"points_per_side": 8, "device": "cpu"},
+            segmenters=SegmenterSettings(mobilesam=MobileSamConfig(points_per_side=8, device="cpu")),
             embedder="conse",
-            embedder_options={"device": "cpu"},
+            embedders=EmbedderSettings(conse=ConseConfig(device="cpu")),
             max_side=320,
             background=True,
         ),
@@ -294,9 +364,14 @@ def _paper_preset() -> MapperConfig:
         field=fc,
         perception=PerceptionConfig(
             segmenter="sam",
-            segmenter_options={"points_per_side": 32, "device": "cuda"},
+            segmenters=SegmenterSettings(
+                mobilesam=MobileSamConfig(device="cuda"),
+                sam=SamConfig(points_per_side=32, device="cuda"),
+            ),
             embedder="clip",
-            embedder_options={"model_name": "ViT-B-16", "device": "cuda"},
+            embedders=EmbedderSettings(
+                clip=ClipConfig(model_name="ViT-B-16", device="cuda"), conse=ConseConfig(device="cuda")
+            ),
         ),
         semantic_every=5,
     )

@@ -1,4 +1,4 @@
-"""``o2vmap demo --out DIR``: build the ``tabletop`` sim scene, map it online, answer its queries, write a report.
+"""The demo (``o2vmap demo --out DIR``): map the ``tabletop`` sim scene online, answer its queries, report.
 
 Steps: render the scene into ``DIR/scene`` (an o2v folder with ground truth), map every frame with the ``cpu``
 preset (MobileSAM 8x8 + ConSE unless overridden), then for each of the scene's queries: the top instances, the
@@ -11,7 +11,6 @@ from the neural field at the last frame's pose. Writes ``DIR/report.json``, ``DI
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import time
@@ -19,33 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the demo's options."""
-    parser.add_argument("--out", required=True, type=Path, help="output folder (created; reused if present)")
-    parser.add_argument("--frames", type=int, default=40, help="frames of the camera path (default 40)")
-    parser.add_argument("--size", default="320x240", help="image size WxH (default 320x240)")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (placement, path phase)")
-    parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
-    parser.add_argument("--segmenter", default=None, help="override the preset's segmenter (e.g. gt)")
-    parser.add_argument("--embedder", default=None, help="override the preset's embedder (e.g. oracle)")
-    parser.add_argument("--semantic-every", type=int, default=None, help="override the preset's semantic_every")
-    parser.add_argument("--eval-every", type=int, default=5, help="evaluate the IoU on every N-th frame")
-    parser.add_argument("--render-size", default="160x120", help="size WxH of the relevance PNGs")
-    parser.add_argument("--no-field", action="store_true", help="semantic-only map (no field, no mesh)")
-
-
-def parse_size(text: str, name: str = "size") -> tuple[int, int]:
-    """``"WxH"`` -> ``(W, H)``.
-
-    Raises:
-        ValueError: Not two positive integers joined by ``x``.
-    """
-    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
-    if not match or int(match.group(1)) < 8 or int(match.group(2)) < 8:
-        raise ValueError(f"{name}: expected WxH with both >= 8 (e.g. 320x240), got {text!r}")
-    return int(match.group(1)), int(match.group(2))
 
 
 def _pooled_iou(pred: np.ndarray, target: np.ndarray) -> tuple[int, int]:
@@ -71,8 +43,41 @@ def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_") or "query"
 
 
-def run_demo(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the demo and return the report (also written to ``args.out/report.json``)."""
+def run_demo(
+    out: str | Path,
+    *,
+    frames: int = 40,
+    size: tuple[int, int] = (320, 240),
+    seed: int = 0,
+    preset: str = "cpu",
+    segmenter: str | None = None,
+    embedder: str | None = None,
+    semantic_every: int | None = None,
+    eval_every: int = 5,
+    render_size: tuple[int, int] = (160, 120),
+    field: bool = True,
+) -> dict[str, Any]:
+    """Run the demo and return the report (also written to ``out/report.json``).
+
+    Args:
+        out: Output folder (created; reused if present).
+        frames: Frames of the camera path.
+        size: Image size ``(width, height)``, both >= 8.
+        seed: Scene seed (placement, path phase).
+        preset: ``MapperConfig`` preset (``cpu`` or ``paper``).
+        segmenter: Segmenter replacing the preset's (its settings stay as the preset has them), or None.
+        embedder: Embedder replacing the preset's, or None.
+        semantic_every: Replaces the preset's ``semantic_every``, or None.
+        eval_every: Evaluate the IoU on every N-th frame.
+        render_size: Size ``(width, height)`` of the relevance PNGs, both >= 8.
+        field: Train the neural field (False: semantic-only map, no mesh).
+
+    Returns:
+        The report.
+
+    Raises:
+        ValueError: A bad argument (the message names it).
+    """
     import cv2
 
     from o2vmap.config import MapperConfig
@@ -81,30 +86,31 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
     from o2vmap.field.mesh import write_ply
     from o2vmap.mapper import Mapper
 
-    width, height = parse_size(args.size)
-    rw, rh = parse_size(args.render_size, "render-size")
-    if args.frames < 1:
-        raise ValueError(f"frames: expected >= 1, got {args.frames}")
-    if args.eval_every < 1:
-        raise ValueError(f"eval-every: expected >= 1, got {args.eval_every}")
-    out = Path(args.out)
+    width, height = _check_size(size, "size")
+    rw, rh = _check_size(render_size, "render_size")
+    if frames < 1:
+        raise ValueError(f"frames: expected >= 1, got {frames}")
+    if eval_every < 1:
+        raise ValueError(f"eval_every: expected >= 1, got {eval_every}")
+    changes: dict[str, Any] = {}
+    if segmenter is not None:
+        changes["perception.segmenter"] = segmenter
+    if embedder is not None:
+        changes["perception.embedder"] = embedder
+    if semantic_every is not None:
+        changes["semantic_every"] = semantic_every
+    changes["field.enabled"] = bool(field)
+    config = _with_changes(MapperConfig.preset(preset), changes)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    scene_dir = make_scene(out / "scene", "tabletop", args.frames, args.seed, width, height, overwrite=True)
+    scene_dir = make_scene(out / "scene", "tabletop", frames, seed, width, height, overwrite=True)
     seconds_scene = time.perf_counter() - start
     dataset = load(scene_dir)
     gt = dataset.ground_truth
     objects = {int(i): o for i, o in gt.objects.items()}
     classes = {i: str(o["class"]) for i, o in objects.items()}
 
-    config = MapperConfig.preset(args.preset)
-    if args.segmenter:
-        config.perception.segmenter, config.perception.segmenter_options = args.segmenter, {}
-    if args.embedder:
-        config.perception.embedder, config.perception.embedder_options = args.embedder, {}
-    if args.semantic_every:
-        config.semantic_every = int(args.semantic_every)
-    config.field.enabled = not args.no_field
     t0 = time.perf_counter()
     mapper = Mapper(config, classes=classes)
     seconds_models = time.perf_counter() - t0
@@ -117,7 +123,7 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
             {k: stats[k] for k in ("frame", "semantic", "masks", "splits", "votes", "instances") if k in stats}
             | {"seconds": {k: round(v, 4) for k, v in stats["seconds"].items()}}
         )
-        if i % args.eval_every == 0 or i == len(dataset) - 1:
+        if i % eval_every == 0 or i == len(dataset) - 1:
             eval_frames.append(frame)
     mapper.flush()  # background perception: integrate the last frames (the wait counts in the fps)
     summary = mapper.summary()
@@ -169,8 +175,8 @@ def run_demo(args: argparse.Namespace) -> dict[str, Any]:
 
     defined = [v["iou"] for v in per_query.values() if v["iou"] is not None]
     report = {
-        "scene": {"name": "tabletop", "frames": args.frames, "size": [width, height], "seed": args.seed},
-        "preset": args.preset,
+        "scene": {"name": "tabletop", "frames": frames, "size": [width, height], "seed": seed},
+        "preset": preset,
         "segmenter": summary["segmenter"],
         "embedder": summary["embedder"],
         "simulated_features": summary["simulated_features"],
@@ -217,16 +223,27 @@ def _json_default(value: object) -> object:
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-def run(args: argparse.Namespace) -> int:
-    """CLI entry: run the demo, print a short table."""
-    report = run_demo(args)
-    print(
-        f"o2vmap demo: {report['mapping']['frames']} frames at {report['fps']:.2f} fps "
-        f"({report['segmenter']} + {report['embedder']}); {len(report['instances'])} instances"
-    )
-    for text, iou in report["per_query_iou"].items():
-        print(f"  {text:<20} IoU {'n/a' if iou is None else f'{iou:.3f}'}")
-    if report["note"]:
-        print(f"  note: {report['note']}")
-    print(f"  report: {Path(args.out) / 'report.json'} ({report['seconds']['total']:.1f} s)")
-    return 0
+def _check_size(size: Any, name: str) -> tuple[int, int]:
+    """``(width, height)`` with both integers >= 8, or ValueError naming ``name``."""
+    try:
+        width, height = (int(v) for v in size)
+        ok = all(int(v) == v for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected (width, height), got {size!r}") from None
+    if not ok or width < 8 or height < 8:
+        raise ValueError(f"{name}: expected (width, height) with both >= 8, got {size!r}")
+    return width, height
+
+
+def _with_changes(config: Any, changes: dict[str, Any]) -> Any:
+    """``config`` with dotted settings replaced, checked (ValueError naming the key)."""
+    from o2vmap.config_schema import build
+
+    tree = config.to_dict()
+    for dotted, value in changes.items():
+        node = tree
+        *parents, last = dotted.split(".")
+        for name in parents:
+            node = node[name]
+        node[last] = value
+    return build(type(config), tree)

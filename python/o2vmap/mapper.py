@@ -90,11 +90,14 @@ class Mapper:
 
         Raises:
             TypeError: ``config`` is not a :class:`MapperConfig`.
+            ValueError: A setting of ``config`` has a wrong type or is out of range (the message names its dotted
+                key).
         """
         if config is None:
             config = MapperConfig()
         if not isinstance(config, MapperConfig):
             raise TypeError(f"config: expected a MapperConfig, got {type(config).__name__}")
+        config.validate()  # every value's type and range, named by its dotted key, before anything is built
         self.config = config
         if config.num_threads:
             import torch
@@ -103,27 +106,13 @@ class Mapper:
             _core.set_num_threads(int(config.num_threads))
         pc = config.perception
         if segmenter is None:
-            from o2vmap.perception import make_segmenter
+            from o2vmap.perception.registry import build_segmenter
 
-            try:
-                segmenter = make_segmenter(pc.segmenter, **pc.segmenter_options)
-            except TypeError as exc:  # options of another backend (e.g. a preset's, after --set segmenter=...)
-                raise ValueError(
-                    f"perception.segmenter_options: {sorted(pc.segmenter_options)} do not fit the "
-                    f"{pc.segmenter!r} segmenter ({exc}); set perception.segmenter_options to its own options "
-                    "(e.g. {})"
-                ) from exc
+            segmenter = build_segmenter(pc.segmenter, pc.segmenters)
         if embedder is None:
-            from o2vmap.perception import make_embedder
+            from o2vmap.perception.registry import build_embedder
 
-            try:
-                embedder = make_embedder(pc.embedder, **pc.embedder_options)
-            except TypeError as exc:
-                raise ValueError(
-                    f"perception.embedder_options: {sorted(pc.embedder_options)} do not fit the "
-                    f"{pc.embedder!r} embedder ({exc}); set perception.embedder_options to its own options "
-                    "(e.g. {})"
-                ) from exc
+            embedder = build_embedder(pc.embedder, pc.embedders)
         self.segmenter = segmenter
         self.embedder = embedder
         self.classes = {int(k): str(v) for k, v in (classes or {}).items()}

@@ -1,4 +1,6 @@
-"""``o2vmap bench core``: each core operation timed in Rust and in its numpy reference, in one process.
+"""Benchmark of the Rust core (``o2vmap bench core``): each operation in Rust and in its numpy reference.
+
+Both run in one process.
 
 Before timing, every case checks that the Rust result equals the reference result on the same data; a mismatch is an
 error, not a figure. Timings are the median of ``--repeats`` runs; the ratio is ``reference_ms / rust_ms``.
@@ -6,8 +8,6 @@ error, not a figure. Timings are the median of ``--repeats`` runs; the ratio is 
 
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import time
 from collections.abc import Callable
@@ -208,38 +208,49 @@ CASES: dict[str, Callable[[np.random.Generator], Case]] = {
 }
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``o2vmap bench core``."""
-    parser.add_argument("--json", action="store_true", help="print only the JSON result")
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs per implementation (median is reported)")
-    parser.add_argument("--only", default="", help="comma-separated subset of cases: " + ", ".join(CASES))
-    parser.add_argument("--seed", type=int, default=0, help="random seed of the generated data")
+def run_cases(
+    names: list[str] | None = None, repeats: int = 3, seed: int = 0, progress: Callable[[str], None] | None = None
+) -> dict[str, dict[str, float]]:
+    """Check and time the cases: ``{name: {rust_ms, reference_ms, ratio, ...}}``.
 
+    Each case's Rust result is compared with its reference on the same data first (a mismatch raises
+    AssertionError); timings are medians of ``repeats`` runs.
 
-def run(args: argparse.Namespace) -> int:
-    """Run the benchmark and print JSON ``{op: {rust_ms, reference_ms, ratio, ...}}``; 1 if a bar is missed."""
-    names = [n for n in (args.only.split(",") if args.only else CASES) if n]
+    Args:
+        names: Cases to run (default all of :data:`CASES`, in order).
+        repeats: Timed runs per implementation.
+        seed: Seed of the generated data.
+        progress: Called with one line per case.
+
+    Returns:
+        The results by case.
+
+    Raises:
+        ValueError: An unknown case name or ``repeats < 1``.
+    """
+    names = list(CASES) if names is None else list(names)
     unknown = [n for n in names if n not in CASES]
     if unknown:
-        raise ValueError(f"--only: unknown case(s) {unknown}; expected some of {list(CASES)}")
-    if args.repeats < 1:
-        raise ValueError(f"--repeats: expected >= 1, got {args.repeats}")
+        raise ValueError(f"unknown case(s) {unknown}; expected some of {list(CASES)}")
+    if repeats < 1:
+        raise ValueError(f"repeats: expected >= 1, got {repeats}")
     results: dict[str, dict[str, float]] = {}
     for name in names:
-        case = CASES[name](np.random.default_rng(args.seed))
+        case = CASES[name](np.random.default_rng(seed))
         case.check(case.rust(), case.reference())  # equality before any timing (also warms up)
-        rust_ms, out = _median_ms(case.rust, args.repeats)
-        ref_ms, _ = _median_ms(case.reference, args.repeats)
+        rust_ms, out = _median_ms(case.rust, repeats)
+        ref_ms, _ = _median_ms(case.reference, repeats)
         results[name] = {
             "rust_ms": round(rust_ms, 3),
             "reference_ms": round(ref_ms, 3),
             "ratio": round(ref_ms / rust_ms, 2),
         }
         results[name].update(case.extra(rust_ms, out))
-        if not args.json:
-            print(f"{name}: rust {rust_ms:.1f} ms, reference {ref_ms:.1f} ms, ratio {ref_ms / rust_ms:.1f}x")
-    print(json.dumps(results, indent=None if args.json else 2))
-    missed = [n for n in results if results[n]["ratio"] < BARS.get(n, 0.0)]
-    if missed and not args.json:
-        print(f"below the bar: {missed}")
-    return 0
+        if progress is not None:
+            progress(f"{name}: rust {rust_ms:.1f} ms, reference {ref_ms:.1f} ms, ratio {ref_ms / rust_ms:.1f}x")
+    return results
+
+
+def below_bars(results: dict[str, dict[str, float]]) -> list[str]:
+    """The cases whose ratio is below their bar in :data:`BARS`."""
+    return [n for n in results if results[n]["ratio"] < BARS.get(n, 0.0)]

@@ -1,4 +1,4 @@
-"""``o2vmap bench field``: the neural field on 7-Scenes kitchen frames against a 2 cm TSDF peer.
+"""Benchmark of the neural field (``o2vmap bench field``) on 7-Scenes kitchen frames against a 2 cm TSDF peer.
 
 Every ``--stride``-th of frames ``0 .. --frames - 1`` is mapped (FieldTrainer, default CPU preset); frames
 ``--heldout-first .. --heldout-first + --heldout - 1`` (default 101-110) are held out. On each held-out
@@ -36,12 +36,11 @@ Prints one JSON object with ``--json`` (details go to stderr).
 
 from __future__ import annotations
 
-import argparse
 import functools
-import json
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,45 +51,43 @@ _FX = _FY = 585.0
 _CX, _CY = 320.0, 240.0
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the benchmark's options."""
-    default = Path(os.environ.get("O2V_DATA", "/work/shared/data")) / "7scenes-kitchen"
-    parser.add_argument("--data", type=Path, default=default, help="7-Scenes folder (frame-XXXXXX.*)")
-    parser.add_argument("--frames", type=int, default=100, help="map among frames 0 .. frames-1")
-    parser.add_argument("--stride", type=int, default=2, help="map every stride-th frame")
-    parser.add_argument("--heldout-first", type=int, default=101, help="first held-out frame")
-    parser.add_argument("--heldout", type=int, default=10, help="number of held-out frames")
-    parser.add_argument("--eval-scale", type=int, default=4, help="render held-out views at 1/scale resolution")
-    parser.add_argument("--iters", type=int, default=None, help="Adam steps per frame (default: the preset)")
-    parser.add_argument("--rays", type=int, default=None, help="rays per step (default: the preset)")
-    parser.add_argument("--device", default="cpu", help="torch device")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        dest="overrides",
-        metavar="KEY=VALUE",
-        help="override a field setting, dotted below FieldConfig (e.g. --set color_grid.levels=3); repeatable",
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="torch and core threads (default: every core this process may run on; the field runs alone here)",
-    )
-    parser.add_argument("--no-tsdf", action="store_true", help="skip the Open3D TSDF peer")
-    parser.add_argument(
-        "--no-register-color",
-        action="store_true",
-        help="use the color images as stored (raw 7-Scenes color is not registered to depth; see datasets.registration)",
-    )
-    parser.add_argument(
-        "--no-color-baseline",
-        action="store_true",
-        help="register color as if the RGB and IR cameras shared their optical centre (no 2.5 cm offset)",
-    )
-    parser.add_argument("--mesh", type=Path, default=None, help="also write the field's mesh to this PLY")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
+@dataclass
+class FieldBenchOptions:
+    """What ``o2vmap bench field`` maps and evaluates (its command-line options)."""
+
+    data: Path = field(default_factory=lambda: Path(os.environ.get("O2V_DATA", "/work/shared/data")) / "7scenes-kitchen")
+    """7-Scenes folder (``frame-XXXXXX.*``)."""
+    frames: int = 100
+    """Map among frames ``0 .. frames - 1``."""
+    stride: int = 2
+    """Map every ``stride``-th frame."""
+    heldout_first: int = 101
+    """First held-out frame."""
+    heldout: int = 10
+    """Number of held-out frames."""
+    eval_scale: int = 4
+    """Render held-out views at 1/scale resolution."""
+    threads: int | None = None
+    """Torch and core threads (None: every core this process may run on)."""
+    tsdf: bool = True
+    """Run the Open3D TSDF peer."""
+    register_color: bool = True
+    """Register color to depth (False: the color images as stored)."""
+    color_baseline: bool = True
+    """Register through the depth with the Kinect RGB camera's offset (False: shared optical centre)."""
+    mesh: Path | None = None
+    """Also write the field's mesh to this PLY."""
+
+    def check(self) -> None:
+        """Refuse impossible options (ValueError / FileNotFoundError naming the option)."""
+        if not Path(self.data).is_dir():
+            raise FileNotFoundError(f"--data: 7-Scenes folder not found at {self.data} (set O2V_DATA)")
+        if self.stride < 1 or self.frames < 1 or self.eval_scale < 1:
+            raise ValueError("--stride, --frames, --eval-scale: expected positive integers")
+        if self.heldout < 1 or self.heldout_first < 0:
+            raise ValueError("--heldout: expected >= 1, --heldout-first: expected >= 0")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"--threads: expected a positive integer, got {self.threads}")
 
 
 @functools.lru_cache(maxsize=2)
@@ -200,49 +197,31 @@ def _tsdf_depths(
     return out, colors, seconds
 
 
-def field_config(device: str, overrides: list[str]) -> Any:
-    """The default field settings on ``device`` with ``KEY=VALUE`` overrides (keys dotted below FieldConfig).
+def run_field_bench(options: FieldBenchOptions, cfg: Any) -> dict[str, Any]:
+    """Map the 7-Scenes frames with the field, render the held-out views, compare with the TSDF peer.
 
-    Raises:
-        ValueError: An unknown key or an invalid value (the message names it).
+    Args:
+        options: What to map and evaluate.
+        cfg: The field's settings (:class:`~o2vmap.field.config.FieldConfig`).
+
+    Returns:
+        The result row (see the module docstring); details go to stderr.
     """
-    from o2vmap.field import FieldConfig
-    from o2vmap.io.config_file import build_config
-
-    if not overrides:
-        return FieldConfig(device=device)
-    cfg = build_config(None, None, [f"field.{item}" for item in overrides]).field
-    cfg.device = device
-    return cfg
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run the benchmark; returns the exit code."""
     import torch
 
     from o2vmap import _core
     from o2vmap.field import FieldTrainer
 
-    root = Path(args.data)
-    if not root.is_dir():
-        raise FileNotFoundError(f"--data: 7-Scenes folder not found at {root} (set O2V_DATA)")
-    if args.stride < 1 or args.frames < 1 or args.eval_scale < 1:
-        raise ValueError("--stride, --frames, --eval-scale: expected positive integers")
-    if args.threads is not None:
-        threads = args.threads
+    options.check()
+    root = Path(options.data)
+    if options.threads is not None:
+        threads = options.threads
     elif hasattr(os, "sched_getaffinity"):  # the cores this process may run on (Linux)
         threads = len(os.sched_getaffinity(0))
     else:
         threads = os.cpu_count() or 1
-    if threads < 1:
-        raise ValueError(f"--threads: expected a positive integer, got {threads}")
     torch.set_num_threads(threads)
     _core.set_num_threads(threads)
-    cfg = field_config(args.device, args.overrides)
-    if args.iters is not None:
-        cfg.optim.iters_per_frame = args.iters
-    if args.rays is not None:
-        cfg.sampling.num_rays = args.rays
     vmap = _core.VoxelMap(voxel_size=0.16)
     trainer = FieldTrainer(vmap, cfg)
     K = _intrinsics()
@@ -251,9 +230,9 @@ def run(args: argparse.Namespace) -> int:
     step_cpu = 0.0
     iters = 0
     t_all = time.perf_counter()
-    register = not args.no_register_color
-    baseline = not args.no_color_baseline
-    for i in range(0, args.frames, args.stride):
+    register = options.register_color
+    baseline = options.color_baseline
+    for i in range(0, options.frames, options.stride):
         ((rgb, depth, pose),) = load_frames(root, [i], register, baseline)
         c0 = time.process_time()
         stats = trainer.step(rgb=rgb, depth=depth, pose=pose, K=K)
@@ -267,8 +246,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     wall = time.perf_counter() - t_all
-    s = args.eval_scale
-    held = load_frames(root, list(range(args.heldout_first, args.heldout_first + args.heldout)), register, baseline)
+    s = options.eval_scale
+    held = load_frames(root, list(range(options.heldout_first, options.heldout_first + options.heldout)), register, baseline)
     l1s, covs, psnrs, psnrs_measured, field_depths = [], [], [], [], []
     t0 = time.perf_counter()
     for rgb, depth, pose in held:
@@ -304,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
         f"({len(mapped) / step_cpu:.2f} mapped frames, {iters / step_cpu:.1f} iters per CPU second)",
         file=sys.stderr,
     )
-    if not args.no_tsdf:
+    if options.tsdf:
         depths, tsdf_colors, tsdf_s = _tsdf_depths(mapped, [p for _, _, p in held], s)
         tsdf_psnr = np.mean(
             [
@@ -328,13 +307,8 @@ def run(args: argparse.Namespace) -> int:
             f"{tsdf_psnr:.2f} dB (holes black)",
             file=sys.stderr,
         )
-    if args.mesh is not None:
+    if options.mesh is not None:
         from o2vmap.field.mesh import extract_mesh, write_ply
 
-        write_ply(args.mesh, extract_mesh(trainer.field))
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for k, v in result.items():
-            print(f"{k}: {v}")
-    return 0
+        write_ply(options.mesh, extract_mesh(trainer.field))
+    return result

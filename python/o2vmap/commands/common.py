@@ -99,16 +99,6 @@ def run_poses(info: Any) -> tuple[np.ndarray, np.ndarray]:
     return poses, frames
 
 
-def parse_size(text: str | None, name: str) -> tuple[int, int] | None:
-    """``"WxH"`` -> ``(W, H)`` or None when ``text`` is None; ValueError naming ``name`` otherwise."""
-    if text is None:
-        return None
-    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not match or int(match.group(1)) < 1 or int(match.group(2)) < 1:
-        raise ValueError(f"{name}: expected WxH with positive integers (e.g. 320x240), got {text!r}")
-    return int(match.group(1)), int(match.group(2))
-
-
 def read_pose_file(path: Path) -> np.ndarray:
     """A 4x4 camera-to-world pose: 16 numbers (one line or four rows), or JSON ``[[...], ...]``.
 

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from o2vmap.commands.arguments import add_set_option
 from o2vmap.commands.common import parse_frames
 
 
@@ -30,16 +31,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset", default="cpu", choices=("cpu", "paper", "default"), help="config preset (default cpu)"
     )
     parser.add_argument("--config", type=Path, default=None, help="partial config file (.json, .toml, .yaml)")
+    add_set_option(parser)
     parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one setting, dotted (e.g. --set field.optim.iters_per_frame=2); repeatable; values are "
-        "JSON when they parse (numbers, true/false, {} ...), else text",
+        "--frames",
+        default=None,
+        metavar="A:B:S",
+        help="frame selection, Python slice over the dataset's frames (e.g. 0:200:2); one that selects no frame is "
+        "refused",
     )
-    parser.add_argument("--frames", default=None, metavar="A:B:S", help="frame selection, Python slice (e.g. 0:200:2)")
     parser.add_argument("--out", required=True, type=Path, help="run folder to write (created)")
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last save (same dataset/frames)"
@@ -123,19 +122,33 @@ def run(args: argparse.Namespace) -> int:
         if (out / MANIFEST).exists():
             raise ValueError(f"--out: {out} already holds a run; pass --resume to continue it or choose another folder")
         frames_text, fmt = args.frames, args.format
-    # argument errors come out before anything is written
+    # argument, config and dataset errors come out before anything is written
     selection = parse_frames(frames_text)
     config = None
     if not args.resume:
         from o2vmap.io.config_file import build_config
 
         config = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
+    from o2vmap.datasets import load
+
+    dataset = load(args.dataset, format=fmt)
+    frames = dataset[selection]
+    if len(frames) == 0:
+        raise ValueError(
+            f"--frames: {frames_text!r} selects no frame of the {len(dataset)} frames of {args.dataset}"
+            f" (positions 0..{len(dataset) - 1})"
+        )
     rerun = _open_rerun(args)
     from o2vmap.io.run_log import run_log
 
     try:
         with run_log(out) as log:
-            return _map(args, out, (selection, frames_text, fmt), config, log, rerun)
+            if dataset.skipped:
+                log.warning(
+                    "%s: the reader skipped %d frame(s) (%s); --frames counts the %d it kept",
+                    *(args.dataset, len(dataset.skipped), dataset.skipped[0].reason, len(dataset)),
+                )
+            return _map(args, out, (dataset, frames, frames_text), config, log, rerun)
     finally:
         if rerun is not None:
             rerun.close()
@@ -153,7 +166,7 @@ def _open_rerun(args: argparse.Namespace) -> Any:
 def _map(
     args: argparse.Namespace,
     out: Path,
-    frames: tuple[slice, str | None, str | None],
+    frames: tuple[Any, Any, str | None],
     config: Any,
     log: logging.Logger,
     rerun: Any,
@@ -163,19 +176,16 @@ def _map(
     Args:
         args: The command's arguments.
         out: The run folder.
-        frames: ``(selection, its text, dataset format)``.
+        frames: ``(dataset, the selected frames, the selection's text)``.
         config: The new run's config (None with ``--resume``).
         log: The run's logger.
         rerun: A :class:`o2vmap.viz.rerun_log.RerunLogger` or None.
     """
-    from o2vmap.datasets import load
     from o2vmap.io.run_folder import load_mapper, save_mapper
     from o2vmap.io.run_log import frame_line
     from o2vmap.mapper import Mapper
 
-    selection, frames_text, fmt = frames
-    dataset = load(args.dataset, format=fmt)
-    frames = dataset[selection]
+    dataset, frames, frames_text = frames
     classes = (
         {int(i): str(o.get("class", "")) for i, o in dataset.ground_truth.objects.items()}
         if getattr(dataset, "ground_truth", None)

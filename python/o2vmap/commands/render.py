@@ -11,7 +11,23 @@ from pathlib import Path
 
 import numpy as np
 
-from o2vmap.commands.common import load_run_for_queries, open_run_dataset, parse_size, read_pose_file
+from o2vmap.commands.arguments import parse_size
+from o2vmap.commands.common import load_run_for_queries, open_run_dataset, read_pose_file
+
+MAX_SIDE = 8192
+"""Largest rendered image side, pixels (``--size``, and the run's camera when no ``--size`` is given)."""
+MAX_PIXELS = 4096 * 4096
+"""Largest rendered image area, pixels (16.8 Mpx: a few GB while rendering). The MCP server's cap
+(:data:`o2vmap.agent.arguments.MAX_PIXELS`, 640x480) bounds an agent's wait; this one bounds a user's memory."""
+
+
+def check_render_size(width: int, height: int, name: str) -> None:
+    """Refuse a render size above :data:`MAX_SIDE` per side or :data:`MAX_PIXELS` in all (ValueError naming it)."""
+    if width > MAX_SIDE or height > MAX_SIDE or width * height > MAX_PIXELS:
+        raise ValueError(
+            f"{name}: {width}x{height} is above the render cap (sides <= {MAX_SIDE}, at most {MAX_PIXELS:,} pixels "
+            "= 4096x4096)"
+        )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,7 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     view.add_argument("--pose", type=Path, metavar="FILE", help="4x4 camera-to-world pose (16 numbers, OpenCV)")
     parser.add_argument("--query", default=None, metavar="TEXT", help="render the relevance of this text")
     parser.add_argument("--mode", choices=("color", "depth"), default="color", help="without --query: what to render")
-    parser.add_argument("--size", default=None, metavar="WxH", help="image size (default: the dataset's)")
+    parser.add_argument(
+        "--size", default=None, metavar="WxH", help=f"image size (default: the dataset's; sides <= {MAX_SIDE})"
+    )
     parser.add_argument("--raw", action="store_true", help="with --query: 8-bit gray relevance instead of a colormap")
     parser.add_argument("--out", required=True, type=Path, help="PNG file to write")
 
@@ -38,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out.suffix.lower() != ".png":
         raise ValueError(f"--out: expected a .png file, got {args.out}")
     size = parse_size(args.size, "--size")
+    if size is not None:
+        check_render_size(*size, "--size")
     mapper, info = load_run_for_queries(args.run_dir)
     if args.frame is not None:
         dataset = open_run_dataset(info)
@@ -54,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         from o2vmap.agent.viewpoint import view_intrinsics
 
         intr = view_intrinsics(intr, *size)  # one focal scale (no stretching), centered crop
+    check_render_size(intr.width, intr.height, "--size" if size is not None else f"{args.run_dir}: the run's camera")
     if args.query is not None:
         rel = mapper.render_relevance(args.query, pose, intr)
         if args.raw:

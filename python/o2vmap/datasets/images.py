@@ -45,7 +45,7 @@ def read_color(path: Path) -> np.ndarray:
 
 
 def read_depth(path: Path, scale: float, invalid: Iterable[int] = ()) -> np.ndarray:
-    """Read a 16-bit depth image as float32 meters.
+    """Read a 16-bit depth image as float32 meters (an 8-bit image is refused).
 
     Args:
         path: 16-bit single-channel PNG.
@@ -54,9 +54,17 @@ def read_depth(path: Path, scale: float, invalid: Iterable[int] = ()) -> np.ndar
 
     Returns:
         float32 (H, W) meters, 0 = no measurement.
+
+    Raises:
+        DatasetError: Not a single-channel 16-bit image (names the file).
     """
     raw = _imread(path, cv2.IMREAD_UNCHANGED)
-    if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
+    if raw.dtype == np.uint8:
+        raise DatasetError(
+            f"{path}: expected a 16-bit depth image, got an 8-bit one (256 levels cannot hold depth: it is likely "
+            "a color or visualisation image, or was converted by a tool that drops bits)"
+        )
+    if raw.ndim != 2 or raw.dtype != np.uint16:
         raise DatasetError(f"{path}: expected a single-channel 16-bit depth image, got {raw.dtype} {raw.shape}")
     depth = raw.astype(np.float32) / np.float32(scale)
     bad = np.isin(raw, np.asarray(list(invalid), dtype=raw.dtype)) if invalid else None

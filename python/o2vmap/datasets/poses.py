@@ -1,7 +1,18 @@
-"""Reading and validating camera-to-world poses from text files."""
+"""Reading and validating camera-to-world poses from text files.
+
+Non-finite poses: the only documented marker of a frame without a pose is ScanNet's lost-tracking matrix, every
+entry ``-inf``, in a per-frame pose file (``pose/N.txt``; 7-Scenes' ``frame-N.pose.txt`` files are read by the
+same rule). Such frames are skipped, recorded in the dataset's ``skipped`` list and counted in a logged warning;
+the frames kept keep their source numbers (``Frame.index``), while positions in the dataset (and so ``--frames``)
+count the frames kept. Any other non-finite pose, and any non-finite value in a trajectory of pose lines (o2v
+``poses.txt``, Replica ``traj.txt``, TUM ``groundtruth.txt``: formats with no such marker), is refused with a
+:class:`~o2vmap.datasets.errors.DatasetError` naming the file and line, rather than skipped (which would shift
+every later frame of a selection).
+"""
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
@@ -13,6 +24,8 @@ from o2vmap.datasets.errors import DatasetError
 
 InvalidPoses = Literal["raise", "skip"]
 """Policy for poses that are finite but not rigid."""
+
+logger = logging.getLogger(__name__)
 
 ROTATION_TOLERANCE = 2e-3
 """Largest accepted ``|R R^T - I|`` entry and ``|det R - 1|``; real trajectories (7-Scenes) reach
@@ -49,8 +62,14 @@ def pose_problem(matrix: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> s
 
 
 def is_lost(reason: str | None) -> bool:
-    """Whether a :func:`pose_problem` reason marks lost tracking (non-finite): skipped, not rejected."""
+    """Whether a :func:`pose_problem` reason is ``"non-finite values"`` (a NaN or inf entry)."""
     return reason == "non-finite values"
+
+
+def is_lost_tracking_marker(matrix: np.ndarray) -> bool:
+    """Whether ``matrix`` is ScanNet's lost-tracking marker: a 4x4 matrix whose every entry is ``-inf``."""
+    m = np.asarray(matrix, dtype=np.float64)
+    return m.shape == (4, 4) and bool(np.all(np.isneginf(m)))
 
 
 def _parse_floats(text: str, where: str) -> np.ndarray:
@@ -144,29 +163,44 @@ def quaternion_pose(translation: np.ndarray, quaternion_xyzw: np.ndarray) -> np.
     return m
 
 
-def accept_pose(matrix: np.ndarray, source: str, skipped: list[Skipped], invalid_poses: InvalidPoses = "raise") -> bool:
+def accept_pose(
+    matrix: np.ndarray,
+    source: str,
+    skipped: list[Skipped],
+    invalid_poses: InvalidPoses = "raise",
+    lost_tracking_marker: bool = False,
+) -> bool:
     """Validate one pose read from ``source``; record or raise when it is invalid.
 
-    Non-finite poses (lost tracking, e.g. ScanNet's ``-inf``) are always skipped and recorded in
-    ``skipped``. Other
-    invalid poses (not rigid, bad last row) raise unless ``invalid_poses == "skip"``.
+    A non-finite pose (NaN or inf) raises, except ScanNet's lost-tracking marker (every entry ``-inf``) where
+    ``lost_tracking_marker`` is True (the per-frame pose files of :func:`records_from_pose_files`): that one is
+    skipped and recorded in ``skipped``. Other invalid poses (not rigid, bad last row) raise unless
+    ``invalid_poses == "skip"``.
 
     Args:
         matrix: The (4, 4) pose.
         source: ``"file:line"`` or the file, used in the message.
         skipped: Where skipped poses are recorded.
-        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses.
+        invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses (finite ones: a NaN or inf always raises).
+        lost_tracking_marker: Skip a matrix of ``-inf`` (the format documents it as lost tracking).
 
     Returns:
         True when the pose is valid and the frame should be kept.
 
     Raises:
-        DatasetError: The pose is not rigid and ``invalid_poses == "raise"``.
+        DatasetError: A non-finite pose that is not the lost-tracking marker, or a non-rigid pose with
+            ``invalid_poses == "raise"`` (names the file and line).
     """
     reason = pose_problem(matrix)
     if reason is None:
         return True
-    if is_lost(reason) or invalid_poses == "skip":
+    if is_lost(reason):
+        if lost_tracking_marker and is_lost_tracking_marker(matrix):
+            skipped.append(Skipped(source, "invalid pose: non-finite values (the lost-tracking marker, all -inf)"))
+            return False
+        marker = "only a matrix of -inf marks lost tracking" if lost_tracking_marker else "no lost-tracking marker"
+        raise DatasetError(f"{source}: invalid camera-to-world pose: non-finite values (NaN or inf; {marker})")
+    if invalid_poses == "skip":
         skipped.append(Skipped(source, f"invalid pose: {reason}"))
         return False
     raise DatasetError(f"{source}: invalid camera-to-world pose: {reason} (pass invalid_poses='skip' to skip it)")
@@ -188,18 +222,32 @@ def records_from_pose_files(
         skipped: Where frames with a skipped pose are recorded.
         invalid_poses: ``"raise"`` or ``"skip"`` for non-rigid poses (see :func:`accept_pose`).
 
+    Frames whose pose file holds the lost-tracking marker (all ``-inf``) are skipped, recorded and counted in a
+    logged warning; any other non-finite pose raises (see the module docstring).
+
     Returns:
         The frames with a valid pose.
 
     Raises:
         FileNotFoundError: A pose file is missing.
-        DatasetError: A pose file is malformed or not rigid (names the file and line), or no frame has a valid pose.
+        DatasetError: A pose file is malformed, non-finite other than the marker, or not rigid (names the file
+            and line), or no frame has a valid pose.
     """
     records = []
+    lost = 0
     for index, color, depth, pose_path in located:
         pose = read_matrix_file(pose_path)
-        if accept_pose(pose, str(pose_path), skipped, invalid_poses):
+        if accept_pose(pose, str(pose_path), skipped, invalid_poses, lost_tracking_marker=True):
             records.append(FrameRecord(index, index / fps, color, depth, pose))
+        elif is_lost_tracking_marker(pose):
+            lost += 1
+    if lost:
+        logger.warning(
+            "%s: skipped %d frame(s) whose pose file holds the lost-tracking marker (all -inf); the kept frames keep"
+            " their source numbers",
+            root,
+            lost,
+        )
     if not records:
         raise DatasetError(f"{root}: no frame with a valid pose ({len(skipped)} skipped)")
     return records

@@ -166,10 +166,10 @@ def run_eval(
     base_config = mapper_config(config)
     perception = base_config.perception
     seg_options = backend_options(
-        config.segmenter, config.segmenter_config, perception.segmenter, perception.segmenter_options
+        config.segmenter, config.segmenter_config, perception.segmenter, perception.segmenter_kwargs()
     )
     emb_options = backend_options(
-        config.embedder, config.embedder_config, perception.embedder, perception.embedder_options
+        config.embedder, config.embedder_config, perception.embedder, perception.embedder_kwargs()
     )
     segmenter = segmenter or make_segmenter(config.segmenter, **seg_options)
     embedder = embedder or make_embedder(config.embedder, **emb_options)

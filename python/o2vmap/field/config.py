@@ -32,69 +32,86 @@ runs of 16:20-16:31, in the slowest half hour of the host.
 The mapper's ``cpu`` and ``paper`` presets (:mod:`o2vmap.config`) keep the field without the grid (and take
 this sampling and the hole rays).
 On a GPU raise ``iters_per_frame`` (e.g. 20-50) and ``num_rays`` (e.g. 4096).
+
+Every value is checked when a config is built (:mod:`o2vmap.config_schema`): its type and its range are in the
+field's type hint (``PositiveInt``: an integer >= 1, ``Share``: a number in [0, 1], ``Range(...)``: the stated
+bounds), and a bad one raises a ``ValueError`` naming the key, the value and what is expected.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
+
+from o2vmap.config_schema import (
+    Checked,
+    Device,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    PowerOfTwo,
+    Range,
+    Share,
+)
 
 
 @dataclass
-class TableConfig:
+class TableConfig(Checked):
     """Per-corner feature tables phi_d (geometry) and phi_c (color)."""
 
-    feature_dim: int = 32
+    feature_dim: PositiveInt = 32
     """Length of each corner's geometry feature and of its color feature."""
-    initial_capacity: int = 1024
+    initial_capacity: PositiveInt = 1024
     """Rows allocated at first; capacity doubles whenever the map has more corners."""
-    init_std: float = 0.01
+    init_std: NonNegativeFloat = 0.01
     """New rows start as N(0, init_std^2) drawn from a generator seeded by the field seed and the row
     index."""
 
 
 @dataclass
-class EncodingConfig:
+class EncodingConfig(Checked):
     """Positional encoding of the world point p fed to the decoders with the interpolated feature."""
 
     kind: Literal["gaussian", "nerf", "none"] = "gaussian"
     """'gaussian': random Fourier features [sin(pB), cos(pB)], B ~ N(0, sigma^2) (fixed, seeded); 'nerf':
     [p, sin(2^k pi p), cos(2^k pi p)] for k < num_frequencies; 'none': no encoding."""
-    num_frequencies: int = 16
+    num_frequencies: NonNegativeInt = 16
     """Number of frequencies (the encoding has 2 * num_frequencies values, plus 3 for 'nerf')."""
-    sigma: float = 8.0
+    sigma: PositiveFloat = 8.0
     """Standard deviation (radians per meter) of the Gaussian Fourier matrix B."""
 
 
 @dataclass
-class ColorGridConfig:
+class ColorGridConfig(Checked):
     """Optional multi-resolution hash grid of color features finer than the voxel corners (f_c reads both)."""
 
-    levels: int = 2
+    levels: NonNegativeInt = 2
     """Number of resolutions (0: no grid, f_c reads the corner features and the encoding only)."""
-    cell: float = 0.04
+    cell: PositiveFloat = 0.04
     """Cell edge (meters) of the coarsest level (the corner features already hold 16 / 8 cm detail)."""
-    scale: float = 2.0
+    scale: Annotated[float, Range(ge=1)] = 2.0
     """Each level's cells are this many times smaller than the previous level's."""
-    features: int = 8
+    features: PositiveInt = 8
     """Feature values per level (f_c's input grows by levels x features)."""
-    table_size: int = 2**17
+    table_size: Annotated[int, PowerOfTwo()] = 2**17
     """Rows per level (a power of two); cells hash into them."""
-    init: float = 1e-4
+    init: NonNegativeFloat = 1e-4
     """Rows start uniform in [-init, init] (near zero: an untrained cell adds next to nothing)."""
-    lr: float = 0.02
+    lr: NonNegativeFloat = 0.02
     """Learning rate of the grid rows (row-subset Adam on the rows each step touches)."""
 
 
 @dataclass
-class DecoderConfig:
+class DecoderConfig(Checked):
     """ConvONet / NICE-SLAM style MLP decoders f_d (occupancy) and f_c (color)."""
 
-    hidden_dim: int = 32
+    hidden_dim: PositiveInt = 32
     """Width of each hidden layer."""
-    num_layers: int = 5
+    num_layers: PositiveInt = 5
     """Number of hidden layers (each Linear + ReLU)."""
-    skips: tuple[int, ...] = (2,)
+    skips: tuple[NonNegativeInt, ...] = (2,)
     """Hidden layers whose input is concatenated with the decoder input (feature + encoding) again."""
     color_uses_geometry: bool = True
     """True: f_c also reads the interpolated geometry feature phi_d (input = [phi_c, phi_d, encoding], as the
@@ -102,109 +119,122 @@ class DecoderConfig:
     occupancy_bias: float = -2.0
     """Initial bias of the occupancy output logit (sigmoid(-2) ~ 0.12: space starts mostly empty)."""
 
+    def cross_checks(self) -> Iterable[tuple[str, str]]:
+        """Each skip names a hidden layer that has a previous one: 1 .. num_layers - 1."""
+        for i, skip in enumerate(self.skips):
+            if not 0 < skip < self.num_layers:
+                yield f"skips[{i}]", f"expected a hidden layer in 1..{self.num_layers - 1} (num_layers - 1), got {skip}"
+
 
 @dataclass
-class SamplingConfig:
+class SamplingConfig(Checked):
     """Pixels per iteration and samples per ray."""
 
-    num_rays: int = 730
+    num_rays: PositiveInt = 730
     """M: pixels sampled per optimisation step (from the current frame and the keyframe window). The CPU
     preset spends its time on more steps of fewer rays: 7 x 730 per frame takes about the time of 5 x 1024
     and gave the better held-out PSNR (see the module docstring); the preset runs 8 x 730."""
-    current_fraction: float = 0.5
+    current_fraction: Share = 0.5
     """Share of the M pixels taken from the current frame; the rest come from the keyframe window."""
     hole_rays: bool = True
     """True: pixels without measured depth (about 11% of a 7-Scenes frame: black or glossy surfaces, IR
     shadows) are drawn too, with the color term only (the paper's loss: color over all M rays, depth over
     the rays with a measurement); their samples and voxels follow the inpainted depth of
     :func:`o2vmap.datasets.depth_holes.fill_depth_holes`. False: rays only where depth was measured."""
-    n_stratified: int = 8
+    n_stratified: NonNegativeInt = 8
     """Stratified samples over the union of the voxel intervals a training ray crosses (core traversal). The
     CPU preset takes 8: 12 gave +0.15 dB held-out PSNR for 1.12x the time per frame (module docstring)."""
-    n_surface: int = 8
+    n_surface: NonNegativeInt = 8
     """Samples in [(1 - surface_band) d, (1 + surface_band) d] around the measured depth d."""
-    surface_band: float = 0.05
+    surface_band: Annotated[float, Range(ge=0, lt=1)] = 0.05
     """Relative half width of the near-surface band."""
-    truncation: float = 0.3
+    truncation: NonNegativeFloat = 0.3
     """Training rays stop at depth + truncation (meters along z) so samples stay near the observed surface."""
-    color_min_weight: float = 1e-3
+    color_min_weight: Share = 1e-3
     """The color decoder runs only at samples whose (detached) ray weight exceeds this (0 = at every valid
     sample); the skipped ones add at most this much each to the rendered color."""
-    near: float = 0.05
+    near: NonNegativeFloat = 0.05
     """Rays start at this z-depth (meters)."""
-    far: float = 8.0
+    far: PositiveFloat = 8.0
     """Rays without a measured depth (rendering) end at this z-depth (meters)."""
+
+    def cross_checks(self) -> Iterable[tuple[str, str]]:
+        """``near < far``, and at least one sample per ray."""
+        if not self.near < self.far:
+            yield "near", f"expected near < far ({self.far:g}), got {self.near:g}"
+        if self.n_stratified + self.n_surface < 1:
+            yield "n_stratified", "expected n_stratified + n_surface >= 1 (samples per training ray), got 0"
 
 
 @dataclass
-class RenderConfig:
+class RenderConfig(Checked):
     """Rendering at arbitrary poses (no measured depth)."""
 
-    n_coarse: int = 32
+    n_coarse: PositiveInt = 32
     """Stratified samples over the voxel intervals in the first pass."""
     two_pass: bool = True
     """True: a second pass with the training distribution (SamplingConfig: n_stratified over the voxels up to
     coarse depth + truncation, n_surface in the surface band) around the coarse depth; False: the coarse
     pass only."""
-    chunk_rays: int = 8192
+    chunk_rays: PositiveInt = 8192
     """Rays per chunk (bounds memory at any resolution)."""
     normalize: bool = True
     """True: where a pixel's accumulated weight A exceeds ``min_accumulation``, the rendered depth and color
     are D / A and I / A (the expectation given that the ray hits a surface; on trained rays A ~ 1, elsewhere
     it removes the bias of D towards 0); False: the raw sums D and I. Training always uses the raw sums."""
-    min_accumulation: float = 0.3
+    min_accumulation: Share = 0.3
     """Pixels with A at or below this keep the raw D and I when ``normalize`` is True."""
     background: Literal["mean", "black"] = "mean"
     """Color behind the field where a ray's weight does not reach 1 (pixels that keep the raw sums): the
     unaccounted share ``1 - A`` of such a pixel's color is filled with this. 'mean': the mean color of the
     mapped pixels (:attr:`o2vmap.field.trainer.FieldTrainer.background_color`); 'black': nothing (the raw
     sum I). Training always uses the raw sums."""
-    keep_samples: int = 4
+    keep_samples: PositiveInt = 4
     """Per pixel, how many highest-weight samples (points, t, weights) are returned for semantic rendering."""
 
 
 @dataclass
-class OptimConfig:
+class OptimConfig(Checked):
     """Online optimisation."""
 
-    iters_per_frame: int = 8
+    iters_per_frame: PositiveInt = 8
     """Adam steps per mapped frame (CPU preset; raise on a GPU)."""
-    first_frame_iters: int = 15
+    first_frame_iters: PositiveInt = 15
     """Adam steps on the very first frame (the map starts empty)."""
-    lr_tables: float = 0.1
+    lr_tables: NonNegativeFloat = 0.1
     """Learning rate of the corner feature tables."""
-    lr_decoders: float = 0.01
+    lr_decoders: NonNegativeFloat = 0.01
     """Learning rate of the decoders (and of the encoding, if learnable)."""
     row_adam: bool = True
     """True: the tables are optimised by :class:`o2vmap.field.rows.RowAdam` on the rows each step touches
     (lazy Adam, cost independent of the map size); False: plain ``torch.optim.Adam`` over the whole tables
     (every row's moments decay and it keeps moving on momentum each step)."""
-    lambda_color: float = 0.2
+    lambda_color: NonNegativeFloat = 0.2
     """lambda_c: weight of the color term of the loss."""
-    keyframe_every: int = 5
+    keyframe_every: PositiveInt = 5
     """Every keyframe_every-th mapped frame becomes a keyframe (the first frame always does)."""
-    window: int = 5
+    window: NonNegativeInt = 5
     """Keyframes mixed into each batch: the newest plus random earlier ones (seeded)."""
-    max_keyframes: int = 200
+    max_keyframes: PositiveInt = 200
     """Keyframes kept in memory (oldest dropped beyond this)."""
-    allocate_stride: int = 4
+    allocate_stride: PositiveInt = 4
     """Back-project every allocate_stride-th pixel (in u and v) of a frame's depth to allocate voxels."""
 
 
 @dataclass
-class MeshConfig:
+class MeshConfig(Checked):
     """Marching cubes inside allocated voxels."""
 
-    subdivisions: int = 8
+    subdivisions: PositiveInt = 8
     """Grid points per voxel edge (grid step = voxel_size / subdivisions)."""
-    level: float = 0.5
+    level: Annotated[float, Range(gt=0, lt=1)] = 0.5
     """Occupancy iso-level."""
-    chunk_points: int = 262144
+    chunk_points: PositiveInt = 262144
     """Grid points evaluated per chunk."""
 
 
 @dataclass
-class FieldConfig:
+class FieldConfig(Checked):
     """All settings of the neural field and its online trainer."""
 
     tables: TableConfig = field(default_factory=TableConfig)
@@ -223,7 +253,7 @@ class FieldConfig:
     """Online optimisation."""
     mesh: MeshConfig = field(default_factory=MeshConfig)
     """Mesh extraction."""
-    device: str = "cpu"
+    device: Device = "cpu"
     """Torch device of the tables and decoders ('cpu', 'cuda', 'cuda:0', ...)."""
-    seed: int = 0
+    seed: Annotated[int, Range(ge=0, le=2**63 - 1)] = 0
     """Seed of every random choice (init, encoding matrix, pixels, sample jitter, keyframe picks)."""

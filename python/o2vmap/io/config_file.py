@@ -1,14 +1,23 @@
-"""MapperConfig from a preset, a config file (JSON, TOML or YAML) and dotted ``key=value`` overrides."""
+"""MapperConfig from a preset, a config file (JSON, TOML or YAML) and dotted ``key=value`` overrides.
+
+Keys are dotted paths from the :class:`~o2vmap.config.MapperConfig` root, the same for every command
+(``core.voxel_size``, ``field.optim.iters_per_frame``, ``perception.segmenters.felzenszwalb.scale``, ...). Every
+value is checked when the config is built (:mod:`o2vmap.config_schema`); an unknown key or a bad value raises a
+``ValueError`` naming where it came from (``--set`` or the config file), the key, the value and what is expected,
+before anything is written.
+"""
 
 from __future__ import annotations
 
 import copy
 import json
 import os
+import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from o2vmap.config import MapperConfig
+from o2vmap.config_schema import ConfigError, build, field_hint
 
 
 def read_config_file(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -20,8 +29,11 @@ def read_config_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"config: file not found: {path}")
-    text = path.read_text(encoding="utf-8")
+        raise FileNotFoundError(f"--config: file not found: {path}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"--config {path}: not a UTF-8 text file ({exc.reason})") from None
     suffix = path.suffix.lower()
     try:
         if suffix == ".json":
@@ -35,19 +47,30 @@ def read_config_file(path: str | os.PathLike[str]) -> dict[str, Any]:
 
             data = yaml.safe_load(text) or {}
         else:
-            raise ValueError(f"config: {path}: expected a .json, .toml, .yaml or .yml file")
-    except ValueError:
-        raise
-    except Exception as exc:  # parser errors of tomllib / yaml
-        raise ValueError(f"config: {path}: cannot parse: {exc}") from exc
+            raise ValueError(f"--config {path}: expected a .json, .toml, .yaml or .yml file")
+    except ValueError as exc:
+        if str(exc).startswith("--config"):
+            raise
+        raise ValueError(f"--config {path}: cannot parse: {_one_line(exc)}") from None
+    except Exception as exc:  # parser errors of yaml (not ValueErrors)
+        raise ValueError(f"--config {path}: cannot parse: {_one_line(exc)}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"config: {path}: expected a table/mapping at the top level")
+        raise ValueError(f"--config {path}: expected a table / mapping of settings at the top level")
     return data
 
 
-def parse_value(text: str) -> Any:
-    """A command-line value: JSON when it parses (numbers, true/false, null, lists, quoted strings), else text."""
+def parse_value(text: str, hint: Any = Any) -> Any:
+    """A command-line value for a setting of type ``hint``.
+
+    A text setting (``str``, ``Literal`` of texts, optionally ``| None``) takes the text as it is (``null`` /
+    ``none`` give None where None is allowed); any other takes JSON when it parses (numbers, true/false, null,
+    lists, ``{...}`` sections), else the text (which the check then refuses, naming the key).
+    """
     lowered = text.strip().lower()
+    if _is_text(hint):
+        if lowered in ("none", "null") and _allows_none(hint):
+            return None
+        return text
     if lowered in ("true", "false"):
         return lowered == "true"
     if lowered in ("none", "null"):
@@ -56,40 +79,6 @@ def parse_value(text: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
-
-
-def _set(tree: dict[str, Any], dotted: str, value: Any, source: str) -> None:
-    parts = dotted.split(".")
-    node: Any = tree
-    for depth, key in enumerate(parts):
-        where = ".".join(parts[:depth]) or "the config"
-        if not isinstance(node, dict):
-            raise ValueError(f"{source} {dotted}: {where} is not a section")
-        last = depth == len(parts) - 1
-        free = depth > 0 and parts[depth - 1].endswith("_options")  # free-form keyword dicts
-        if key not in node and not free:
-            known = ", ".join(sorted(node))
-            raise ValueError(f"{source} {dotted}: unknown key {key!r} in {where} (known: {known})")
-        if last:
-            node[key] = value
-        else:
-            node = node.setdefault(key, {}) if free else node[key]
-
-
-def _merge(tree: dict[str, Any], data: dict[str, Any], source: str, prefix: str = "") -> None:
-    for key, value in data.items():
-        dotted = f"{prefix}{key}"
-        current = tree.get(key) if isinstance(tree, dict) else None
-        if isinstance(value, dict) and isinstance(current, dict) and not key.endswith("_options"):
-            _merge(current, value, source, dotted + ".")
-        else:
-            _set_at(tree, key, value, source, dotted)
-
-
-def _set_at(node: dict[str, Any], key: str, value: Any, source: str, dotted: str) -> None:
-    if key not in node:
-        raise ValueError(f"{source} {dotted}: unknown key {key!r} (known: {', '.join(sorted(node))})")
-    node[key] = value
 
 
 def build_config(
@@ -102,24 +91,116 @@ def build_config(
     Args:
         preset: ``cpu`` / ``paper`` or None for ``MapperConfig()``.
         config_file: Optional partial config file.
-        overrides: ``"section.key=value"`` strings.
+        overrides: ``"section.key=value"`` strings, dotted from the MapperConfig root.
 
     Returns:
         The validated config.
 
     Raises:
-        ValueError: An unknown key or an invalid value (the message names the key).
+        ValueError: An unknown key or an invalid value; the message names its source (``--set`` or the file),
+            the key, the value and what is expected.
     """
     base = MapperConfig.preset(preset) if preset else MapperConfig()
     tree = copy.deepcopy(base.to_dict())
+    origins: dict[str, str] = {}
     if config_file is not None:
-        _merge(tree, read_config_file(config_file), f"config {config_file}:")
+        source = f"--config {config_file}:"
+        data = read_config_file(config_file)
+        try:
+            _merge(tree, data, "", origins, source)
+        except ConfigError as exc:
+            raise ValueError(f"{source} {exc}") from None
     for item in overrides or []:
         if "=" not in item:
             raise ValueError(f"--set {item}: expected key=value (e.g. field.optim.iters_per_frame=2)")
-        key, value = item.split("=", 1)
-        _set(tree, key.strip(), parse_value(value), "--set")
+        key, text = (part.strip() for part in item.split("=", 1))
+        if not key:
+            raise ValueError(f"--set {item}: expected key=value (e.g. field.optim.iters_per_frame=2)")
+        try:
+            hint = field_hint(MapperConfig, key)
+            _set(tree, key, parse_value(text, hint))
+        except ConfigError as exc:
+            raise ValueError(f"--set {exc}") from None
+        origins = {k: v for k, v in origins.items() if not (k == key or k.startswith(key + "."))}
+        origins[key] = "--set"
     try:
-        return MapperConfig.from_dict(tree)
-    except TypeError as exc:
-        raise ValueError(f"config: {exc}") from exc
+        return build(MapperConfig, tree)
+    except ConfigError as exc:
+        raise ValueError(f"{_origin(exc.key, origins)} {exc}".lstrip()) from None
+
+
+def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    """Put ``value`` at ``dotted`` in the config tree (the key was checked by :func:`field_hint`)."""
+    parts = dotted.split(".")
+    node = tree
+    for name in parts[:-1]:
+        node = node[name]
+    if isinstance(value, dict) and isinstance(node.get(parts[-1]), dict):
+        _merge(node[parts[-1]], value, dotted + ".", {}, "")  # a {...} section updates the keys it names
+    else:
+        node[parts[-1]] = value
+
+
+def _merge(tree: dict[str, Any], data: dict[str, Any], prefix: str, origins: dict[str, str], source: str) -> None:
+    """Merge a partial tree into ``tree``; every key must exist there (ConfigError naming the unknown one)."""
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in tree:
+            where = prefix[:-1] or "the config"
+            raise ConfigError(dotted, f"unknown key (known in {where}: {', '.join(tree)})")
+        if isinstance(value, dict) and isinstance(tree[key], dict):
+            _merge(tree[key], value, dotted + ".", origins, source)
+        else:
+            tree[key] = value
+            origins[dotted] = source
+
+
+def _origin(key: str, origins: dict[str, str]) -> str:
+    """Where the value at ``key`` came from (``--set``, the config file, or ``config:``).
+
+    The recorded key at or above it, else one below it, else one in its section (a check of two settings names
+    one of them).
+    """
+    parts = key.split(".")
+    for n in range(len(parts), 0, -1):
+        found = origins.get(".".join(parts[:n]))
+        if found is not None:
+            return found
+    for prefix in [key + "."] + ([".".join(parts[:-1]) + "."] if len(parts) > 1 else []):
+        near = [v for k, v in origins.items() if k.startswith(prefix)]
+        if near:
+            return near[-1]
+    return "config:"
+
+
+def _is_text(hint: Any) -> bool:
+    base = _strip(hint)
+    if base is str:
+        return True
+    if typing.get_origin(base) is Literal:
+        return all(isinstance(a, str) for a in typing.get_args(base))
+    if typing.get_origin(base) in (typing.Union, _union_type()):
+        args = [a for a in typing.get_args(base) if a is not type(None)]
+        return len(args) == 1 and _is_text(args[0])
+    return False
+
+
+def _allows_none(hint: Any) -> bool:
+    base = _strip(hint)
+    return typing.get_origin(base) in (typing.Union, _union_type()) and type(None) in typing.get_args(base)
+
+
+def _strip(hint: Any) -> Any:
+    while typing.get_origin(hint) is typing.Annotated:
+        hint = typing.get_args(hint)[0]
+    return hint
+
+
+def _union_type() -> Any:
+    import types
+
+    return types.UnionType
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())

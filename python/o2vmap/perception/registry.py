@@ -1,22 +1,41 @@
-"""Backends by config name: ``make_segmenter(name, **config)`` and ``make_embedder(name, **config)``.
+"""Backends by config name: ``make_segmenter(name, **fields)``, ``make_embedder(name, **fields)``.
+
+The same from typed settings: ``build_segmenter(name, settings)``, ``build_embedder(name, settings)``.
 
 Segmenters: ``mobilesam``, ``sam``, ``felzenszwalb``, ``gt``. Embedders: ``clip``, ``conse``, ``oracle`` and
 ``auto`` (the default: ``clip`` when open_clip weights are found locally, else ``conse``; the choice is logged
 and kept in the embedder's ``auto_choice`` attribute). Model weights are loaded once per process and reused.
+The lists :data:`SEGMENTERS` and :data:`EMBEDDERS` are the names the mapper's config accepts; this module
+imports no model code until a backend is built.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from dataclasses import fields
+from typing import TYPE_CHECKING, Any
 
-from o2vmap.perception.embedder import Embedder
-from o2vmap.perception.segmenter import Segmenter
+from o2vmap.perception.config import (
+    EMBEDDER_NAMES,
+    SEGMENTER_CONFIGS,
+    SEGMENTER_NAMES,
+    ClipConfig,
+    ConseConfig,
+    EmbedderSettings,
+    OracleConfig,
+    SegmenterSettings,
+)
+
+if TYPE_CHECKING:
+    from o2vmap.perception.embedder import Embedder
+    from o2vmap.perception.segmenter import Segmenter
 
 logger = logging.getLogger(__name__)
 
-SEGMENTERS: tuple[str, ...] = ("mobilesam", "sam", "felzenszwalb", "gt")
-EMBEDDERS: tuple[str, ...] = ("auto", "clip", "conse", "oracle")
+SEGMENTERS: tuple[str, ...] = SEGMENTER_NAMES
+"""Segmenter names: ``mobilesam``, ``sam``, ``felzenszwalb``, ``gt``."""
+EMBEDDERS: tuple[str, ...] = EMBEDDER_NAMES
+"""Embedder names: ``auto``, ``clip``, ``conse``, ``oracle``."""
 
 
 def make_segmenter(name: str = "mobilesam", **config: Any) -> Segmenter:
@@ -30,31 +49,34 @@ def make_segmenter(name: str = "mobilesam", **config: Any) -> Segmenter:
         The segmenter.
 
     Raises:
-        ValueError: On an unknown name.
+        ValueError: On an unknown name or a bad value (the message names the field).
         TypeError: On an unknown config field.
     """
-    if name == "felzenszwalb":
-        from o2vmap.perception.config import FelzenszwalbConfig
-        from o2vmap.perception.felzenszwalb import FelzenszwalbSegmenter
-
-        return FelzenszwalbSegmenter(FelzenszwalbConfig(**config))
-    if name == "gt":
-        from o2vmap.perception.gt import GroundTruthSegmenter
-
+    if name not in SEGMENTERS:
+        raise ValueError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+    kind = SEGMENTER_CONFIGS[name]
+    if kind is None:
         if config:
-            raise TypeError(f"the gt segmenter takes no config, got {sorted(config)}")
-        return GroundTruthSegmenter()
-    if name == "mobilesam":
-        from o2vmap.perception.config import MobileSamConfig
-        from o2vmap.perception.mobilesam import MobileSamSegmenter
+            raise TypeError(f"the {name} segmenter takes no config, got {sorted(config)}")
+        return _segmenter(name, None)
+    return _segmenter(name, kind(**config))
 
-        return MobileSamSegmenter(MobileSamConfig(**config))
-    if name == "sam":
-        from o2vmap.perception.config import SamConfig
-        from o2vmap.perception.sam import SamSegmenter
 
-        return SamSegmenter(SamConfig(**config))
-    raise ValueError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+def build_segmenter(name: str, settings: SegmenterSettings | None = None) -> Segmenter:
+    """Build the segmenter ``name`` from its typed settings.
+
+    Args:
+        name: One of :data:`SEGMENTERS`.
+        settings: The settings of every segmenter (defaults when None); ``settings.<name>`` is used.
+
+    Returns:
+        The segmenter.
+
+    Raises:
+        ValueError: On an unknown name.
+    """
+    settings = settings if settings is not None else SegmenterSettings()
+    return _segmenter(name, settings.of(name))
 
 
 def make_embedder(name: str = "auto", **config: Any) -> Embedder:
@@ -70,55 +92,98 @@ def make_embedder(name: str = "auto", **config: Any) -> Embedder:
         The embedder.
 
     Raises:
-        ValueError: On an unknown name.
+        ValueError: On an unknown name or a bad value (the message names the field).
+        TypeError: On an unknown config field.
     """
     if name == "conse":
-        from o2vmap.perception.config import ConseConfig
-        from o2vmap.perception.conse import ConseEmbedder
-
-        return ConseEmbedder(ConseConfig(**config))
+        return _embedder("conse", ConseConfig(**config))
     if name == "clip":
-        from o2vmap.perception.clip import ClipEmbedder
-        from o2vmap.perception.config import ClipConfig
-
-        return ClipEmbedder(ClipConfig(**config))
+        return _embedder("clip", ClipConfig(**config))
     if name == "oracle":
-        from o2vmap.perception.config import OracleConfig
-        from o2vmap.perception.oracle import OracleEmbedder
-
-        return OracleEmbedder(OracleConfig(**config))
+        return _embedder("oracle", OracleConfig(**config))
     if name == "auto":
-        return _make_auto(config)
+        clip_keys = {f.name for f in fields(ClipConfig)}
+        conse_keys = {f.name for f in fields(ConseConfig)}
+        unknown = set(config) - clip_keys - conse_keys
+        if unknown:
+            raise TypeError(f"unknown embedder config fields {sorted(unknown)}")
+        clip = ClipConfig(**{k: v for k, v in config.items() if k in clip_keys})
+        conse = ConseConfig(**{k: v for k, v in config.items() if k in conse_keys})
+        return _make_auto(clip, conse)
     raise ValueError(f"unknown embedder {name!r}; choose one of {', '.join(EMBEDDERS)}")
 
 
-def _make_auto(config: dict[str, Any]) -> Embedder:
-    from dataclasses import fields
+def build_embedder(name: str, settings: EmbedderSettings | None = None) -> Embedder:
+    """Build the embedder ``name`` from its typed settings.
 
+    Args:
+        name: One of :data:`EMBEDDERS`.
+        settings: The settings of every embedder (defaults when None); ``settings.<name>`` is used
+            (``auto``: ``settings.clip`` and ``settings.conse``).
+
+    Returns:
+        The embedder.
+
+    Raises:
+        ValueError: On an unknown name.
+    """
+    settings = settings if settings is not None else EmbedderSettings()
+    chosen = settings.of(name)
+    if name == "auto":
+        return _make_auto(chosen["clip"], chosen["conse"])
+    return _embedder(name, chosen)
+
+
+def _segmenter(name: str, config: Any) -> Segmenter:
+    if name == "felzenszwalb":
+        from o2vmap.perception.felzenszwalb import FelzenszwalbSegmenter
+
+        return FelzenszwalbSegmenter(config)
+    if name == "gt":
+        from o2vmap.perception.gt import GroundTruthSegmenter
+
+        return GroundTruthSegmenter()
+    if name == "mobilesam":
+        from o2vmap.perception.mobilesam import MobileSamSegmenter
+
+        return MobileSamSegmenter(config)
+    if name == "sam":
+        from o2vmap.perception.sam import SamSegmenter
+
+        return SamSegmenter(config)
+    raise ValueError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}")
+
+
+def _embedder(name: str, config: Any) -> Embedder:
+    if name == "conse":
+        from o2vmap.perception.conse import ConseEmbedder
+
+        return ConseEmbedder(config)
+    if name == "clip":
+        from o2vmap.perception.clip import ClipEmbedder
+
+        return ClipEmbedder(config)
+    if name == "oracle":
+        from o2vmap.perception.oracle import OracleEmbedder
+
+        return OracleEmbedder(config)
+    raise ValueError(f"unknown embedder {name!r}; choose one of {', '.join(EMBEDDERS)}")
+
+
+def _make_auto(clip_config: ClipConfig, conse_config: ConseConfig) -> Embedder:
     from o2vmap.perception.clip import find_local_clip_weights
-    from o2vmap.perception.config import ClipConfig, ConseConfig
 
-    clip_keys = {f.name for f in fields(ClipConfig)}
-    conse_keys = {f.name for f in fields(ConseConfig)}
-    unknown = set(config) - clip_keys - conse_keys
-    if unknown:
-        raise TypeError(f"unknown embedder config fields {sorted(unknown)}")
-    clip_config = ClipConfig(**{k: v for k, v in config.items() if k in clip_keys})
     found = find_local_clip_weights(clip_config)
     embedder: Embedder
     if found is not None:
-        from o2vmap.perception.clip import ClipEmbedder
-
         reason = f"open_clip weights found locally ({found})"
-        embedder = ClipEmbedder(clip_config)
+        embedder = _embedder("clip", clip_config)
     else:
-        from o2vmap.perception.conse import ConseEmbedder
-
         reason = (
             f"no local open_clip weights for {clip_config.model_name} "
             f"(pretrained={clip_config.pretrained!r}); using ConSE (EfficientNet-Lite0 + MiniLM), not CLIP"
         )
-        embedder = ConseEmbedder(ConseConfig(**{k: v for k, v in config.items() if k in conse_keys}))
+        embedder = _embedder("conse", conse_config)
     embedder.auto_choice = f"{embedder.name}: {reason}"  # type: ignore[attr-defined]
     logger.warning("embedder auto chose %s", embedder.auto_choice)  # type: ignore[attr-defined]
     return embedder

@@ -1,4 +1,7 @@
-"""``o2vmap sim make OUT_DIR --scene NAME --frames N --seed S --size WxH``: render a simulated scene."""
+"""``o2vmap sim make OUT_DIR --scene NAME --frames N --seed S --size WxH``: render a simulated scene.
+
+The library side is :func:`o2vmap.datasets.sim.make_scene`.
+"""
 
 from __future__ import annotations
 
@@ -6,29 +9,8 @@ import argparse
 import time
 from pathlib import Path
 
+from o2vmap.commands.arguments import parse_size
 from o2vmap.datasets.sim_scenes import SCENES
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """Parse ``"WxH"`` (e.g. ``"320x240"``) into ``(width, height)``.
-
-    Args:
-        text: The argument.
-
-    Returns:
-        ``(width, height)``.
-
-    Raises:
-        argparse.ArgumentTypeError: Not two positive integers joined by ``x``.
-    """
-    parts = text.lower().split("x")
-    try:
-        width, height = (int(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH such as 320x240, got {text!r}") from None
-    if width < 8 or height < 8:
-        raise argparse.ArgumentTypeError(f"width and height must be at least 8, got {text!r}")
-    return width, height
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", default="tabletop", choices=sorted(SCENES), help=f"scene to render ({scenes})")
     parser.add_argument("--frames", type=int, default=60, help="number of frames along the camera path")
     parser.add_argument("--seed", type=int, default=0, help="seed for object placement and the path's phase")
-    parser.add_argument("--size", type=parse_size, default=(320, 240), help="image size WxH (default 320x240)")
+    parser.add_argument("--size", default="320x240", metavar="WxH", help="image size WxH, both >= 8 (default 320x240)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists and is not empty")
 
 
@@ -57,12 +39,13 @@ def run(args: argparse.Namespace) -> int:
     """
     from o2vmap.datasets.sim import make_scene
 
+    size = parse_size(args.size, "--size", minimum=8)
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     out = Path(args.out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
         raise ValueError(f"OUT_DIR {out} exists and is not empty (pass --overwrite to replace it)")
-    width, height = args.size
+    width, height = size
     start = time.perf_counter()
     root = make_scene(
         args.out_dir,

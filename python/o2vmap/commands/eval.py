@@ -1,4 +1,7 @@
-"""``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``."""
+"""``o2vmap eval SCENE_DIR``: the arguments of :func:`o2vmap.eval.runner.run_eval`.
+
+``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``.
+"""
 
 from __future__ import annotations
 

@@ -1,0 +1,67 @@
+"""``o2vmap demo --out DIR``: the arguments of :func:`o2vmap.demo.run_demo` and its short table."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from o2vmap.commands.arguments import parse_size
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the demo's options."""
+    from o2vmap.perception.registry import EMBEDDERS, SEGMENTERS
+
+    parser.add_argument("--out", required=True, type=Path, help="output folder (created; reused if present)")
+    parser.add_argument("--frames", type=int, default=40, help="frames of the camera path (default 40)")
+    parser.add_argument("--size", default="320x240", help="image size WxH, both >= 8 (default 320x240)")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed (placement, path phase)")
+    parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
+    parser.add_argument(
+        "--segmenter", default=None, choices=SEGMENTERS, help="override the preset's segmenter (e.g. gt)"
+    )
+    parser.add_argument(
+        "--embedder", default=None, choices=EMBEDDERS, help="override the preset's embedder (e.g. oracle)"
+    )
+    parser.add_argument("--semantic-every", type=int, default=None, help="override the preset's semantic_every")
+    parser.add_argument("--eval-every", type=int, default=5, help="evaluate the IoU on every N-th frame")
+    parser.add_argument("--render-size", default="160x120", help="size WxH of the relevance PNGs, both >= 8")
+    parser.add_argument("--no-field", action="store_true", help="semantic-only map (no field, no mesh)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo, print a short table; returns the exit code."""
+    from o2vmap.demo import run_demo
+
+    size = parse_size(args.size, "--size", minimum=8)
+    render_size = parse_size(args.render_size, "--render-size", minimum=8)
+    if args.frames < 1:
+        raise ValueError(f"--frames: expected >= 1, got {args.frames}")
+    if args.eval_every < 1:
+        raise ValueError(f"--eval-every: expected >= 1, got {args.eval_every}")
+    if args.semantic_every is not None and args.semantic_every < 1:
+        raise ValueError(f"--semantic-every: expected >= 1, got {args.semantic_every}")
+    assert size is not None and render_size is not None
+    report = run_demo(
+        args.out,
+        frames=args.frames,
+        size=size,
+        seed=args.seed,
+        preset=args.preset,
+        segmenter=args.segmenter,
+        embedder=args.embedder,
+        semantic_every=args.semantic_every,
+        eval_every=args.eval_every,
+        render_size=render_size,
+        field=not args.no_field,
+    )
+    print(
+        f"o2vmap demo: {report['mapping']['frames']} frames at {report['fps']:.2f} fps "
+        f"({report['segmenter']} + {report['embedder']}); {len(report['instances'])} instances"
+    )
+    for text, iou in report["per_query_iou"].items():
+        print(f"  {text:<20} IoU {'n/a' if iou is None else f'{iou:.3f}'}")
+    if report["note"]:
+        print(f"  note: {report['note']}")
+    print(f"  report: {Path(args.out) / 'report.json'} ({report['seconds']['total']:.1f} s)")
+    return 0
