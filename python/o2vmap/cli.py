@@ -45,7 +45,14 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
 ]
 """Every subcommand: (command words, module under :mod:`o2vmap.commands`, one-line help)."""
 
-EXPECTED_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError, RuntimeError, ImportError, MemoryError)
+EXPECTED_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    OSError,
+    KeyError,
+    RuntimeError,
+    ImportError,
+    MemoryError,
+)
 """Exceptions that report bad input or a bad environment (one ``o2vmap: error:`` line, exit 1), not a bug.
 ``ValueError`` covers the config checks (:class:`o2vmap.config_schema.ConfigError`), the dataset readers'
 ``DatasetError`` and the run folders' ``RunFolderError``; ``OSError`` missing or unwritable files."""
@@ -88,7 +95,9 @@ def error_line(exc: BaseException) -> str:
     elif isinstance(exc, MemoryError):
         text = f"out of memory{': ' + str(exc) if str(exc) else ''} (ask for less: a smaller size or fewer frames)"
     elif isinstance(exc, ModuleNotFoundError):
-        text = f"{exc} (an optional package is missing; see the extras in pyproject.toml, e.g. pip install 'o2vmap[all]')"
+        text = (
+            f"{exc} (an optional package is missing; see the extras in pyproject.toml, e.g. pip install 'o2vmap[all]')"
+        )
     else:
         text = str(exc) or type(exc).__name__
     return "o2vmap: error: " + " ".join(text.split())

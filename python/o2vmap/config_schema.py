@@ -395,8 +395,8 @@ def _check_base(base: Any, value: Any, key: str, hint: Any) -> Any:  # noqa: C90
                 return _check(arg, value, key)
             except ConfigError as exc:
                 errors.append(exc)
-        if len(errors) == 1:
-            raise errors[0]
+        if len(errors) == 1 and errors[0].key != key:
+            raise errors[0]  # deeper inside the one choice (an element or a nested key): name that
         raise bad()
     if base is bool:
         if isinstance(value, bool):

@@ -55,7 +55,9 @@ _CX, _CY = 320.0, 240.0
 class FieldBenchOptions:
     """What ``o2vmap bench field`` maps and evaluates (its command-line options)."""
 
-    data: Path = field(default_factory=lambda: Path(os.environ.get("O2V_DATA", "/work/shared/data")) / "7scenes-kitchen")
+    data: Path = field(
+        default_factory=lambda: Path(os.environ.get("O2V_DATA", "/work/shared/data")) / "7scenes-kitchen"
+    )
     """7-Scenes folder (``frame-XXXXXX.*``)."""
     frames: int = 100
     """Map among frames ``0 .. frames - 1``."""
@@ -247,7 +249,9 @@ def run_field_bench(options: FieldBenchOptions, cfg: Any) -> dict[str, Any]:
         )
     wall = time.perf_counter() - t_all
     s = options.eval_scale
-    held = load_frames(root, list(range(options.heldout_first, options.heldout_first + options.heldout)), register, baseline)
+    held = load_frames(
+        root, list(range(options.heldout_first, options.heldout_first + options.heldout)), register, baseline
+    )
     l1s, covs, psnrs, psnrs_measured, field_depths = [], [], [], [], []
     t0 = time.perf_counter()
     for rgb, depth, pose in held:

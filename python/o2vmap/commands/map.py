@@ -138,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
             f"--frames: {frames_text!r} selects no frame of the {len(dataset)} frames of {args.dataset}"
             f" (positions 0..{len(dataset) - 1})"
         )
+    first = int(info.run.get("position", info.frames_added)) if args.resume else 0
+    if 0 <= first < len(frames):
+        frames[first]  # read the first frame to map, so an unreadable dataset (e.g. 8-bit depth) fails here
     rerun = _open_rerun(args)
     from o2vmap.io.run_log import run_log
 
