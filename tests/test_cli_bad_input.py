@@ -84,6 +84,7 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("frames-syntax", _map("good", "--frames", "a:b"), "--frames: expected A:B:S"),
     ("depth-8-bit", _map("eight_bit"), "depth/000000.png: expected a 16-bit depth image, got an 8-bit one"),
     ("pose-nan", _map("nan_pose"), "poses.txt:2: invalid camera-to-world pose: non-finite"),
+    ("model-cannot-be-built", _map("good", "--set", "perception.segmenter=sam"), "needs checkpoint"),
     ("dataset-missing", ["map", "{configs}/nowhere", "--out", "{out}"], "DATASET: folder not found"),
     (
         "render-huge",

@@ -9,6 +9,12 @@ Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset`
   every 5th frame) for a GPU.
 
 ``ablation`` maps the paper's ablations onto core settings (see :meth:`MapperConfig.core_kwargs`).
+
+Every value is typed and checked when a config is built (:mod:`o2vmap.config_schema`): a field's type hint holds
+its type and range (``PositiveInt``: an integer >= 1; ``Share``: a number in [0, 1]; ``Range(...)``: the stated
+bounds, for the core the ones the Rust ``MapConfig`` checks), and a bad value raises a ``ValueError`` naming the
+dotted key, the value and what is expected. Perception backends are chosen by name and keep their own typed
+settings (:class:`PerceptionConfig`).
 """
 
 from __future__ import annotations

@@ -1,7 +1,9 @@
 """``o2vmap map DATASET --out RUN_DIR``: map a dataset online into a run folder (resumable).
 
 Saves the run every ``--save-every`` frames and at the end (atomically: a crash or Ctrl-C never leaves an
-unreadable run; Ctrl-C saves before exiting). ``--resume`` loads the run and continues with the next frame of the
+unreadable run; Ctrl-C saves before exiting). Arguments, the config (every value checked) and the dataset (its
+poses and first frame) are checked before the run folder is created; a new run that fails before its first save
+(e.g. a model that cannot be built) removes the folder it created. ``--resume`` loads the run and continues with the next frame of the
 same selection; frames already mapped are not repeated.
 
 The run folder's ``log.txt`` gets one line per frame (stage times, fps), the saves, warnings and errors; a
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -129,6 +132,39 @@ def run(args: argparse.Namespace) -> int:
         from o2vmap.io.config_file import build_config
 
         config = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
+    rerun = _open_rerun(args)
+    try:
+        first = int(info.run.get("position", info.frames_added)) if args.resume else 0
+        dataset, frames = _open_frames(args, selection, frames_text, fmt, first)
+        from o2vmap.io.run_log import run_log
+
+        created = not out.exists()
+        try:
+            with run_log(out) as log:
+                if dataset.skipped:
+                    log.warning(
+                        "%s: the reader skipped %d frame(s) (%s); --frames counts the %d it kept",
+                        *(args.dataset, len(dataset.skipped), dataset.skipped[0].reason, len(dataset)),
+                    )
+                return _map(args, out, (dataset, frames, frames_text), config, log, rerun)
+        except Exception:
+            if created and not (out / MANIFEST).exists():
+                shutil.rmtree(out, ignore_errors=True)  # a new run that failed before its first save leaves nothing
+            raise
+    finally:
+        if rerun is not None:
+            rerun.close()
+
+
+def _open_frames(
+    args: argparse.Namespace, selection: slice, frames_text: str | None, fmt: str | None, first: int
+) -> tuple[Any, Any]:
+    """The dataset and its selected frames; refuses an empty selection and reads the first frame to map.
+
+    Raises:
+        ValueError: The selection holds no frame (naming ``--frames``), or the dataset cannot be read (its reader's
+            ``DatasetError`` names the file).
+    """
     from o2vmap.datasets import load
 
     dataset = load(args.dataset, format=fmt)
@@ -138,23 +174,9 @@ def run(args: argparse.Namespace) -> int:
             f"--frames: {frames_text!r} selects no frame of the {len(dataset)} frames of {args.dataset}"
             f" (positions 0..{len(dataset) - 1})"
         )
-    first = int(info.run.get("position", info.frames_added)) if args.resume else 0
     if 0 <= first < len(frames):
         frames[first]  # read the first frame to map, so an unreadable dataset (e.g. 8-bit depth) fails here
-    rerun = _open_rerun(args)
-    from o2vmap.io.run_log import run_log
-
-    try:
-        with run_log(out) as log:
-            if dataset.skipped:
-                log.warning(
-                    "%s: the reader skipped %d frame(s) (%s); --frames counts the %d it kept",
-                    *(args.dataset, len(dataset.skipped), dataset.skipped[0].reason, len(dataset)),
-                )
-            return _map(args, out, (dataset, frames, frames_text), config, log, rerun)
-    finally:
-        if rerun is not None:
-            rerun.close()
+    return dataset, frames
 
 
 def _open_rerun(args: argparse.Namespace) -> Any:
