@@ -1,9 +1,8 @@
 """``o2vmap map DATASET --out RUN_DIR``: map a dataset online into a run folder (resumable).
 
 Saves the run every ``--save-every`` frames and at the end (atomically: a crash or Ctrl-C never leaves an
-unreadable run; Ctrl-C saves before exiting). Arguments, the config (every value checked) and the dataset (its
-poses and first frame) are checked before the run folder is created; a new run that fails before its first save
-(e.g. a model that cannot be built) removes the folder it created. ``--resume`` loads the run and continues with the next frame of the
+unreadable run; Ctrl-C saves before exiting). Arguments, the config (every value checked), the dataset (its poses
+and first frame) and the models are checked and built before the run folder is created. ``--resume`` loads the run and continues with the next frame of the
 same selection; frames already mapped are not repeated.
 
 The run folder's ``log.txt`` gets one line per frame (stage times, fps), the saves, warnings and errors; a
@@ -16,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -136,21 +134,20 @@ def run(args: argparse.Namespace) -> int:
     try:
         first = int(info.run.get("position", info.frames_added)) if args.resume else 0
         dataset, frames = _open_frames(args, selection, frames_text, fmt, first)
+        mapper = None
+        if not args.resume:  # the models are built before the run folder is created: a failure leaves nothing
+            from o2vmap.mapper import Mapper
+
+            mapper = Mapper(config, classes=_classes(dataset))
         from o2vmap.io.run_log import run_log
 
-        created = not out.exists()
-        try:
-            with run_log(out) as log:
-                if dataset.skipped:
-                    log.warning(
-                        "%s: the reader skipped %d frame(s) (%s); --frames counts the %d it kept",
-                        *(args.dataset, len(dataset.skipped), dataset.skipped[0].reason, len(dataset)),
-                    )
-                return _map(args, out, (dataset, frames, frames_text), config, log, rerun)
-        except Exception:
-            if created and not (out / MANIFEST).exists():
-                shutil.rmtree(out, ignore_errors=True)  # a new run that failed before its first save leaves nothing
-            raise
+        with run_log(out) as log:
+            if dataset.skipped:
+                log.warning(
+                    "%s: the reader skipped %d frame(s) (%s); --frames counts the %d it kept",
+                    *(args.dataset, len(dataset.skipped), dataset.skipped[0].reason, len(dataset)),
+                )
+            return _map(args, out, (dataset, frames, frames_text), mapper, log, rerun)
     finally:
         if rerun is not None:
             rerun.close()
@@ -179,6 +176,12 @@ def _open_frames(
     return dataset, frames
 
 
+def _classes(dataset: Any) -> dict[int, str]:
+    """Class name per ground-truth instance id of the dataset (empty without ground truth)."""
+    gt = getattr(dataset, "ground_truth", None)
+    return {int(i): str(o.get("class", "")) for i, o in gt.objects.items()} if gt else {}
+
+
 def _open_rerun(args: argparse.Namespace) -> Any:
     """The rerun logger asked for by ``--rerun`` / ``--rerun-save``, or None."""
     if not args.rerun and args.rerun_save is None:
@@ -192,30 +195,25 @@ def _map(
     args: argparse.Namespace,
     out: Path,
     frames: tuple[Any, Any, str | None],
-    config: Any,
+    mapper: Any,
     log: logging.Logger,
     rerun: Any,
 ) -> int:
-    """Load the dataset and the mapper, map the remaining frames, save; logs to ``log`` and ``rerun``.
+    """Map the remaining frames (loading the mapper with ``--resume``), save; logs to ``log`` and ``rerun``.
 
     Args:
         args: The command's arguments.
         out: The run folder.
         frames: ``(dataset, the selected frames, the selection's text)``.
-        config: The new run's config (None with ``--resume``).
+        mapper: The new run's mapper (None with ``--resume``: loaded from the run folder).
         log: The run's logger.
         rerun: A :class:`o2vmap.viz.rerun_log.RerunLogger` or None.
     """
     from o2vmap.io.run_folder import load_mapper, save_mapper
     from o2vmap.io.run_log import frame_line
-    from o2vmap.mapper import Mapper
 
     dataset, frames, frames_text = frames
-    classes = (
-        {int(i): str(o.get("class", "")) for i, o in dataset.ground_truth.objects.items()}
-        if getattr(dataset, "ground_truth", None)
-        else {}
-    )
+    classes = _classes(dataset)
     intr = dataset.intrinsics
     run_info = {
         "dataset": {"path": str(Path(args.dataset).resolve()), "format": dataset.format, "frames": frames_text},
@@ -238,12 +236,14 @@ def _map(
             "resume %s at %d/%d frames (%s, frames %s)", out, position, len(frames), args.dataset, frames_text or "all"
         )
     else:
-        mapper = Mapper(config, classes=classes)
         position = 0
         log.info(
             "start %s: %d frames of %s (%s, frames %s), preset %s",
             *(out, len(frames), args.dataset, dataset.format, frames_text or "all", args.preset),
         )
+        choice = getattr(mapper.embedder, "auto_choice", None)
+        if choice:  # said while the models were built, before the log was open
+            log.info("embedder auto chose %s", choice)
     if rerun is not None:
         rerun.set_up(frames.poses)  # the selection's poses (no image is read), not the first camera alone
     progress = _Progress(len(frames), position, args.quiet)

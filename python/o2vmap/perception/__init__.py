@@ -11,44 +11,28 @@ Interfaces used by the rest of o2vmap (kept stable):
   ``conse``, ``oracle``), :func:`build_embedder` from typed settings.
 - :func:`relevancy` (LERF: min over negatives of softmax(10 [cos_pos, cos_neg])[0]).
 
-Names are imported on first use (module ``__getattr__``): ``import o2vmap.perception`` and its settings
-(:mod:`o2vmap.perception.config`) load no torch; heavy modules are imported only when their backend is built.
+``import o2vmap.perception`` and its settings (:mod:`o2vmap.perception.config`) load no torch: :class:`Embedder`
+is imported on first use (module ``__getattr__``), and heavy modules only when their backend is built.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
+
+from o2vmap.perception.masks import MaskSet, masks_to_boxes, to_label_maps
+from o2vmap.perception.registry import (
+    EMBEDDERS,
+    SEGMENTERS,
+    build_embedder,
+    build_segmenter,
+    make_embedder,
+    make_segmenter,
+)
+from o2vmap.perception.relevancy import DEFAULT_NEGATIVES, relevancy
+from o2vmap.perception.segmenter import Segmenter
 
 if TYPE_CHECKING:
     from o2vmap.perception.embedder import Embedder
-    from o2vmap.perception.masks import MaskSet, masks_to_boxes, to_label_maps
-    from o2vmap.perception.registry import (
-        EMBEDDERS,
-        SEGMENTERS,
-        build_embedder,
-        build_segmenter,
-        make_embedder,
-        make_segmenter,
-    )
-    from o2vmap.perception.relevancy import DEFAULT_NEGATIVES, relevancy
-    from o2vmap.perception.segmenter import Segmenter
-
-_WHERE: dict[str, str] = {
-    "DEFAULT_NEGATIVES": "o2vmap.perception.relevancy",
-    "EMBEDDERS": "o2vmap.perception.registry",
-    "SEGMENTERS": "o2vmap.perception.registry",
-    "Embedder": "o2vmap.perception.embedder",
-    "MaskSet": "o2vmap.perception.masks",
-    "Segmenter": "o2vmap.perception.segmenter",
-    "build_embedder": "o2vmap.perception.registry",
-    "build_segmenter": "o2vmap.perception.registry",
-    "make_embedder": "o2vmap.perception.registry",
-    "make_segmenter": "o2vmap.perception.registry",
-    "masks_to_boxes": "o2vmap.perception.masks",
-    "relevancy": "o2vmap.perception.relevancy",
-    "to_label_maps": "o2vmap.perception.masks",
-}
 
 __all__ = [
     "DEFAULT_NEGATIVES",
@@ -68,15 +52,10 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    """Import a public name on first use."""
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module 'o2vmap.perception' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+    """Import :class:`Embedder` (torch) on first use."""
+    if name == "Embedder":
+        from o2vmap.perception.embedder import Embedder
 
-
-def __dir__() -> list[str]:
-    """The public names."""
-    return sorted(set(globals()) | set(_WHERE))
+        globals()["Embedder"] = Embedder
+        return Embedder
+    raise AttributeError(f"module 'o2vmap.perception' has no attribute {name!r}")
