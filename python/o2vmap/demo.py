@@ -6,7 +6,9 @@ pooled 2D IoU over every ``--eval-every``-th frame (prediction: :meth:`Mapper.se
 its measured depth; target: the union of the ground-truth instances of the query's classes; IoU = sum of
 intersections / sum of unions, the definition of :mod:`o2vmap.eval.metrics2d`), and a relevance PNG rendered
 from the neural field at the last frame's pose. Writes ``DIR/report.json``, ``DIR/relevance/*.png`` and
-``DIR/mesh.ply``.
+``DIR/mesh.ply``. With ``--agent-base-url URL --agent-model M`` (any OpenAI-compatible endpoint), an agent then plans
+``--agent-task`` over the map by the grounded tree search and ``DIR/agent/`` gets its transcript
+(:mod:`o2vmap.agent.transcript`).
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ def run_demo(
     eval_every: int = 5,
     render_size: tuple[int, int] = (160, 120),
     field: bool = True,
+    agent: Any = None,
+    agent_task: str | None = None,
 ) -> dict[str, Any]:
     """Run the demo and return the report (also written to ``out/report.json``).
 
@@ -71,6 +75,10 @@ def run_demo(
         eval_every: Evaluate the IoU on every N-th frame.
         render_size: Size ``(width, height)`` of the relevance PNGs, both >= 8.
         field: Train the neural field (False: semantic-only map, no mesh).
+        agent: An :class:`~o2vmap.agent.planner.PlannerConfig` of an OpenAI-compatible endpoint: an agent then
+            plans ``agent_task`` over the map by the grounded tree search and ``out/agent/`` gets its transcript
+            (the report's ``agent`` entry); None: no agent.
+        agent_task: The agent's task (default: a query object to the tray).
 
     Returns:
         The report.
@@ -101,6 +109,8 @@ def run_demo(
         changes["semantic_every"] = semantic_every
     changes["field.enabled"] = bool(field)
     config = _with_changes(MapperConfig.preset(preset), changes)
+    if agent is not None:
+        agent.check()  # a bad endpoint config fails before the mapping, not after it
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -199,6 +209,11 @@ def run_demo(
         "per_frame": per_frame,
         "config": config.to_dict(),
     }
+    if agent is not None:
+        from o2vmap.agent.transcript import default_task, run_agent_session
+
+        task = agent_task or default_task([str(q["text"]) for q in queries])
+        report["agent"] = run_agent_session(mapper, dataset, out, agent, task)
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2, default=_json_default))
     tmp.replace(out / "report.json")

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from o2vmap.commands.arguments import parse_size
+from o2vmap.commands.planner_options import add_planner_options, planner_config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-every", type=int, default=5, help="evaluate the IoU on every N-th frame")
     parser.add_argument("--render-size", default="160x120", help="size WxH of the relevance PNGs, both >= 8")
     parser.add_argument("--no-field", action="store_true", help="semantic-only map (no field, no mesh)")
+    add_planner_options(parser, prefix="agent-")  # the agent's endpoint: a transcript in DIR/agent/ when given
+    parser.add_argument("--agent-task", default=None, help="the agent's task (default: a query object to the tray)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     if args.semantic_every is not None and args.semantic_every < 1:
         raise ValueError(f"--semantic-every: expected >= 1, got {args.semantic_every}")
     assert size is not None and render_size is not None
+    agent = planner_config_from_args(args, prefix="agent-") if args.agent_base_url else None
     report = run_demo(
         args.out,
         frames=args.frames,
@@ -54,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         render_size=render_size,
         field=not args.no_field,
+        agent=agent,
+        agent_task=args.agent_task,
     )
     print(
         f"o2vmap demo: {report['mapping']['frames']} frames at {report['fps']:.2f} fps "
@@ -64,4 +71,13 @@ def run(args: argparse.Namespace) -> int:
     if report["note"]:
         print(f"  note: {report['note']}")
     print(f"  report: {Path(args.out) / 'report.json'} ({report['seconds']['total']:.1f} s)")
+    if "agent" in report:
+        agent_report = report["agent"]
+        print(
+            f"  agent: {agent_report['task']!r}: {len(agent_report['plan'])} steps, {agent_report['llm_calls']} calls, "
+            f"{agent_report['transcript']}"
+        )
+        if agent_report["error"]:
+            print(f"o2vmap: error: agent: {agent_report['error']}", file=sys.stderr)
+            return 1
     return 0
