@@ -34,6 +34,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (("sim", "make"), "o2vmap.commands.sim_make", "Render a built-in simulated scene into an o2v scene folder."),
     (("eval",), "o2vmap.commands.eval", "Evaluate full/2d/no-voting/no-split on a scene with ground truth."),
+    (("eval-3d",), "o2vmap.commands.eval3d", "Score a run with the public 3D protocol (Replica, ScanNet, custom)."),
     (("demo",), "o2vmap.commands.demo", "Map the tabletop sim scene online, answer its queries, write a report."),
     (("map",), "o2vmap.commands.map", "Map an RGB-D dataset online into a run folder (resumable)."),
     (("query",), "o2vmap.commands.query", "List the instances of a run that best match a text query."),
