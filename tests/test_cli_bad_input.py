@@ -67,7 +67,7 @@ ROWS: list[tuple[str, list[str], str]] = [
     ("set-int-text", _map("good", "--set", "semantic_every=ten"), "semantic_every: expected an integer >= 1"),
     ("set-unknown-key", _map("good", "--set", "field.optim.nope=1"), "field.optim.nope: unknown key"),
     ("set-no-value", _map("good", "--set", "semantic_every"), "--set semantic_every: expected key=value"),
-    ("set-old-options", _map("good", "--set", "perception.segmenter_options={}"), "perception.segmenter_options"),
+    ("set-old-options", _map("good", "--set", "perception.segmenter_options={}"), "now perception.segmenters."),
     (
         "set-backend-setting",
         _map("good", "--set", "perception.segmenters.felzenszwalb.scale=-3"),

@@ -26,9 +26,7 @@ from o2vmap.eval.eval3d import load_ground_truth  # noqa: E402
 FRAMES, WIDTH, HEIGHT = 10, 80, 60
 SETTINGS = [
     "perception.segmenter=gt",
-    "perception.segmenter_options={}",
     "perception.embedder=oracle",
-    "perception.embedder_options={}",
     "perception.background=false",
     "perception.min_mask_area=0",
     "core.instance_min_points=5",

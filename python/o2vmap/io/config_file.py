@@ -109,7 +109,7 @@ def build_config(
         try:
             _merge(tree, data, "", origins, source)
         except ConfigError as exc:
-            raise ValueError(f"{source} {exc}") from None
+            raise ValueError(f"{source} {exc}{_old_form_hint(exc.key)}") from None
     for item in overrides or []:
         if "=" not in item:
             raise ValueError(f"--set {item}: expected key=value (e.g. field.optim.iters_per_frame=2)")
@@ -120,13 +120,23 @@ def build_config(
             hint = field_hint(MapperConfig, key)
             _set(tree, key, parse_value(text, hint))
         except ConfigError as exc:
-            raise ValueError(f"--set {exc}") from None
+            raise ValueError(f"--set {exc}{_old_form_hint(exc.key)}") from None
         origins = {k: v for k, v in origins.items() if not (k == key or k.startswith(key + "."))}
         origins[key] = "--set"
     try:
         return build(MapperConfig, tree)
     except ConfigError as exc:
         raise ValueError(f"{_origin(exc.key, origins)} {exc}".lstrip()) from None
+
+
+def _old_form_hint(key: str) -> str:
+    """A pointer to the typed settings for the free option dicts of earlier versions."""
+    for old, new in (("segmenter_options", "segmenters"), ("embedder_options", "embedders")):
+        if key.startswith(f"perception.{old}"):
+            return f"; backend settings are now perception.{new}.<backend>.<setting>, e.g. perception.{new}." + (
+                "mobilesam.points_per_side=8" if new == "segmenters" else "clip.model_name=ViT-B-16"
+            )
+    return ""
 
 
 def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
