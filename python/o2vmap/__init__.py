@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from o2vmap.config import CoreConfig, MapperConfig, PerceptionConfig, QueryConfig
     from o2vmap.datasets import Dataset, DatasetError, Frame, Intrinsics, load
     from o2vmap.field.config import FieldConfig
-    from o2vmap.io.run_folder import RunFolderError, load_mapper, save_mapper
+    from o2vmap.io import RunFolderError, load_mapper, save_mapper
     from o2vmap.mapper import Mapper
     from o2vmap.semantic.queries import InstanceHit
 
@@ -42,10 +42,10 @@ _WHERE: dict[str, str] = {
     "MapperConfig": "o2vmap.config",
     "PerceptionConfig": "o2vmap.config",
     "QueryConfig": "o2vmap.config",
-    "RunFolderError": "o2vmap.io.run_folder",
+    "RunFolderError": "o2vmap.io",
     "load": "o2vmap.datasets",
-    "load_mapper": "o2vmap.io.run_folder",
-    "save_mapper": "o2vmap.io.run_folder",
+    "load_mapper": "o2vmap.io",
+    "save_mapper": "o2vmap.io",
 }
 """Where each public name lives."""
 

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from o2vmap.commands.arguments import parse_size
-from o2vmap.commands.common import load_run_for_queries, open_run_dataset, read_pose_file
+from o2vmap.commands.common import read_pose_file
+from o2vmap.io.run_access import load_run_for_queries, open_run_dataset
 
 MAX_SIDE = 8192
 """Largest rendered image side, pixels (``--size``, and the run's camera when no ``--size`` is given)."""
