@@ -134,6 +134,21 @@ def test_nested_sections_name_the_dotted_key() -> None:
         build(Outer, {"inner": [1]})
 
 
+def test_an_instance_of_a_base_class_becomes_the_subclass() -> None:
+    config = MapperConfig()
+    field_config = FieldConfig(seed=3)
+    field_config.enabled = False  # type: ignore[attr-defined]
+    config.field = field_config  # type: ignore[assignment]
+    config.validate()
+    assert type(config.field).__name__ == "MapperFieldConfig" and config.field.seed == 3 and not config.field.enabled
+    config.field = FieldConfig(optim=OptimConfig(iters_per_frame=2))  # type: ignore[assignment]
+    assert config.validate().field.enabled and config.field.optim.iters_per_frame == 2
+    config.field = FieldConfig()  # type: ignore[assignment]
+    config.field.optim.iters_per_frame = 0
+    with pytest.raises(ValueError, match=r"^field\.optim\.iters_per_frame: expected an integer >= 1, got 0"):
+        config.validate()
+
+
 def test_changes_in_place_are_caught_by_validate() -> None:
     o = Outer()
     o.inner.count = -1
@@ -150,8 +165,7 @@ def test_cross_checks_name_a_key() -> None:
         SamplingConfig(near=9.0, far=8.0)
     with pytest.raises(ConfigError, match=r"^n_stratified: expected n_stratified \+ n_surface >= 1"):
         SamplingConfig(n_stratified=0, n_surface=0)
-    with pytest.raises(ConfigError, match=r"^decoder\.skips\[0\]: expected a hidden layer in 1\.\.4"):
-        FieldConfig(decoder={"skips": [5]})
+    assert FieldConfig(decoder={"skips": [5], "num_layers": 2}).decoder.skips == (5,)  # ignored, as saved runs hold
     with pytest.raises(ConfigError, match=r"^core\.depth_min: expected depth_min < depth_max"):
         MapperConfig.from_dict({"core": {"depth_min": 5.0, "depth_max": 4.0}})
 

@@ -10,7 +10,7 @@ A settings dataclass derives from :class:`Checked`; its fields' type hints say w
 
 Understood hints: ``int``, ``float`` (finite; an int is taken as a float), ``bool``, ``str``, ``Literal[...]``,
 ``tuple[X, ...]`` and ``tuple[X, Y]`` (a list is taken as a tuple), ``X | None``, nested settings dataclasses (a
-mapping is built into one), and ``Annotated[X, constraint, ...]`` with the constraints of this module
+mapping, or an instance of a base class, is built into one), and ``Annotated[X, constraint, ...]`` with the constraints of this module
 (:class:`Range`, :class:`Pattern`, :class:`PowerOfTwo`, :class:`MinLength`). ``Any`` and other hints are not
 checked.
 
@@ -439,6 +439,11 @@ def _check_base(base: Any, value: Any, key: str, hint: Any) -> Any:  # noqa: C90
         if isinstance(value, section):
             validate(value, key)
             return value
+        if dataclasses.is_dataclass(value) and not isinstance(value, type) and issubclass(section, type(value)):
+            # an instance of a base class (e.g. a FieldConfig where a MapperFieldConfig goes): the subclass built
+            # from its fields, and from same-named attributes set on it for the fields the subclass adds
+            data = {f.name: getattr(value, f.name) for f in dataclasses.fields(section) if hasattr(value, f.name)}
+            return build(section, data, key)
         if isinstance(value, Mapping):
             return build(section, value, key)
         raise bad()

@@ -112,18 +112,13 @@ class DecoderConfig(Checked):
     num_layers: PositiveInt = 5
     """Number of hidden layers (each Linear + ReLU)."""
     skips: tuple[NonNegativeInt, ...] = (2,)
-    """Hidden layers whose input is concatenated with the decoder input (feature + encoding) again."""
+    """Hidden layers whose input is concatenated with the decoder input (feature + encoding) again; entries
+    outside 1 .. num_layers - 1 are ignored (saved configs hold such entries)."""
     color_uses_geometry: bool = True
     """True: f_c also reads the interpolated geometry feature phi_d (input = [phi_c, phi_d, encoding], as the
     shared-feature decoders of ConvONet); the color loss then also shapes phi_d. False: [phi_c, encoding]."""
     occupancy_bias: float = -2.0
     """Initial bias of the occupancy output logit (sigmoid(-2) ~ 0.12: space starts mostly empty)."""
-
-    def cross_checks(self) -> Iterable[tuple[str, str]]:
-        """Each skip names a hidden layer that has a previous one: 1 .. num_layers - 1."""
-        for i, skip in enumerate(self.skips):
-            if not 0 < skip < self.num_layers:
-                yield f"skips[{i}]", f"expected a hidden layer in 1..{self.num_layers - 1} (num_layers - 1), got {skip}"
 
 
 @dataclass
