@@ -357,10 +357,10 @@ def test_mapper_imports_nothing_from_io() -> None:
 
 
 def test_nothing_below_the_commands_imports_them() -> None:
-    from o2vmap.cli import _COMMANDS
+    from o2vmap.cli import COMMANDS
 
     # the subcommand modules the CLI registers are its top layer wherever they live (e.g. o2vmap.demo)
-    entry_points = {module for _, module, _ in _COMMANDS}
+    entry_points = {module for _, module, _ in COMMANDS}
     offenders = {}
     for path in PACKAGE.rglob("*.py"):
         relative = path.relative_to(PACKAGE)

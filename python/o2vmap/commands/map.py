@@ -1,7 +1,8 @@
 """``o2vmap map DATASET --out RUN_DIR``: map a dataset online into a run folder (resumable).
 
 Saves the run every ``--save-every`` frames and at the end (atomically: a crash or Ctrl-C never leaves an
-unreadable run; Ctrl-C saves before exiting). ``--resume`` loads the run and continues with the next frame of the
+unreadable run; Ctrl-C saves before exiting). Arguments, the config (every value checked), the dataset (its poses
+and first frame) and the models are checked and built before the run folder is created. ``--resume`` loads the run and continues with the next frame of the
 same selection; frames already mapped are not repeated.
 
 The run folder's ``log.txt`` gets one line per frame (stage times, fps), the saves, warnings and errors; a
@@ -19,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from o2vmap.commands.arguments import add_set_option
 from o2vmap.io.frame_selection import parse_frames
 
 
@@ -34,16 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset", default="cpu", choices=("cpu", "paper", "default"), help="config preset (default cpu)"
     )
     parser.add_argument("--config", type=Path, default=None, help="partial config file (.json, .toml, .yaml)")
+    add_set_option(parser)
     parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one setting, dotted (e.g. --set field.optim.iters_per_frame=2); repeatable; values are "
-        "JSON when they parse (numbers, true/false, {} ...), else text",
+        "--frames",
+        default=None,
+        metavar="A:B:S",
+        help="frame selection, Python slice over the dataset's frames (e.g. 0:200:2); one that selects no frame is "
+        "refused",
     )
-    parser.add_argument("--frames", default=None, metavar="A:B:S", help="frame selection, Python slice (e.g. 0:200:2)")
     parser.add_argument("--out", required=True, type=Path, help="run folder to write (created)")
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last save (same dataset/frames)"
@@ -159,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         if (out / MANIFEST).exists():
             raise ValueError(f"--out: {out} already holds a run; pass --resume to continue it or choose another folder")
         frames_text, fmt = args.frames, args.format
-    # argument errors come out before anything is written
+    # argument, config and dataset errors come out before anything is written
     selection = parse_frames(frames_text)
     config = None
     if not args.resume:
@@ -167,15 +167,58 @@ def run(args: argparse.Namespace) -> int:
 
         config = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
     rerun = _open_rerun(args)
-    from o2vmap.io.run_log import run_log
-
     try:
+        first = int(info.run.get("position", info.frames_added)) if args.resume else 0
+        args.dataset_options = options
+        dataset, frames = _open_frames(args, selection, frames_text, fmt, first)
+        mapper = None
+        if not args.resume:  # the models are built before the run folder is created: a failure leaves nothing
+            from o2vmap.mapper import Mapper
+
+            mapper = Mapper(config, classes=_classes(dataset))
+        from o2vmap.io.run_log import run_log
+
         with run_log(out) as log:
-            args.dataset_options = options
-            return _map(args, out, (selection, frames_text, fmt), config, log, rerun)
+            for note in getattr(dataset, "notes", None) or []:  # said by the reader before the log was open
+                log.info("dataset: %s", note)
+            if dataset.skipped:
+                log.warning(
+                    "%s: the reader skipped %d frame(s) (%s); --frames counts the %d it kept",
+                    *(args.dataset, len(dataset.skipped), dataset.skipped[0].reason, len(dataset)),
+                )
+            return _map(args, out, (dataset, frames, frames_text), mapper, log, rerun)
     finally:
         if rerun is not None:
             rerun.close()
+
+
+def _open_frames(
+    args: argparse.Namespace, selection: slice, frames_text: str | None, fmt: str | None, first: int
+) -> tuple[Any, Any]:
+    """The dataset and its selected frames; refuses an empty selection and reads the first frame to map.
+
+    Raises:
+        ValueError: The selection holds no frame (naming ``--frames``), or the dataset cannot be read (its reader's
+            ``DatasetError`` names the file).
+    """
+    from o2vmap.datasets import load
+
+    dataset = load(args.dataset, format=fmt, **getattr(args, "dataset_options", {}))
+    frames = dataset[selection]
+    if len(frames) == 0:
+        raise ValueError(
+            f"--frames: {frames_text!r} selects no frame of the {len(dataset)} frames of {args.dataset}"
+            f" (positions 0..{len(dataset) - 1})"
+        )
+    if 0 <= first < len(frames):
+        frames[first]  # read the first frame to map, so an unreadable dataset (e.g. 8-bit depth) fails here
+    return dataset, frames
+
+
+def _classes(dataset: Any) -> dict[int, str]:
+    """Class name per ground-truth instance id of the dataset (empty without ground truth)."""
+    gt = getattr(dataset, "ground_truth", None)
+    return {int(i): str(o.get("class", "")) for i, o in gt.objects.items()} if gt else {}
 
 
 def _open_rerun(args: argparse.Namespace) -> Any:
@@ -190,35 +233,27 @@ def _open_rerun(args: argparse.Namespace) -> Any:
 def _map(
     args: argparse.Namespace,
     out: Path,
-    frames: tuple[slice, str | None, str | None],
-    config: Any,
+    frames: tuple[Any, Any, str | None],
+    mapper: Any,
     log: logging.Logger,
     rerun: Any,
 ) -> int:
-    """Load the dataset and the mapper, map the remaining frames, save; logs to ``log`` and ``rerun``.
+    """Map the remaining frames (loading the mapper with ``--resume``), save; logs to ``log`` and ``rerun``.
 
     Args:
         args: The command's arguments.
         out: The run folder.
-        frames: ``(selection, its text, dataset format)``.
-        config: The new run's config (None with ``--resume``).
+        frames: ``(dataset, the selected frames, the selection's text)``.
+        mapper: The new run's mapper (None with ``--resume``: loaded from the run folder).
         log: The run's logger.
         rerun: A :class:`o2vmap.viz.rerun_log.RerunLogger` or None.
     """
-    from o2vmap.datasets import load
     from o2vmap.io.run_folder import load_mapper, save_mapper
     from o2vmap.io.run_log import frame_line
-    from o2vmap.mapper import Mapper
 
-    selection, frames_text, fmt = frames
+    dataset, frames, frames_text = frames
+    classes = _classes(dataset)
     options = getattr(args, "dataset_options", {})
-    dataset = load(args.dataset, format=fmt, **options)
-    frames = dataset[selection]
-    classes = (
-        {int(i): str(o.get("class", "")) for i, o in dataset.ground_truth.objects.items()}
-        if getattr(dataset, "ground_truth", None)
-        else {}
-    )
     intr = dataset.intrinsics
     run_info = {
         "dataset": {
@@ -246,12 +281,14 @@ def _map(
             "resume %s at %d/%d frames (%s, frames %s)", out, position, len(frames), args.dataset, frames_text or "all"
         )
     else:
-        mapper = Mapper(config, classes=classes)
         position = 0
         log.info(
             "start %s: %d frames of %s (%s, frames %s), preset %s",
             *(out, len(frames), args.dataset, dataset.format, frames_text or "all", args.preset),
         )
+        choice = getattr(mapper.embedder, "auto_choice", None)
+        if choice:  # said while the models were built, before the log was open
+            log.info("embedder auto chose %s", choice)
     if rerun is not None:
         rerun.set_up(frames.poses)  # the selection's poses (no image is read), not the first camera alone
     progress = _Progress(len(frames), position, args.quiet)

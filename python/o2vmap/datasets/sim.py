@@ -473,8 +473,12 @@ def make_scene(
     width: int = 160,
     height: int = 120,
     overwrite: bool = False,
+    format: str = "o2v",
 ) -> Path:
     """Render a named scene into an o2v scene folder with ``gt/`` (instances, objects.json, queries.json).
+
+    With ``format="nerfstudio"`` the folder is a nerfstudio one instead (``transforms.json``, see
+    :func:`o2vmap.datasets.nerfstudio.write_nerfstudio`), with o2vmap's ``gt/`` beside it.
 
     ``gt/objects.json`` entries hold, besides ``class``: ``asset`` (the pybullet_data file), ``aabb_min`` and
     ``aabb_max`` (pybullet's world AABB over all links, meters) and ``visual_margin`` (see
@@ -490,12 +494,22 @@ def make_scene(
         width: Image width.
         height: Image height.
         overwrite: Replace an existing non-empty folder.
+        format: ``"o2v"`` (an o2v scene folder) or ``"nerfstudio"``.
 
     Returns:
         The folder.
     """
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
+    if format not in ("o2v", "nerfstudio"):
+        raise ValueError(f"format: expected 'o2v' or 'nerfstudio', got {format!r}")
+    if format == "nerfstudio":
+        from o2vmap.datasets.nerfstudio import write_nerfstudio
+
+        with Simulator(scene, seed, width, height) as sim:
+            return write_nerfstudio(
+                out_dir, sim.frames(frames), objects=sim.objects_json(), queries=sim.queries_json(), overwrite=overwrite
+            )
     with Simulator(scene, seed, width, height) as sim:
         with O2VWriter(out_dir, sim.intrinsics, depth_scale=DEPTH_SCALE, overwrite=overwrite) as writer:
             for frame in sim.frames(frames):
