@@ -187,7 +187,7 @@ def test_bad_inputs_raise_naming_the_argument() -> None:
         m.sample_rays(o, np.zeros((2, 3), F32), t, dep, 4, 2)
     with pytest.raises(ValueError, match="n_stratified"):
         m.sample_rays(o, d, t, dep, 1 << 17, 2)
-    with pytest.raises(OverflowError):
+    with pytest.raises(ValueError, match="n_stratified"):  # was an OverflowError naming nothing
         m.sample_rays(o, d, t, dep, -1, 2)
     # NaN / zero / negative depth only drops the surface samples
     tt, valid = m.sample_rays(o, d, t, np.array([np.nan, -2.0], F32), 4, 2)

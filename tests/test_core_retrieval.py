@@ -142,16 +142,22 @@ def test_query_matches_reference_with_ties_and_padding() -> None:
     assert vm.num_instances == 25
     text = rng.normal(size=(4, D)).astype(np.float32)
     text[0] = base[2] * 3.0
+    negatives = rng.normal(size=(3, D)).astype(np.float32) * 2.0  # not unit: the core normalises
     for k in (1, 5, 25, 40):
-        got = vm.query_instances(text, k)
-        want = ref.query(text, k)
-        assert got[0].shape == (4, k) and got[2].shape == (4, k, 3)
-        np.testing.assert_array_equal(got[0], want[0])
-        np.testing.assert_allclose(got[1], want[1], atol=1e-5)
-        for g, w in zip(got[2:], want[2:], strict=True):
-            np.testing.assert_allclose(g, w, atol=1e-6)
-    ids, scores, cen, _, _ = vm.query_instances(text, 40)
+        for neg in (None, negatives):
+            got = vm.query_instances(text, k, neg)
+            want = ref.query(text, k, neg)
+            assert got[0].shape == (4, k) and got[2].shape == (4, k, 3) and got[5].shape == (4, k)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_allclose(got[1], want[1], atol=1e-5)
+            for g, w in zip(got[2:5], want[2:5], strict=True):
+                np.testing.assert_allclose(g, w, atol=1e-6)
+            np.testing.assert_allclose(got[5], want[5], atol=1e-5)  # NaN where padded or without negatives
+            filled = got[5][:, : min(k, 25)]
+            assert np.isnan(filled).all() if neg is None else not np.isnan(filled).any()
+    ids, scores, cen, _, _, rel = vm.query_instances(text, 40, negatives)
     assert (ids[:, 25:] == -1).all() and np.isneginf(scores[:, 25:]).all() and np.isnan(cen[:, 25:]).all()
+    assert np.isnan(rel[:, 25:]).all() and ((rel[:, :25] > 0) & (rel[:, :25] < 1)).all()
     assert np.all(np.diff(scores[:, :25], axis=1) <= 0)
     # the exact copies of base[2] come first, with cosine 1, ascending ids
     expect = np.flatnonzero(pick == 2)
@@ -161,8 +167,9 @@ def test_query_matches_reference_with_ties_and_padding() -> None:
 
 def test_empty_map_query_is_padding() -> None:
     vm = VoxelMap(feature_dim=D)
-    ids, scores, cen, lo, hi = vm.query_instances(np.ones((2, D), np.float32), 3)
+    ids, scores, cen, lo, hi, rel = vm.query_instances(np.ones((2, D), np.float32), 3, np.ones((1, D), np.float32))
     assert (ids == -1).all() and np.isneginf(scores).all() and np.isnan(lo).all() and np.isnan(hi).all()
+    assert np.isnan(cen).all() and np.isnan(rel).all()
     inst = vm.instances()
     assert inst["features"].shape == (0, D) and inst["ids"].shape == (0,)
 

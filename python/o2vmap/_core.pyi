@@ -103,10 +103,35 @@ class VoxelMap:
         instance_alpha: float = 3.0,
         instance_distance_eps: float = 0.1,
         instance_min_points: int = 20,
-    ) -> None: ...
+        max_leaves: int | None = None,
+        max_feature_bytes: int | None = None,
+    ) -> None:
+        """A new empty map. Integer arguments must be integers (TypeError naming them) in range (ValueError).
+
+        ``max_leaves`` / ``max_feature_bytes`` are the memory budget (None or 0: unbounded): most leaf nodes, and
+        most bytes of stored language features (queue blocks x ``queue_capacity`` x ``feature_dim`` x 2 (f16) or 4
+        (f32), plus instances x ``feature_dim`` x 4). When one is reached the map stops growing and keeps updating
+        what it holds (ids are append-only, nothing is evicted): new base voxels are admitted nearest to the
+        camera first and the farther ones refused, splits (7 leaves, and the blocks the children inherit) are
+        refused (the leaf takes the votes whole), new queues are admitted by descending vote weight, new instances
+        are refused once the bytes are spent. Each refusal is counted in the integration stats (``budget_*``).
+        The budget is a runtime limit, not saved with the map (see :meth:`set_budget`).
+        """
     @property
     def config(self) -> dict[str, Any]:
         """The settings, as constructor keyword arguments."""
+    def set_budget(self, max_leaves: int | None = None, max_feature_bytes: int | None = None) -> None:
+        """Set the memory budget (None or 0: unbounded), e.g. after :meth:`load`; nothing already held is removed."""
+    def budget(self) -> dict[str, Any]:
+        """Where the map stands against its budget.
+
+        Keys: ``leaves``, ``max_leaves`` (None = unbounded), ``feature_bytes``, ``max_feature_bytes``, ``full``
+        (no room for one more base voxel or one more queue block).
+        """
+    def memory_bytes(self) -> dict[str, int]:
+        """Heap bytes of the map's parts: ``octree`` (approximate: arrays and hash indexes at capacity), ``queues``
+        (feature rows, weights, frames, slot table), ``instances``, ``total``; plus ``feature_bytes`` (the budget's
+        measure) and ``observed_leaves`` (leaves with at least one queue)."""
     @property
     def voxel_size(self) -> float: ...
     @property
@@ -119,8 +144,12 @@ class VoxelMap:
     def num_leaves(self) -> int: ...
 
     # ---- octree and corners (map.rs) ----
-    def allocate_points(self, points: npt.NDArray[np.float32]) -> int:
-        """Allocate the base voxels holding ``points`` (N, 3); non-finite points are skipped. Returns how many new."""
+    def allocate_points(self, points: npt.NDArray[np.float32], origin: npt.NDArray[np.float32] | None = None) -> int:
+        """Allocate the base voxels holding ``points`` (N, 3); non-finite points are skipped. Returns how many new.
+
+        Within ``max_leaves``: when not all new voxels fit, those nearest to ``origin`` (3,) float32 (the camera
+        center) are allocated, else the first ones in point order.
+        """
     def corner_lookup(
         self, points: npt.NDArray[np.float32]
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
@@ -133,7 +162,11 @@ class VoxelMap:
     def base_of_points(self, points: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]:
         """Base voxel id holding each point, -1 where none is allocated."""
     def split(self, node: int) -> npt.NDArray[np.int64]:
-        """Split leaf ``node`` into 8 children (they inherit its queues); returns the children's ids."""
+        """Split leaf ``node`` into 8 children (they inherit its queues); returns the children's ids.
+
+        Raises:
+            KeyError: unknown ``node``. ValueError: not a leaf, at ``max_depth``, or beyond the memory budget.
+        """
     def leaf_ids(self) -> npt.NDArray[np.int64]:
         """Ids of all current leaf nodes, ascending."""
     def nodes(
@@ -211,10 +244,10 @@ class VoxelMap:
             directions: (R, 3) float32, finite and non-zero.
             t_max: (R,) float32, finite and >= 0.
             depth: (R,) float32 in ray-parameter units; 0, negative or NaN means no depth for that ray.
-            n_stratified: k >= 0.
+            n_stratified: k >= 0 (a negative value is a ValueError naming it).
             n_surface: j >= 0 (k + j <= 65536).
             surface_band: Relative half-width of the surface band, in [0, 1).
-            seed: Seed of the jitter (0 <= seed < 2**64).
+            seed: Seed of the jitter (0 <= seed < 2**64; outside: ValueError naming ``seed``).
             jitter: Jitter within bins (training) or bin centers (deterministic rendering).
 
         Returns:
@@ -262,12 +295,54 @@ class VoxelMap:
             Stats: ``pixels_total``, ``pixels_used`` (landed in a voxel, labeled or not), ``rejected_invalid``
             (NaN/inf), ``rejected_nonpositive`` (<= 0), ``rejected_out_of_range`` (outside
             ``[depth_min, depth_max]``), ``rejected_unlabeled`` (used, but -1 at every scale),
-            ``voxels_allocated``, ``splits``, ``votes`` (pairs with positive weight) and ``pairs``.
+            ``voxels_allocated``, ``splits``, ``votes`` (votes applied, with positive weight) and ``pairs``;
+            the memory budget's ``budget_refused_voxels``, ``budget_refused_points`` (pixels of refused voxels,
+            not in ``pixels_used``), ``budget_refused_splits``, ``budget_refused_votes`` and ``budget_reached``
+            (bool: this call refused some growth).
 
         Raises:
             TypeError: a wrong dtype. ValueError: a wrong shape, bad ``K``, non-rigid or non-finite ``T_wc``,
-            ``label_maps`` ids out of range, non-finite ``mask_features`` or bad ``mask_confidence``; the map
-            is left unchanged.
+            ``label_maps`` ids out of range, non-finite ``mask_features`` or bad ``mask_confidence``, a
+            negative ``frame_index``; the map is left unchanged.
+        """
+    def integrate_semantic_frame(
+        self,
+        depth: npt.NDArray[np.float32],
+        K: npt.NDArray[np.float32],
+        T_wc: npt.NDArray[np.float32],
+        label_maps: npt.NDArray[np.int32],
+        mask_features: npt.NDArray[np.float32],
+        mask_confidence: npt.NDArray[np.float32],
+        mask_pixel_offsets: npt.NDArray[np.int64],
+        mask_pixels: npt.NDArray[np.int64],
+        point_stride: int,
+        frame_index: int,
+    ) -> tuple[dict[str, Any], npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+        """:meth:`integrate_frame` and :meth:`observe_instances` of one frame in one call, from one back-projection.
+
+        The voxels are integrated as :meth:`integrate_frame` does. Mask ``j``'s instance candidate has the points
+        of its pixels ``mask_pixels[mask_pixel_offsets[j]:mask_pixel_offsets[j + 1]]`` (flat ``v * W + u``) that
+        lie on the ``point_stride`` grid (``u % point_stride == 0`` and ``v % point_stride == 0``) and whose depth
+        the voxel integration keeps, back-projected bit for bit as the voxels' points, in the order given. With no
+        memory budget the map ends exactly as after ``integrate_frame`` then ``observe_instances`` with those
+        points (under a budget, instances are observed first). Everything is checked before the map changes.
+
+        Args:
+            depth, K, T_wc, label_maps, mask_features, mask_confidence: As :meth:`integrate_frame`.
+            mask_pixel_offsets: ``(M + 1,)`` int64 CSR offsets, non-decreasing from 0 to P.
+            mask_pixels: ``(P,)`` int64 flat pixel indices in ``[0, H * W)``.
+            point_stride: Pixel step of the instance points, >= 1.
+            frame_index: Frame number >= 0.
+
+        Returns:
+            ``(stats, instance_ids (M,) int64, merged (M,) bool)``: the stats of :meth:`integrate_frame` plus
+            ``instances_observed``, ``instances_new``, ``instances_merged``, ``budget_refused_instances`` (with
+            ``budget_reached`` covering them too); ids are -1 for skipped candidates (fewer than
+            ``instance_min_points`` points) and refused ones.
+
+        Raises:
+            TypeError: a wrong dtype. ValueError: as :meth:`integrate_frame`, plus bad CSR offsets, a pixel
+            index out of range, ``point_stride`` < 1; the map is left unchanged.
         """
     def integrate_points(
         self,
@@ -361,10 +436,16 @@ class VoxelMap:
             frame_index: frame number >= 0.
 
         A candidate's centroid is the mean of its points; its extent spans the 2nd to 98th percentile per axis
-        (linear interpolation, as ``np.quantile``).
+        (linear interpolation, as ``np.quantile``). Points must lie in the grid range (``|x| / voxel_size <
+        1e7`` per axis, the rule by which :meth:`integrate_points` rejects points as out of range).
 
         Returns:
-            ``(instance_ids (M,) int64, -1 for skipped candidates; merged (M,) bool)``.
+            ``(instance_ids (M,) int64, -1 for skipped candidates and those the memory budget refused; merged
+            (M,) bool)``.
+
+        Raises:
+            TypeError: a wrong dtype. ValueError: wrong shapes, bad offsets, non-finite or out-of-grid points,
+            zero or non-finite features, bad confidences, a negative ``frame_index``; nothing changes.
         """
     def observe_instance_boxes(
         self,
@@ -381,20 +462,28 @@ class VoxelMap:
         Same rule and return value as :meth:`observe_instances`.
         """
     def query_instances(
-        self, text_features: npt.NDArray[np.float32], top_k: int
+        self,
+        text_features: npt.NDArray[np.float32],
+        top_k: int,
+        negative_features: npt.NDArray[np.float32] | None = None,
     ) -> tuple[
         npt.NDArray[np.int64],
         npt.NDArray[np.float32],
         npt.NDArray[np.float32],
         npt.NDArray[np.float32],
         npt.NDArray[np.float32],
+        npt.NDArray[np.float32],
     ]:
-        """Top ``top_k`` (>= 1) instances per text feature (T, D) by cosine with the normalised text feature.
+        """Top ``top_k`` (>= 1) instances per text feature (T, D) by cosine, with their LERF relevancy, in one call.
+
+        Relevancy of a hit: ``min_j softmax(10 [c, c_j])[0]`` with ``c`` its score and ``c_j`` the cosine of its
+        feature with canonical negative ``j`` (``negative_features`` (Nn, D), Nn >= 1, normalised here).
 
         Returns:
             ``(ids (T, K) int64, scores (T, K) float32, centroids (T, K, 3), extent_min (T, K, 3),
-            extent_max (T, K, 3))`` with K = top_k, sorted by score descending then id ascending; padded with
-            id -1, score -inf and NaN boxes when fewer than top_k instances exist.
+            extent_max (T, K, 3), relevancy (T, K) float32)`` with K = top_k, sorted by score descending then id
+            ascending; padded with id -1, score -inf, NaN boxes and NaN relevancy when fewer than top_k
+            instances exist; relevancy is NaN throughout when ``negative_features`` is None.
         """
     def instances(self) -> dict[str, npt.NDArray[Any]]:
         """All instances as a dict of arrays; row i is instance id i.

@@ -66,6 +66,13 @@ pub struct MapConfig {
     pub depth_max: f32,
     /// Retrieval-map settings.
     pub retrieval: RetrievalConfig,
+    /// Memory budget: most leaf nodes the map may hold (`None`: unbounded). A base voxel is one leaf, a split adds
+    /// seven; growth past the budget is refused (see [`crate::budget`]). Not stored in saved maps (a runtime limit).
+    pub max_leaves: Option<usize>,
+    /// Memory budget: most bytes of stored language features, `queue blocks x Q x D x (2 or 4)` plus
+    /// `instances x D x 4` (`None`: unbounded); growth past it is refused (see [`crate::budget`]). Not stored in
+    /// saved maps.
+    pub max_feature_bytes: Option<usize>,
 }
 
 impl Default for MapConfig {
@@ -83,6 +90,8 @@ impl Default for MapConfig {
             depth_min: 0.05,
             depth_max: 12.0,
             retrieval: RetrievalConfig::default(),
+            max_leaves: None,
+            max_feature_bytes: None,
         }
     }
 }

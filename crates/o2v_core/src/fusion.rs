@@ -25,7 +25,8 @@ use crate::error::{O2vError, Result};
 use crate::features::{Vote, dot, normalize_in_place};
 use crate::key::{KeyMap, grid_floor, voxel_key};
 use crate::map::VoxelMap;
-use crate::octree::Octree;
+use crate::octree::{NO_NODE, Octree};
+use crate::retrieval::{CandidateBox, ObservationResult};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 
@@ -52,6 +53,29 @@ pub struct IntegrationStats {
     pub votes: u64,
     /// `(leaf, scale, mask)` pairs after splitting.
     pub pairs: u64,
+    /// New base voxels refused by the leaf budget ([`crate::budget`]).
+    pub budget_refused_voxels: u64,
+    /// Pixels (points) dropped because their base voxel was refused (not counted in `pixels_used`).
+    pub budget_refused_points: u64,
+    /// Splits refused by the leaf or feature budget (the leaf stays whole and takes the votes).
+    pub budget_refused_splits: u64,
+    /// Votes dropped because their (leaf, scale) queue could not be opened within the feature budget.
+    pub budget_refused_votes: u64,
+}
+
+impl IntegrationStats {
+    /// Whether this integration refused any growth for the memory budget.
+    ///
+    /// ```
+    /// let mut s = o2v_core::fusion::IntegrationStats::default();
+    /// assert!(!s.budget_reached());
+    /// s.budget_refused_splits = 1;
+    /// assert!(s.budget_reached());
+    /// ```
+    pub fn budget_reached(&self) -> bool {
+        self.budget_refused_voxels + self.budget_refused_points + self.budget_refused_splits + self.budget_refused_votes
+            > 0
+    }
 }
 
 /// A depth image with its pinhole intrinsics and camera-to-world pose (both row-major).
@@ -78,6 +102,52 @@ pub struct MaskObservations<'a> {
     pub features: &'a [f32],
     /// `(M,)` mask confidences (finite, >= 0).
     pub confidence: &'a [f32],
+}
+
+/// The pixels of each mask of a frame, as CSR over flat pixel indices `v * W + u` (inputs of
+/// [`VoxelMap::integrate_semantic_frame`]).
+///
+/// ```
+/// // mask 0 covers pixels 0 and 1, mask 1 covers pixel 5
+/// let p = o2v_core::fusion::MaskPixels { offsets: &[0, 2, 3], pixels: &[0, 1, 5] };
+/// assert_eq!(p.offsets.len() - 1, 2);
+/// ```
+#[derive(Clone, Copy, Debug)]
+pub struct MaskPixels<'a> {
+    /// `M + 1` non-decreasing offsets from 0 to `pixels.len()`: mask `j` owns `pixels[offsets[j]..offsets[j + 1]]`.
+    pub offsets: &'a [usize],
+    /// Flat pixel indices `v * W + u`, each below `H x W` (any order; points keep it).
+    pub pixels: &'a [u32],
+}
+
+/// What [`VoxelMap::integrate_semantic_frame`] did: the voxel counters and what became of each mask's candidate.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SemanticFrameResult {
+    /// Counters of the voxel integration.
+    pub stats: IntegrationStats,
+    /// One result per mask, in mask order.
+    pub instances: Vec<ObservationResult>,
+}
+
+impl SemanticFrameResult {
+    /// How many candidates opened an instance, merged into one, and were refused by the memory budget.
+    ///
+    /// ```
+    /// use o2v_core::ObservationResult;
+    /// let r = o2v_core::fusion::SemanticFrameResult {
+    ///     instances: vec![ObservationResult::Created(0), ObservationResult::Skipped, ObservationResult::Refused],
+    ///     ..Default::default()
+    /// };
+    /// assert_eq!(r.instance_counts(), (1, 0, 1));
+    /// ```
+    pub fn instance_counts(&self) -> (usize, usize, usize) {
+        let count = |f: fn(&ObservationResult) -> bool| self.instances.iter().filter(|o| f(o)).count();
+        (
+            count(|o| matches!(o, ObservationResult::Created(_))),
+            count(|o| o.merged()),
+            count(|o| matches!(o, ObservationResult::Refused)),
+        )
+    }
 }
 
 /// Validated pinhole intrinsics.
@@ -200,6 +270,39 @@ impl RigidPose {
 /// Largest number of masks per frame (mask ids are packed in 28 bits).
 pub const MAX_MASKS: usize = 1 << 28;
 
+/// Scale a finite feature `v` to unit length and return true; false (and zeros) when it is all zeros or holds a
+/// NaN or infinity. Any finite magnitude works: when `|v|^2` leaves the comfortable f32 range (values near
+/// `f32::MAX`, e.g. 3e38, overflow it; values below about 1e-19 underflow it), the norm is taken in f64; otherwise
+/// this is [`crate::features::normalize_in_place`] exactly (plain f32).
+///
+/// ```
+/// use o2v_core::fusion::normalize_feature;
+/// let mut big = [3e38f32, 3e38, 0.0, 0.0];
+/// assert!(normalize_feature(&mut big));
+/// assert!((big[0] - 0.5f32.sqrt()).abs() < 1e-6);
+/// let mut tiny = [1e-30f32, 0.0];
+/// assert!(normalize_feature(&mut tiny) && tiny[0] == 1.0);
+/// assert!(!normalize_feature(&mut [0.0f32, 0.0]));
+/// assert!(!normalize_feature(&mut [f32::NAN, 1.0]));
+/// ```
+pub fn normalize_feature(v: &mut [f32]) -> bool {
+    let n2 = dot(v, v);
+    if n2.is_finite() && n2 > 1e-30 {
+        return normalize_in_place(v);
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        v.fill(0.0);
+        return false;
+    }
+    let n = v.iter().map(|&x| x as f64 * x as f64).sum::<f64>().sqrt();
+    if n > 0.0 {
+        v.iter_mut().for_each(|x| *x = (*x as f64 / n) as f32);
+        true
+    } else {
+        false
+    }
+}
+
 /// Validate the masks for `n` label columns; returns the unit mask features `(M, D)`.
 fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) -> Result<Vec<f32>> {
     let m = masks.confidence.len();
@@ -239,7 +342,7 @@ fn check_masks(masks: &MaskObservations, n: usize, scales: usize, dim: usize) ->
         let bad = unit.par_chunks_mut(dim).enumerate().find_map_first(|(i, row)| {
             if row.iter().any(|v| !v.is_finite()) {
                 Some(format!("expected finite values, row {i} has a NaN or inf"))
-            } else if !normalize_in_place(row) {
+            } else if !normalize_feature(row) {
                 Some(format!(
                     "row {i} has zero norm (features must be non-zero to be normalised)"
                 ))
@@ -367,6 +470,24 @@ impl<'a> Projection<'a> {
             let c = if d > 0.0 { c } else { REJECT_NONPOSITIVE };
             class[u] = if d.is_finite() { c } else { REJECT_INVALID };
         }
+    }
+
+    /// The world point of pixel `col` when it lies on the `stride` grid and the voxel half keeps it (the class
+    /// [`KEPT`] of [`Projection::key_row`]: finite depth `> 0` in `depth_range`, in the grid range), else `None`.
+    #[inline]
+    fn kept_point(&self, col: u32, stride: usize, voxel_size: f32, depth_range: (f32, f32)) -> Option<Vec3> {
+        let w = self.width as u32;
+        let (u, v) = ((col % w) as usize, (col / w) as usize);
+        if u % stride != 0 || v % stride != 0 {
+            return None;
+        }
+        let d = self.depth[col as usize];
+        let (dmin, dmax) = depth_range;
+        if !(d.is_finite() && d > 0.0 && d >= dmin && d <= dmax) {
+            return None;
+        }
+        let p = self.world(self.xs[u], self.ys[v], d);
+        voxel_key(p, voxel_size).map(|_| p)
     }
 
     /// Back-project and key every pixel, in parallel blocks of whole rows.
@@ -518,6 +639,17 @@ impl VoxelMap {
         masks: &MaskObservations,
         frame_index: u32,
     ) -> Result<IntegrationStats> {
+        let (projection, unit) = self.check_frame(frame, masks)?;
+        Ok(self.integrate_projection(&projection, masks, &unit, frame_index))
+    }
+
+    /// Validate a frame and its masks (see [`VoxelMap::integrate_frame`]); returns its back-projection and the unit
+    /// mask features.
+    fn check_frame<'a>(
+        &self,
+        frame: &DepthFrame<'a>,
+        masks: &MaskObservations,
+    ) -> Result<(Projection<'a>, Vec<f32>)> {
         let (w, h) = (frame.width, frame.height);
         if frame.depth.len() != w * h {
             return Err(O2vError::invalid(
@@ -531,15 +663,113 @@ impl VoxelMap {
         let k = Intrinsics::from_matrix(&frame.intrinsics)?;
         let pose = RigidPose::from_matrix(&frame.pose)?;
         let unit = check_masks(masks, w * h, self.config.num_scales, self.config.feature_dim)?;
-        let projection = Projection::new(frame, &k, pose);
-        let depth_range = (self.config.depth_min, self.config.depth_max);
-        let kept = projection.keep_points(self.octree.voxel_size(), depth_range);
+        Ok((Projection::new(frame, &k, pose), unit))
+    }
+
+    /// Integrate a validated frame (the voxel half of [`VoxelMap::integrate_frame`]).
+    fn integrate_projection(
+        &mut self,
+        projection: &Projection,
+        masks: &MaskObservations,
+        unit: &[f32],
+        frame_index: u32,
+    ) -> IntegrationStats {
+        let n = projection.depth.len();
+        let kept = projection.keep_points(self.octree.voxel_size(), self.depth_range());
         let mut stats = IntegrationStats {
-            pixels_total: (w * h) as u64,
+            pixels_total: n as u64,
             ..Default::default()
         };
-        self.integrate_kept(&kept, &projection, w * h, masks, &unit, frame_index, &mut stats);
-        Ok(stats)
+        let camera = Some(Vec3::from_array(projection.pose.translation));
+        self.integrate_kept(&kept, projection, n, masks, unit, frame_index, camera, &mut stats);
+        stats
+    }
+
+    fn depth_range(&self) -> (f32, f32) {
+        (self.config.depth_min, self.config.depth_max)
+    }
+
+    /// Integrate one frame's depth and masks into the voxels **and** observe its masks as instance candidates, in
+    /// one call and from one back-projection: the voxel half is [`VoxelMap::integrate_frame`]; the candidate of
+    /// mask `j` has the 3D points of its pixels `pixels.pixels[pixels.offsets[j]..pixels.offsets[j + 1]]` that lie
+    /// on the `point_stride` grid (`u % point_stride == 0` and `v % point_stride == 0`) and that the voxel half
+    /// keeps (finite depth in `[depth_min, depth_max]`, `> 0`, in the grid range), each back-projected exactly as
+    /// the voxel half does (bit for bit the same f32 point), in the order given; then as
+    /// [`VoxelMap::observe_instances`]. With no memory budget the map ends exactly as after `integrate_frame`
+    /// followed by `observe_instances` with those points; under a budget the instances are observed first (see
+    /// [`crate::budget`]). Every input is checked before anything changes: a bad frame, label map, feature,
+    /// confidence, pixel CSR (offsets not `M + 1` non-decreasing from 0 to the pixel count, a pixel `>= H x W`) or
+    /// `point_stride == 0` is an error and leaves the map unchanged.
+    ///
+    /// ```
+    /// use o2v_core::fusion::{DepthFrame, MaskObservations, MaskPixels};
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 1, ..Default::default() };
+    /// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+    /// let depth = vec![1.0f32; 64 * 48];
+    /// let frame = DepthFrame {
+    ///     depth: &depth, width: 64, height: 48,
+    ///     intrinsics: [50.0, 0.0, 32.0, 0.0, 50.0, 24.0, 0.0, 0.0, 1.0],
+    ///     pose: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+    /// };
+    /// let labels = vec![0; 64 * 48]; // one mask over the whole image
+    /// let masks = MaskObservations { label_maps: &labels, features: &[1.0, 0.0], confidence: &[0.9] };
+    /// let all: Vec<u32> = (0..64 * 48).collect();
+    /// let pixels = MaskPixels { offsets: &[0, all.len()], pixels: &all };
+    /// let out = map.integrate_semantic_frame(&frame, &masks, &pixels, 2, 0).unwrap();
+    /// assert_eq!(out.stats.pixels_used, 64 * 48);
+    /// assert_eq!(out.instances[0].id(), Some(0));
+    /// assert_eq!(map.instances.instance(0).unwrap().point_count, 32 * 24); // every 2nd pixel in u and v
+    /// ```
+    pub fn integrate_semantic_frame(
+        &mut self,
+        frame: &DepthFrame,
+        masks: &MaskObservations,
+        pixels: &MaskPixels,
+        point_stride: usize,
+        frame_index: u32,
+    ) -> Result<SemanticFrameResult> {
+        let (projection, unit) = self.check_frame(frame, masks)?;
+        let m = masks.confidence.len();
+        crate::retrieval::check_csr_offsets("mask_pixel_offsets", pixels.offsets, m, pixels.pixels.len())?;
+        let n = projection.depth.len();
+        if let Some(i) = pixels.pixels.iter().position(|&p| p as usize >= n) {
+            return Err(O2vError::invalid(
+                "mask_pixels",
+                format!(
+                    "expected flat pixel indices v * W + u below H x W = {n}, got {} at index {i}",
+                    pixels.pixels[i]
+                ),
+            ));
+        }
+        if point_stride == 0 {
+            return Err(O2vError::invalid("point_stride", "expected a pixel step >= 1, got 0"));
+        }
+        let (vs, range) = (self.octree.voxel_size(), self.depth_range());
+        let min_points = (self.config.retrieval.min_points as usize).max(1);
+        let boxes: Vec<CandidateBox> = (0..m)
+            .into_par_iter()
+            .map_init(Vec::new, |points, j| {
+                points.clear();
+                for &p in &pixels.pixels[pixels.offsets[j]..pixels.offsets[j + 1]] {
+                    if let Some(x) = projection.kept_point(p, point_stride, vs, range) {
+                        points.push(x);
+                    }
+                }
+                crate::retrieval::candidate_box_min(points, min_points)
+            })
+            .collect();
+        let instance_features = self.instances.check_candidates(masks.features, masks.confidence, &boxes)?;
+        // everything is checked: from here on the map changes
+        let room = self.instance_room();
+        let instances = self.instances.observe_checked(
+            &instance_features,
+            masks.confidence,
+            &boxes,
+            frame_index,
+            room,
+        );
+        let stats = self.integrate_projection(&projection, masks, &unit, frame_index);
+        Ok(SemanticFrameResult { stats, instances })
     }
 
     /// Integrate world points with their labels directly (the path [`VoxelMap::integrate_frame`] takes after
@@ -578,12 +808,12 @@ impl VoxelMap {
             pixels_total: n as u64,
             ..Default::default()
         };
-        self.integrate_kept(&kept, points, n, masks, &unit, frame_index, &mut stats);
+        self.integrate_kept(&kept, points, n, masks, &unit, frame_index, None, &mut stats);
         Ok(stats)
     }
 
     /// The shared second half: `kept` holds the blocks of kept points in input order, `src` recomputes their points
-    /// from their label columns (of `ncols`).
+    /// from their label columns (of `ncols`); `camera` (the camera center, if any) ranks new voxels for the budget.
     #[allow(clippy::too_many_arguments)]
     fn integrate_kept<P: PointSource + ?Sized>(
         &mut self,
@@ -593,6 +823,7 @@ impl VoxelMap {
         masks: &MaskObservations,
         unit: &[f32],
         frame_index: u32,
+        camera: Option<Vec3>,
         stats: &mut IntegrationStats,
     ) {
         for k in kept {
@@ -602,13 +833,58 @@ impl VoxelMap {
             stats.pixels_used += k.cols.len() as u64;
         }
         let before = self.octree.num_base_voxels();
-        let mut groups = self.group_by_base(kept);
+        let mut groups = self.group_by_base(kept, camera, stats);
+        stats.pixels_used -= stats.budget_refused_points;
         stats.voxels_allocated = (self.octree.num_base_voxels() - before) as u64;
         let ranges = leaf_ranges(&self.octree, &mut groups, src);
         let labels = LabelMaps::new(masks.label_maps, ncols, self.config.num_scales, masks.confidence.len());
         let done = self.count_and_split(&mut groups.order, ranges, src, &labels, unit, stats);
         let votes = leaf_votes(&done, masks.confidence, stats);
+        let votes = self.votes_within_budget(votes, stats);
         self.queues.apply_votes(&votes, unit, frame_index);
+    }
+
+    /// The votes whose queue exists or can be opened within the feature budget: new (leaf, scale) queues are
+    /// admitted by descending total weight (ties: vote order); the votes of the others are dropped and counted.
+    fn votes_within_budget(&self, votes: Vec<Vote>, stats: &mut IntegrationStats) -> Vec<Vote> {
+        if self.config.max_feature_bytes.is_none() {
+            return votes;
+        }
+        // contiguous runs of one (leaf, scale): (start, end, needs a new block, total weight)
+        let mut runs: Vec<(usize, usize, bool, f64)> = Vec::new();
+        let mut start = 0;
+        while start < votes.len() {
+            let (node, scale) = (votes[start].node, votes[start].scale);
+            let mut end = start + 1;
+            while end < votes.len() && votes[end].node == node && votes[end].scale == scale {
+                end += 1;
+            }
+            let fresh = self.queues.block_of(node, scale as usize).is_none();
+            let weight = votes[start..end].iter().map(|v| v.k as f64).sum();
+            runs.push((start, end, fresh, weight));
+            start = end;
+        }
+        let fresh: Vec<usize> = (0..runs.len()).filter(|&r| runs[r].2).collect();
+        let room = self.feature_bytes_left() / crate::budget::block_bytes(&self.config).max(1);
+        if fresh.len() <= room {
+            return votes;
+        }
+        let mut ranked = fresh.clone();
+        ranked.sort_by(|&a, &b| runs[b].3.total_cmp(&runs[a].3).then(a.cmp(&b)));
+        let mut refused = vec![false; runs.len()];
+        for &r in &ranked[room..] {
+            refused[r] = true;
+        }
+        let mut out = Vec::with_capacity(votes.len());
+        for (r, &(a, b, _, _)) in runs.iter().enumerate() {
+            if refused[r] {
+                stats.budget_refused_votes += (b - a) as u64;
+                stats.votes -= (b - a) as u64;
+            } else {
+                out.extend_from_slice(&votes[a..b]);
+            }
+        }
+        out
     }
 
     /// Count the labels of each leaf in `ranges` (of the grouped label columns `order`), split the leaves whose
@@ -652,7 +928,10 @@ impl VoxelMap {
             first = false;
             let mut parents = Vec::new();
             for (r, c) in ranges.iter().zip(counted) {
-                if c.split {
+                if c.split && !self.split_fits_budget(r.leaf) {
+                    stats.budget_refused_splits += 1;
+                    done.push((r.leaf, c.pairs));
+                } else if c.split {
                     self.split_node(r.leaf).expect("can_split was checked");
                     stats.splits += 1;
                     parents.push(*r);
@@ -670,9 +949,11 @@ impl VoxelMap {
 
     /// Allocate the base voxels of the kept points (new ids in the order of their first point) and group the points'
     /// label columns by base voxel: a counting sort over the runs, with one hash lookup per run, not per point.
-    fn group_by_base(&mut self, kept: &[KeptPoints]) -> BaseGroups {
+    /// New voxels beyond the leaf budget are refused (nearest to `camera` first admitted, see [`crate::budget`]);
+    /// their points are left out of the groups and counted in `stats`.
+    fn group_by_base(&mut self, kept: &[KeptPoints], camera: Option<Vec3>, stats: &mut IntegrationStats) -> BaseGroups {
         let mut local: KeyMap<u32> = KeyMap::default();
-        let mut bases: Vec<u32> = Vec::new();
+        let mut keys: Vec<IVec3> = Vec::new();
         let mut counts: Vec<usize> = Vec::new();
         let mut run_group = Vec::with_capacity(kept.iter().map(|k| k.runs.len()).sum());
         let mut prev: Option<(IVec3, u32)> = None;
@@ -680,10 +961,10 @@ impl VoxelMap {
             let g = match prev {
                 Some((pk, pg)) if pk == key => pg,
                 _ => {
-                    let next = bases.len() as u32;
+                    let next = keys.len() as u32;
                     let g = *local.entry(key).or_insert(next);
                     if g == next {
-                        bases.push(self.octree.allocate_key(key).0);
+                        keys.push(key);
                         counts.push(0);
                     }
                     prev = Some((key, g));
@@ -693,10 +974,30 @@ impl VoxelMap {
             counts[g as usize] += len as usize;
             run_group.push(g);
         }
-        let mut starts = Vec::with_capacity(bases.len() + 1);
+        // base ids of the groups: existing voxels, then the new ones the budget admits, in first-point order
+        let mut ids: Vec<u32> = keys.iter().map(|&k| self.octree.base_id(k).unwrap_or(NO_NODE)).collect();
+        let fresh: Vec<usize> = (0..keys.len()).filter(|&g| ids[g] == NO_NODE).collect();
+        let fresh_keys: Vec<IVec3> = fresh.iter().map(|&g| keys[g]).collect();
+        let admit = self.admit_new_voxels(&fresh_keys, camera);
+        for (&g, ok) in fresh.iter().zip(admit) {
+            if ok {
+                ids[g] = self.octree.allocate_key(keys[g]).0;
+            } else {
+                stats.budget_refused_voxels += 1;
+                stats.budget_refused_points += counts[g] as u64;
+            }
+        }
+        // compact group index of each kept group (NO_NODE for refused ones)
+        let mut slot = vec![NO_NODE; keys.len()];
+        let mut bases: Vec<u32> = Vec::with_capacity(keys.len());
+        let mut starts = Vec::with_capacity(keys.len() + 1);
         starts.push(0);
-        for c in &counts {
-            starts.push(starts.last().unwrap() + c);
+        for g in 0..keys.len() {
+            if ids[g] != NO_NODE {
+                slot[g] = bases.len() as u32;
+                bases.push(ids[g]);
+                starts.push(starts.last().unwrap() + counts[g]);
+            }
         }
         let mut next = starts.clone();
         let mut order = vec![0u32; *starts.last().unwrap()];
@@ -704,10 +1005,13 @@ impl VoxelMap {
         for k in kept {
             let mut pos = 0;
             for &(_, len) in &k.runs {
-                let g = *groups.next().expect("one group per run") as usize;
+                let g = slot[*groups.next().expect("one group per run") as usize];
                 let len = len as usize;
-                order[next[g]..next[g] + len].copy_from_slice(&k.cols[pos..pos + len]);
-                next[g] += len;
+                if g != NO_NODE {
+                    let g = g as usize;
+                    order[next[g]..next[g] + len].copy_from_slice(&k.cols[pos..pos + len]);
+                    next[g] += len;
+                }
                 pos += len;
             }
         }

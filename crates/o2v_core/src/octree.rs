@@ -173,6 +173,25 @@ impl Octree {
         Ok(t)
     }
 
+    /// Approximate heap bytes held: the node, base voxel and corner arrays plus the two hash indexes (entries and
+    /// control bytes at the hash table's capacity).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(0.16, 1).unwrap();
+    /// let empty = t.memory_bytes();
+    /// t.allocate_points(&[glam::Vec3::ZERO]);
+    /// assert!(t.memory_bytes() > empty);
+    /// ```
+    pub fn memory_bytes(&self) -> usize {
+        use std::mem::size_of;
+        let table = |capacity: usize| capacity * (size_of::<(IVec3, u32)>() + 1) * 8 / 7;
+        self.nodes.capacity() * size_of::<Node>()
+            + self.bases.capacity() * size_of::<BaseVoxel>()
+            + self.corner_keys.capacity() * size_of::<IVec3>()
+            + table(self.base_index.capacity())
+            + table(self.corner_index.capacity())
+    }
+
     /// Side of a base voxel in meters.
     #[inline]
     pub fn voxel_size(&self) -> f32 {

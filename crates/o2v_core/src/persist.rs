@@ -270,6 +270,7 @@ fn decode_config(d: &mut Decoder) -> Result<MapConfig> {
             distance_eps: d.f32("retrieval.distance_eps")?,
             min_points: d.u32("retrieval.min_points")?,
         },
+        ..MapConfig::default() // the memory budget is a runtime limit, not stored
     };
     c.validate()
         .map_err(|e| O2vError::Format(format!("stored config is invalid: {e}")))?;

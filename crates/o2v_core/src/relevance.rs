@@ -12,7 +12,8 @@
 //! the order of [`crate::Octree::leaf_ids`].
 
 use crate::error::{O2vError, Result};
-use crate::features::{dot, normalize_in_place};
+use crate::features::dot;
+use crate::fusion::normalize_feature;
 use crate::map::VoxelMap;
 use rayon::prelude::*;
 
@@ -93,7 +94,7 @@ fn unit_rows(name: &'static str, data: &[f32], dim: usize) -> Result<Vec<f32>> {
                 format!("expected finite values, row {i} has a NaN or inf"),
             ));
         }
-        if !normalize_in_place(row) {
+        if !normalize_feature(row) {
             return Err(O2vError::invalid(name, format!("row {i} has zero norm")));
         }
     }

@@ -125,6 +125,8 @@ pub enum ObservationResult {
         /// Its merge score `cos / max(dist, eps)` in 1/m.
         score: f32,
     },
+    /// Would have opened a new instance, but the memory budget is spent ([`crate::budget`]).
+    Refused,
 }
 
 impl ObservationResult {
@@ -137,7 +139,7 @@ impl ObservationResult {
     /// ```
     pub fn id(&self) -> Option<u32> {
         match *self {
-            ObservationResult::Skipped => None,
+            ObservationResult::Skipped | ObservationResult::Refused => None,
             ObservationResult::Created(id) | ObservationResult::Merged { id, .. } => Some(id),
         }
     }
@@ -155,6 +157,8 @@ pub struct QueryHits {
     pub ids: Vec<u32>,
     /// Cosine of each instance feature with the normalised text feature, descending (ties: ascending id).
     pub scores: Vec<f32>,
+    /// LERF relevancy of each hit against the canonical negatives, in `[0, 1]` (NaN when none were given).
+    pub relevancy: Vec<f32>,
     /// Centroids of the hits, meters.
     pub centroids: Vec<Vec3>,
     /// Minimum extent corners of the hits.
@@ -326,6 +330,70 @@ pub fn candidate_box(points: &[Vec3]) -> CandidateBox {
     }
 }
 
+/// [`candidate_box`] of `points` when they are at least `min_points`, else only their count (a candidate that is
+/// skipped needs no geometry).
+///
+/// ```
+/// let b = o2v_core::retrieval::candidate_box_min(&[glam::Vec3::ONE; 3], 5);
+/// assert_eq!((b.point_count, b.centroid), (3, glam::Vec3::ZERO));
+/// ```
+pub fn candidate_box_min(points: &[Vec3], min_points: usize) -> CandidateBox {
+    if points.len() < min_points {
+        CandidateBox {
+            point_count: points.len() as u64,
+            ..candidate_box(&[])
+        }
+    } else {
+        candidate_box(points)
+    }
+}
+
+/// Check CSR offsets: `rows + 1` non-decreasing entries from 0 to `values`; errors name `name`.
+///
+/// ```
+/// use o2v_core::retrieval::check_csr_offsets;
+/// assert!(check_csr_offsets("offsets", &[0, 2, 5], 2, 5).is_ok());
+/// assert!(check_csr_offsets("offsets", &[0, 3, 2], 2, 2).is_err());
+/// ```
+pub fn check_csr_offsets(name: &'static str, offsets: &[usize], rows: usize, values: usize) -> Result<()> {
+    if offsets.len() != rows + 1 {
+        return Err(O2vError::invalid(
+            name,
+            format!(
+                "expected M + 1 = {} offsets for {rows} rows, got {}",
+                rows + 1,
+                offsets.len()
+            ),
+        ));
+    }
+    if offsets[0] != 0 {
+        return Err(O2vError::invalid(
+            name,
+            format!("expected to start at 0, got {}", offsets[0]),
+        ));
+    }
+    if let Some(j) = offsets.windows(2).position(|w| w[1] < w[0]) {
+        return Err(O2vError::invalid(
+            name,
+            format!(
+                "expected non-decreasing offsets, got {} then {} at index {j}",
+                offsets[j],
+                offsets[j + 1]
+            ),
+        ));
+    }
+    if offsets[rows] != values {
+        return Err(O2vError::invalid(
+            name,
+            format!(
+                "expected the last offset to equal the number of values {values}, got {}",
+                offsets[rows]
+            ),
+        ));
+    }
+    Ok(())
+}
+
 impl RetrievalMap {
     /// An empty retrieval map for features of dimension `dim`.
     ///
@@ -366,6 +434,17 @@ impl RetrievalMap {
             ));
         }
         Ok(RetrievalMap { config, dim, table })
+    }
+
+    /// Heap bytes of the instance table (every column at its length).
+    ///
+    /// ```
+    /// let r = o2v_core::RetrievalMap::new(Default::default(), 512);
+    /// assert_eq!(r.memory_bytes(), 0);
+    /// ```
+    pub fn memory_bytes(&self) -> usize {
+        let t = &self.table;
+        t.features.len() * 4 + t.len() * (4 + 3 * 12 + 8 + 3 * 4)
     }
 
     /// Feature dimension D.
@@ -439,6 +518,15 @@ impl RetrievalMap {
     /// Observe one frame's candidates given their geometry directly. `mask_features` is `M x D` (each row is
     /// normalised here; a zero or non-finite row is an error), `mask_confidence` `M` values `>= 0`, `boxes` `M`
     /// finite boxes with `extent_min <= extent_max`. Candidates are processed in order (see the module docs).
+    ///
+    /// ```
+    /// use o2v_core::retrieval::{RetrievalMap, candidate_box};
+    /// let mut r = RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = candidate_box(&[glam::Vec3::ZERO]);
+    /// let out = r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b], 0).unwrap();
+    /// assert_eq!(out[0].id(), Some(0));
+    /// assert!(r.observe_instance_boxes(&[0.0, 0.0], &[1.0], &[b], 0).is_err()); // a zero feature
+    /// ```
     pub fn observe_instance_boxes(
         &mut self,
         mask_features: &[f32],
@@ -446,6 +534,47 @@ impl RetrievalMap {
         boxes: &[CandidateBox],
         frame_index: u32,
     ) -> Result<Vec<ObservationResult>> {
+        self.observe_instance_boxes_within(mask_features, mask_confidence, boxes, frame_index, usize::MAX)
+    }
+
+    /// [`RetrievalMap::observe_instance_boxes`] creating at most `max_new` instances: a later candidate that would
+    /// open one is [`ObservationResult::Refused`] (the memory budget, see [`crate::budget`]); merges are unaffected.
+    ///
+    /// ```
+    /// use o2v_core::retrieval::{ObservationResult, RetrievalMap, candidate_box};
+    /// let mut r = RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = candidate_box(&[glam::Vec3::ZERO]);
+    /// let far = o2v_core::retrieval::CandidateBox { centroid: glam::Vec3::X * 9.0, ..b };
+    /// let out = r.observe_instance_boxes_within(&[1.0, 0.0, 1.0, 0.0], &[1.0, 1.0], &[b, far], 0, 1).unwrap();
+    /// assert_eq!(out[1], ObservationResult::Refused);
+    /// ```
+    pub fn observe_instance_boxes_within(
+        &mut self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        boxes: &[CandidateBox],
+        frame_index: u32,
+        max_new: usize,
+    ) -> Result<Vec<ObservationResult>> {
+        let features = self.check_candidates(mask_features, mask_confidence, boxes)?;
+        Ok(self.observe_checked(&features, mask_confidence, boxes, frame_index, max_new))
+    }
+
+    /// Validate one call's candidates (see [`RetrievalMap::observe_instance_boxes`]) without changing the map;
+    /// returns their unit features (normalised in f64).
+    ///
+    /// ```
+    /// let r = o2v_core::RetrievalMap::new(Default::default(), 2);
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
+    /// assert_eq!(r.check_candidates(&[3.0, 4.0], &[1.0], &[b]).unwrap(), vec![0.6, 0.8]);
+    /// assert!(r.check_candidates(&[3.0, 4.0], &[-1.0], &[b]).is_err());
+    /// ```
+    pub fn check_candidates(
+        &self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        boxes: &[CandidateBox],
+    ) -> Result<Vec<f32>> {
         check_config(&self.config)?;
         let m = boxes.len();
         let d = self.dim;
@@ -499,40 +628,68 @@ impl RetrievalMap {
                 ));
             }
         }
-        let features = normalised_rows("mask_features", mask_features, d)?;
+        normalised_rows("mask_features", mask_features, d)
+    }
+
+    /// The merge loop over validated candidates (`features` unit rows from [`RetrievalMap::check_candidates`]).
+    pub(crate) fn observe_checked(
+        &mut self,
+        features: &[f32],
+        mask_confidence: &[f32],
+        boxes: &[CandidateBox],
+        frame_index: u32,
+        max_new: usize,
+    ) -> Vec<ObservationResult> {
+        let d = self.dim;
         let min_points = (self.config.min_points as u64).max(1);
-        let mut out = Vec::with_capacity(m);
-        for j in 0..m {
-            let b = &boxes[j];
+        let mut created = 0usize;
+        let mut out = Vec::with_capacity(boxes.len());
+        for (j, b) in boxes.iter().enumerate() {
             if b.point_count < min_points {
                 out.push(ObservationResult::Skipped);
                 continue;
             }
             let f = &features[j * d..(j + 1) * d];
             let w = b.point_count as f64 * mask_confidence[j] as f64;
-            let best =
-                self.scores(f, b.centroid)
-                    .into_iter()
-                    .enumerate()
-                    .fold(None, |acc: Option<(usize, f32)>, (i, s)| match acc {
-                        Some((_, bs)) if bs >= s => acc,
-                        _ => Some((i, s)),
-                    });
-            match best {
+            match self.best_match(f, b.centroid) {
                 Some((i, s)) if s > self.config.alpha => {
                     self.merge(i, f, w, b, frame_index);
                     out.push(ObservationResult::Merged { id: i as u32, score: s });
                 }
-                _ => out.push(ObservationResult::Created(self.push(f, w, b, frame_index))),
+                _ if created >= max_new => out.push(ObservationResult::Refused),
+                _ => {
+                    created += 1;
+                    out.push(ObservationResult::Created(self.push(f, w, b, frame_index)));
+                }
             }
         }
-        Ok(out)
+        out
+    }
+
+    /// The instance of highest merge score against unit feature `f` at centroid `c` (ties: lowest id), with its
+    /// score; `None` for an empty map.
+    fn best_match(&self, f: &[f32], c: Vec3) -> Option<(usize, f32)> {
+        self.scores(f, c)
+            .into_iter()
+            .enumerate()
+            .fold(None, |acc: Option<(usize, f32)>, (i, s)| match acc {
+                Some((_, bs)) if bs >= s => acc,
+                _ => Some((i, s)),
+            })
     }
 
     /// Observe one frame's candidates from their 3D points, as CSR: candidate `j` owns
     /// `points[point_offsets[j]..point_offsets[j + 1]]` (`point_offsets` has `M + 1` non-decreasing entries from 0 to
     /// `points.len()`). The centroid is the mean of the points and the extent their per-axis 2nd/98th percentile
     /// box (see the module docs); then as [`RetrievalMap::observe_instance_boxes`].
+    ///
+    /// ```
+    /// let mut r = o2v_core::RetrievalMap::new(Default::default(), 2);
+    /// let pts = vec![glam::Vec3::ONE; 30];
+    /// let out = r.observe_instances(&[0.6, 0.8], &[0.5], &[0, 30], &pts, 4).unwrap();
+    /// assert_eq!(out[0].id(), Some(0));
+    /// assert!(r.observe_instances(&[0.6, 0.8], &[0.5], &[0, 29], &pts, 4).is_err()); // offsets miss a point
+    /// ```
     pub fn observe_instances(
         &mut self,
         mask_features: &[f32],
@@ -541,61 +698,37 @@ impl RetrievalMap {
         points: &[Vec3],
         frame_index: u32,
     ) -> Result<Vec<ObservationResult>> {
-        let m = mask_confidence.len();
-        if point_offsets.len() != m + 1 {
-            return Err(O2vError::invalid(
-                "point_offsets",
-                format!(
-                    "expected M + 1 = {} offsets for {m} candidates, got {}",
-                    m + 1,
-                    point_offsets.len()
-                ),
-            ));
-        }
-        if point_offsets[0] != 0 {
-            return Err(O2vError::invalid(
-                "point_offsets",
-                format!("expected to start at 0, got {}", point_offsets[0]),
-            ));
-        }
-        if let Some(j) = point_offsets.windows(2).position(|w| w[1] < w[0]) {
-            return Err(O2vError::invalid(
-                "point_offsets",
-                format!(
-                    "expected non-decreasing offsets, got {} then {} at index {j}",
-                    point_offsets[j],
-                    point_offsets[j + 1]
-                ),
-            ));
-        }
-        if point_offsets[m] != points.len() {
-            return Err(O2vError::invalid(
-                "point_offsets",
-                format!(
-                    "expected the last offset to equal the number of points {}, got {}",
-                    points.len(),
-                    point_offsets[m]
-                ),
-            ));
-        }
+        self.observe_instances_within(mask_features, mask_confidence, point_offsets, points, frame_index, usize::MAX)
+    }
+
+    /// [`RetrievalMap::observe_instances`] creating at most `max_new` instances (see
+    /// [`RetrievalMap::observe_instance_boxes_within`]).
+    ///
+    /// ```
+    /// let mut r = o2v_core::RetrievalMap::new(Default::default(), 2);
+    /// let pts = vec![glam::Vec3::ONE; 30];
+    /// let out = r.observe_instances_within(&[0.6, 0.8], &[0.5], &[0, 30], &pts, 4, 0).unwrap();
+    /// assert_eq!(out[0], o2v_core::ObservationResult::Refused);
+    /// assert!(r.is_empty());
+    /// ```
+    pub fn observe_instances_within(
+        &mut self,
+        mask_features: &[f32],
+        mask_confidence: &[f32],
+        point_offsets: &[usize],
+        points: &[Vec3],
+        frame_index: u32,
+        max_new: usize,
+    ) -> Result<Vec<ObservationResult>> {
+        check_csr_offsets("point_offsets", point_offsets, mask_confidence.len(), points.len())?;
         require_finite_points("points", points)?;
         let min_points = (self.config.min_points as usize).max(1);
+        let m = mask_confidence.len();
         let boxes: Vec<CandidateBox> = (0..m)
             .into_par_iter()
-            .map(|j| {
-                let pts = &points[point_offsets[j]..point_offsets[j + 1]];
-                if pts.len() < min_points {
-                    // skipped below; only the count matters
-                    CandidateBox {
-                        point_count: pts.len() as u64,
-                        ..candidate_box(&[])
-                    }
-                } else {
-                    candidate_box(pts)
-                }
-            })
+            .map(|j| candidate_box_min(&points[point_offsets[j]..point_offsets[j + 1]], min_points))
             .collect();
-        self.observe_instance_boxes(mask_features, mask_confidence, &boxes, frame_index)
+        self.observe_instance_boxes_within(mask_features, mask_confidence, &boxes, frame_index, max_new)
     }
 
     fn push(&mut self, f: &[f32], w: f64, b: &CandidateBox, frame: u32) -> u32 {
@@ -639,18 +772,29 @@ impl RetrievalMap {
 
     /// Top-`top_k` instances for each of `T` text features (`text_features` is `T x D`, each row normalised here):
     /// score = cosine with the instance feature, sorted descending, ties by ascending id. Each result holds
-    /// `min(top_k, len)` hits.
+    /// `min(top_k, len)` hits, with the LERF relevancy of each hit against `negative_features` (`Nn x D`, at least
+    /// one row, normalised here): `min_j sigmoid(10 (c - c_j))` with `c` the score and `c_j` the cosine of the
+    /// instance feature with negative `j` ([`crate::relevance::lerf_relevancy`]); NaN when `negative_features` is
+    /// `None`. Cost: `O(I x D)` per text for the scores, `O(top_k x Nn x D)` for the relevancy.
     ///
     /// ```
     /// let mut r = o2v_core::RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
     /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
     /// let far = o2v_core::retrieval::CandidateBox { centroid: glam::Vec3::X * 5.0, ..b };
     /// r.observe_instance_boxes(&[1.0, 0.0, 0.0, 1.0], &[1.0, 1.0], &[b, far], 0).unwrap();
-    /// let hits = r.query(&[0.0, 2.0], 5).unwrap();
+    /// let hits = r.query(&[0.0, 2.0], Some(&[1.0, 0.0]), 5).unwrap();
     /// assert_eq!(hits[0].ids, vec![1, 0]);
     /// assert_eq!(hits[0].scores, vec![1.0, 0.0]);
+    /// // instance 1 is the text (cos 1) and orthogonal to the negative (cos 0): sigmoid(10)
+    /// assert!((hits[0].relevancy[0] - o2v_core::relevance::sigmoid(10.0)).abs() < 1e-6);
+    /// assert!(r.query(&[0.0, 2.0], None, 1).unwrap()[0].relevancy[0].is_nan());
     /// ```
-    pub fn query(&self, text_features: &[f32], top_k: usize) -> Result<Vec<QueryHits>> {
+    pub fn query(
+        &self,
+        text_features: &[f32],
+        negative_features: Option<&[f32]>,
+        top_k: usize,
+    ) -> Result<Vec<QueryHits>> {
         let d = self.dim;
         if d == 0 || text_features.len() % d != 0 {
             return Err(O2vError::invalid(
@@ -659,6 +803,22 @@ impl RetrievalMap {
             ));
         }
         let texts = normalised_rows("text_features", text_features, d)?;
+        let negatives = match negative_features {
+            None => None,
+            Some(n) if n.is_empty() => {
+                return Err(O2vError::invalid(
+                    "negative_features",
+                    "expected at least one canonical negative (or none at all)",
+                ));
+            }
+            Some(n) if n.len() % d != 0 => {
+                return Err(O2vError::invalid(
+                    "negative_features",
+                    format!("expected Nn x {d} values, got {}", n.len()),
+                ));
+            }
+            Some(n) => Some(normalised_rows("negative_features", n, d)?),
+        };
         let t = &self.table;
         let k = top_k.min(self.len());
         Ok(texts
@@ -676,8 +836,20 @@ impl RetrievalMap {
                 }
                 order.truncate(k);
                 order.sort_unstable_by(cmp);
+                let relevancy = order
+                    .iter()
+                    .map(|&i| match &negatives {
+                        None => f32::NAN,
+                        Some(neg) => {
+                            let row = &t.features[i as usize * d..(i as usize + 1) * d];
+                            let cos_neg: Vec<f32> = neg.chunks_exact(d).map(|n| dot(row, n)).collect();
+                            crate::relevance::lerf_relevancy(scores[i as usize], &cos_neg)
+                        }
+                    })
+                    .collect();
                 QueryHits {
                     scores: order.iter().map(|&i| scores[i as usize]).collect(),
+                    relevancy,
                     centroids: order.iter().map(|&i| t.centroids[i as usize]).collect(),
                     extent_min: order.iter().map(|&i| t.extent_min[i as usize]).collect(),
                     extent_max: order.iter().map(|&i| t.extent_max[i as usize]).collect(),
@@ -688,8 +860,51 @@ impl RetrievalMap {
     }
 }
 
+/// Error naming `name` unless every point lies in the map's grid range (the rule of
+/// [`crate::key::voxel_key`]: `|p| / voxel_size < 1e7` per axis, the rule by which frame integration rejects
+/// points as out of range).
+fn require_in_grid(name: &'static str, points: impl Iterator<Item = Vec3>, voxel_size: f32) -> Result<()> {
+    for (i, p) in points.enumerate() {
+        if crate::key::voxel_key(p, voxel_size).is_none() {
+            return Err(O2vError::invalid(
+                name,
+                format!(
+                    "expected points within the map's grid range (|x|, |y|, |z| < {:.3e} m = 1e7 voxels), row {i} \
+                     is {p}",
+                    crate::key::MAX_GRID_COORD as f64 * voxel_size as f64
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl VoxelMap {
-    /// [`RetrievalMap::observe_instances`] on this map's instances.
+    /// New instances the feature budget still admits (`usize::MAX` when unbounded), see [`crate::budget`].
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 4, max_feature_bytes: Some(40), ..Default::default() };
+    /// assert_eq!(o2v_core::VoxelMap::new(config).unwrap().instance_room(), 2); // 16 bytes each
+    /// ```
+    pub fn instance_room(&self) -> usize {
+        match self.config.max_feature_bytes {
+            None => usize::MAX,
+            Some(_) => self.feature_bytes_left() / (self.config.feature_dim * 4).max(1),
+        }
+    }
+
+    /// [`RetrievalMap::observe_instances`] on this map's instances, within the memory budget; points must also lie
+    /// in the map's grid range (finite points too far out for the grid are an error naming `points`, the rule
+    /// by which [`VoxelMap::integrate_points`] rejects them).
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, VoxelMap};
+    /// let mut m = VoxelMap::new(MapConfig { feature_dim: 2, ..Default::default() }).unwrap();
+    /// let mut pts = vec![glam::Vec3::ONE; 30];
+    /// assert_eq!(m.observe_instances(&[0.6, 0.8], &[0.5], &[0, 30], &pts, 4).unwrap()[0].id(), Some(0));
+    /// pts[3].x = 1e9; // finite, but beyond the grid
+    /// assert!(m.observe_instances(&[0.6, 0.8], &[0.5], &[0, 30], &pts, 5).is_err());
+    /// ```
     pub fn observe_instances(
         &mut self,
         mask_features: &[f32],
@@ -698,11 +913,24 @@ impl VoxelMap {
         points: &[Vec3],
         frame_index: u32,
     ) -> Result<Vec<ObservationResult>> {
+        require_finite_points("points", points)?;
+        require_in_grid("points", points.iter().copied(), self.octree.voxel_size())?;
+        let room = self.instance_room();
         self.instances
-            .observe_instances(mask_features, mask_confidence, point_offsets, points, frame_index)
+            .observe_instances_within(mask_features, mask_confidence, point_offsets, points, frame_index, room)
     }
 
-    /// [`RetrievalMap::observe_instance_boxes`] on this map's instances.
+    /// [`RetrievalMap::observe_instance_boxes`] on this map's instances, within the memory budget; centroids and
+    /// extents must lie in the map's grid range (see [`VoxelMap::observe_instances`]).
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, VoxelMap};
+    /// let mut m = VoxelMap::new(MapConfig { feature_dim: 2, ..Default::default() }).unwrap();
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ONE; 30]);
+    /// assert!(m.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b], 0).is_ok());
+    /// let far = o2v_core::retrieval::CandidateBox { extent_max: glam::Vec3::splat(1e9), ..b };
+    /// assert!(m.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[far], 0).is_err());
+    /// ```
     pub fn observe_instance_boxes(
         &mut self,
         mask_features: &[f32],
@@ -710,13 +938,37 @@ impl VoxelMap {
         boxes: &[CandidateBox],
         frame_index: u32,
     ) -> Result<Vec<ObservationResult>> {
+        let vs = self.octree.voxel_size();
+        for (name, pick) in [
+            ("centroids", (|b: &CandidateBox| b.centroid) as fn(&CandidateBox) -> Vec3),
+            ("extents_min", |b| b.extent_min),
+            ("extents_max", |b| b.extent_max),
+        ] {
+            require_finite_points(name, &boxes.iter().map(pick).collect::<Vec<_>>())?;
+            require_in_grid(name, boxes.iter().map(pick), vs)?;
+        }
+        let room = self.instance_room();
         self.instances
-            .observe_instance_boxes(mask_features, mask_confidence, boxes, frame_index)
+            .observe_instance_boxes_within(mask_features, mask_confidence, boxes, frame_index, room)
     }
 
-    /// [`RetrievalMap::query`] on this map's instances.
-    pub fn query_instances(&self, text_features: &[f32], top_k: usize) -> Result<Vec<QueryHits>> {
-        self.instances.query(text_features, top_k)
+    /// [`RetrievalMap::query`] on this map's instances: the top-k instances per text feature with their cosine,
+    /// LERF relevancy against `negative_features`, centroid and extent, in one call.
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, VoxelMap};
+    /// let mut m = VoxelMap::new(MapConfig { feature_dim: 2, ..Default::default() }).unwrap();
+    /// m.observe_instances(&[1.0, 0.0], &[1.0], &[0, 30], &[glam::Vec3::ONE; 30], 0).unwrap();
+    /// let hits = m.query_instances(&[1.0, 0.0], Some(&[0.0, 1.0]), 3).unwrap();
+    /// assert_eq!((hits[0].ids.clone(), hits[0].centroids[0]), (vec![0], glam::Vec3::ONE));
+    /// ```
+    pub fn query_instances(
+        &self,
+        text_features: &[f32],
+        negative_features: Option<&[f32]>,
+        top_k: usize,
+    ) -> Result<Vec<QueryHits>> {
+        self.instances.query(text_features, negative_features, top_k)
     }
 }
 

@@ -63,7 +63,7 @@ fn merges(alpha: f32, eps: f32, cos: f32, dist: f32) -> bool {
             assert_eq!(r.len(), 2);
             false
         }
-        ObservationResult::Skipped => panic!("not skipped"),
+        ObservationResult::Skipped | ObservationResult::Refused => panic!("neither skipped nor refused"),
     }
 }
 
@@ -163,6 +163,7 @@ proptest! {
                     ObservationResult::Skipped => prop_assert!(*n < 10),
                     ObservationResult::Created(id) => { prop_assert_eq!(id, next_new); next_new += 1; }
                     ObservationResult::Merged { id, .. } => { prop_assert!(id < next_new); touched.insert(id); }
+                    ObservationResult::Refused => prop_assert!(false, "no budget, nothing is refused"),
                 }
             }
             prop_assert_eq!(r.len() as u32, next_new);
@@ -193,7 +194,7 @@ proptest! {
         r.observe_instance_boxes(&feats, &vec![1.0; picks.len()], &boxes, 0).unwrap();
         prop_assert_eq!(r.len(), picks.len());
         prop_assume!(text.iter().any(|v| *v != 0.0));
-        let hits = &r.query(&text, top_k).unwrap()[0];
+        let hits = &r.query(&text, None, top_k).unwrap()[0];
         let tn = text.iter().map(|v| v * v).sum::<f32>().sqrt();
         let brute_all = |i: u32| r.instance(i).unwrap().feature.iter().zip(&text).map(|(a, b)| a * b / tn).sum::<f32>();
         let mut brute: Vec<(u32, f32)> = (0..r.len() as u32).map(|i| (i, brute_all(i))).collect();
@@ -357,7 +358,7 @@ fn large_maps_score_in_parallel_like_brute_force() {
             / inst.centroid.length().max(0.1);
         assert!((si - want).abs() < 1e-5);
     }
-    let hits = &r.query(&q, 3).unwrap()[0];
+    let hits = &r.query(&q, None, 3).unwrap()[0];
     assert_eq!(hits.ids[0], 0);
     assert!((hits.scores[0] - 1.0).abs() < 1e-5);
 }
@@ -435,8 +436,8 @@ fn bad_inputs_name_the_argument() {
         ),
         "points"
     );
-    assert_eq!(arg_name(r.query(&[1.0, 0.0, 0.0], 3).unwrap_err()), "text_features");
-    assert_eq!(arg_name(r.query(&[0.0; 4], 3).unwrap_err()), "text_features");
+    assert_eq!(arg_name(r.query(&[1.0, 0.0, 0.0], None, 3).unwrap_err()), "text_features");
+    assert_eq!(arg_name(r.query(&[0.0; 4], None, 3).unwrap_err()), "text_features");
     assert!(r.is_empty(), "failed calls must not change the map");
     assert!(matches!(r.instance(0), Err(O2vError::NotFound { .. })));
     r.config.distance_eps = 0.0;
@@ -459,7 +460,7 @@ fn voxel_map_delegates_to_its_instances() {
         .unwrap();
     assert_eq!(out[0], ObservationResult::Created(0));
     assert_eq!(map.instances.len(), 1);
-    let hits = map.query_instances(&[0.0, 1.0, 0.0, 0.0], 4).unwrap();
+    let hits = map.query_instances(&[0.0, 1.0, 0.0, 0.0], None, 4).unwrap();
     assert_eq!(hits[0].ids, vec![0]);
     assert_eq!(hits[0].scores, vec![1.0]);
 }

@@ -1,6 +1,7 @@
 //! Module functions of the field's optimisation fast paths: color hash grid corners and their backward scatter,
 //! and Adam on the rows of a table a step touches.
 
+use crate::args::IntArg;
 use crate::arrays::{Dim, array, as_points, slice, to_1d, to_2d, to_3d};
 use crate::errors::IntoPyResult;
 use crate::threads;
@@ -18,27 +19,28 @@ pub fn hash_grid_corners<'py>(
     py: Python<'py>,
     points: &Bound<'py, PyAny>,
     cell_sizes: Vec<f64>,
-    table_size: u32,
+    table_size: IntArg,
 ) -> PyResult<(
     Bound<'py, PyArray1<i64>>,
     Bound<'py, PyArray3<i64>>,
     Bound<'py, PyArray3<f32>>,
 )> {
-    let pts_a = array::<f32>(points, "points", &[Dim::Any("P"), Dim::Fixed(3)])?;
-    let pts = as_points(slice(&pts_a, "points")?);
+    let points_array = array::<f32>(points, "points", &[Dim::Any("P"), Dim::Fixed(3)])?;
+    let points = as_points(slice(&points_array, "points")?);
+    let table_size: u32 = table_size.within("table_size", 0, u32::MAX as i128)?;
     let levels = cell_sizes.len();
     if levels == 0 {
         return Err(PyValueError::new_err("cell_sizes: expected at least one level"));
     }
-    let c = threads::run(py, || {
-        o2v_core::hashgrid::hash_grid_corners(pts, &cell_sizes, table_size)
+    let corners = threads::run(py, || {
+        o2v_core::hashgrid::hash_grid_corners(points, &cell_sizes, table_size)
     })?
     .py()?;
-    let n = pts.len();
+    let count = points.len();
     Ok((
-        to_1d(py, c.rows.into_iter().map(i64::from).collect()),
-        to_3d(py, c.local.into_iter().map(i64::from).collect(), n, levels, 8),
-        to_3d(py, c.weights, n, levels, 8),
+        to_1d(py, corners.rows.into_iter().map(i64::from).collect()),
+        to_3d(py, corners.local.into_iter().map(i64::from).collect(), count, levels, 8),
+        to_3d(py, corners.weights, count, levels, 8),
     ))
 }
 
@@ -50,17 +52,22 @@ pub fn scatter_weighted_rows<'py>(
     local: &Bound<'py, PyAny>,
     weights: &Bound<'py, PyAny>,
     grad: &Bound<'py, PyAny>,
-    num_rows: usize,
+    num_rows: IntArg,
 ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-    let local_a = array::<i64>(local, "local", &[Dim::Any("P"), Dim::Any("L"), Dim::Fixed(8)])?;
-    let shape = local_a.shape().to_vec();
-    let (p, l) = (shape[0], shape[1]);
-    let weights_a = array::<f32>(weights, "weights", &[Dim::Fixed(p), Dim::Fixed(l), Dim::Fixed(8)])?;
-    let grad_a = array::<f32>(grad, "grad", &[Dim::Fixed(p), Dim::Fixed(l), Dim::Any("F")])?;
-    let features = grad_a.shape()[2];
-    let ids = slice(&local_a, "local")?;
-    let w = slice(&weights_a, "weights")?;
-    let g = slice(&grad_a, "grad")?;
+    let local_array = array::<i64>(local, "local", &[Dim::Any("P"), Dim::Any("L"), Dim::Fixed(8)])?;
+    let shape = local_array.shape().to_vec();
+    let (points, levels) = (shape[0], shape[1]);
+    let weights_array = array::<f32>(
+        weights,
+        "weights",
+        &[Dim::Fixed(points), Dim::Fixed(levels), Dim::Fixed(8)],
+    )?;
+    let grad_array = array::<f32>(grad, "grad", &[Dim::Fixed(points), Dim::Fixed(levels), Dim::Any("F")])?;
+    let num_rows: usize = num_rows.within("num_rows", 0, u32::MAX as i128)?;
+    let features = grad_array.shape()[2];
+    let ids = slice(&local_array, "local")?;
+    let weights = slice(&weights_array, "weights")?;
+    let grad = slice(&grad_array, "grad")?;
     if let Some(bad) = ids.iter().find(|&&r| r < 0 || r as usize >= num_rows) {
         return Err(PyValueError::new_err(format!(
             "local: row {bad} is out of range for {num_rows} rows"
@@ -68,7 +75,7 @@ pub fn scatter_weighted_rows<'py>(
     }
     let out = threads::run(py, || {
         let ids32: Vec<u32> = ids.iter().map(|&r| r as u32).collect();
-        o2v_core::hashgrid::scatter_weighted_rows(&ids32, w, g, num_rows, features)
+        o2v_core::hashgrid::scatter_weighted_rows(&ids32, weights, grad, num_rows, features)
     })?
     .py()?;
     Ok(to_2d(py, out, features))
@@ -107,42 +114,42 @@ pub fn row_adam_step<'py>(
     let shape = array::<f32>(values, "values", &[Dim::Any("N"), Dim::Any("W")])?
         .shape()
         .to_vec();
-    let (n, w) = (shape[0], shape[1]);
-    let table_shape = [Dim::Fixed(n), Dim::Fixed(w)];
+    let (rows_total, width) = (shape[0], shape[1]);
+    let table_shape = [Dim::Fixed(rows_total), Dim::Fixed(width)];
     drop(array::<f32>(exp_avg, "exp_avg", &table_shape)?);
     drop(array::<f32>(exp_avg_sq, "exp_avg_sq", &table_shape)?);
-    drop(array::<i64>(steps, "steps", &[Dim::Fixed(n)])?);
-    let rows_a = array::<i64>(rows, "rows", &[Dim::Any("U")])?;
-    let u = rows_a.shape()[0];
-    let grads_a = array::<f32>(grads, "grads", &[Dim::Fixed(u), Dim::Fixed(w)])?;
-    let mut values_w = writable::<f32>(values, "values")?;
-    let mut m_w = writable::<f32>(exp_avg, "exp_avg")?;
-    let mut v_w = writable::<f32>(exp_avg_sq, "exp_avg_sq")?;
-    let mut steps_w = writable::<i64>(steps, "steps")?;
+    drop(array::<i64>(steps, "steps", &[Dim::Fixed(rows_total)])?);
+    let rows_array = array::<i64>(rows, "rows", &[Dim::Any("U")])?;
+    let touched = rows_array.shape()[0];
+    let grads_array = array::<f32>(grads, "grads", &[Dim::Fixed(touched), Dim::Fixed(width)])?;
+    let mut values_borrow = writable::<f32>(values, "values")?;
+    let mut exp_avg_borrow = writable::<f32>(exp_avg, "exp_avg")?;
+    let mut exp_avg_sq_borrow = writable::<f32>(exp_avg_sq, "exp_avg_sq")?;
+    let mut steps_borrow = writable::<i64>(steps, "steps")?;
     let contiguous = "expected a C-contiguous array";
-    let values_s = values_w
+    let values = values_borrow
         .as_slice_mut()
         .map_err(|_| PyValueError::new_err(format!("values: {contiguous}")))?;
-    let m_s = m_w
+    let exp_avg = exp_avg_borrow
         .as_slice_mut()
         .map_err(|_| PyValueError::new_err(format!("exp_avg: {contiguous}")))?;
-    let v_s = v_w
+    let exp_avg_sq = exp_avg_sq_borrow
         .as_slice_mut()
         .map_err(|_| PyValueError::new_err(format!("exp_avg_sq: {contiguous}")))?;
-    let steps_s = steps_w
+    let steps = steps_borrow
         .as_slice_mut()
         .map_err(|_| PyValueError::new_err(format!("steps: {contiguous}")))?;
-    let rows_s = slice(&rows_a, "rows")?;
-    let grads_s = slice(&grads_a, "grads")?;
+    let rows = slice(&rows_array, "rows")?;
+    let grads = slice(&grads_array, "grads")?;
     let params = AdamParams { lr, beta1, beta2, eps };
     threads::run(py, || {
         let table = RowAdamTable {
-            values: values_s,
-            exp_avg: m_s,
-            exp_avg_sq: v_s,
-            width: w,
+            values,
+            exp_avg,
+            exp_avg_sq,
+            width,
         };
-        o2v_core::row_adam::row_adam_step(table, steps_s, rows_s, grads_s, params, advance)
+        o2v_core::row_adam::row_adam_step(table, steps, rows, grads, params, advance)
     })?
     .py()
 }

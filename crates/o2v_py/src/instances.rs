@@ -1,7 +1,9 @@
 //! `VoxelMap` methods of the retrieval map: observe instance candidates (from points or boxes), query instances by
 //! text feature, read the instance table. Validation and conversion only; the algorithm is `o2v_core::retrieval`.
 
+use crate::args::IntArg;
 use crate::arrays::{Dim, array, as_points, require_finite, slice, to_1d, to_2d, to_3d};
+use crate::fusion::csr_offsets;
 use crate::errors::IntoPyResult;
 use crate::map::PyVoxelMap;
 use numpy::{PyArray1, PyArray2, PyArray3};
@@ -19,16 +21,8 @@ type QueryArrays<'py> = (
     Bound<'py, PyArray3<f32>>,
     Bound<'py, PyArray3<f32>>,
     Bound<'py, PyArray3<f32>>,
+    Bound<'py, PyArray2<f32>>,
 );
-
-fn frame_u32(frame_index: i64) -> PyResult<u32> {
-    u32::try_from(frame_index).map_err(|_| {
-        PyValueError::new_err(format!(
-            "frame_index: expected 0 <= frame_index <= {}, got {frame_index}",
-            u32::MAX
-        ))
-    })
-}
 
 fn check_rows(name: &str, rows: usize, m: usize) -> PyResult<()> {
     if rows != m {
@@ -39,7 +33,8 @@ fn check_rows(name: &str, rows: usize, m: usize) -> PyResult<()> {
     Ok(())
 }
 
-fn assignments(py: Python<'_>, out: Vec<ObservationResult>) -> Assignments<'_> {
+/// `(instance_ids (M,) int64, -1 where none; merged (M,) bool)` of one call's results.
+pub fn assignments(py: Python<'_>, out: Vec<ObservationResult>) -> Assignments<'_> {
     let ids = out.iter().map(|o| o.id().map_or(-1, |i| i as i64)).collect();
     let merged = out.iter().map(|o| o.merged()).collect();
     (to_1d(py, ids), to_1d(py, merged))
@@ -56,42 +51,31 @@ impl PyVoxelMap {
         mask_confidence: &Bound<'py, PyAny>,
         point_offsets: &Bound<'py, PyAny>,
         points: &Bound<'py, PyAny>,
-        frame_index: i64,
+        frame_index: IntArg,
     ) -> PyResult<Assignments<'py>> {
-        let d = self.read()?.config.feature_dim;
-        let feats = array::<f32>(mask_features, "mask_features", &[Dim::Any("M"), Dim::Fixed(d)])?;
-        let conf = array::<f32>(mask_confidence, "mask_confidence", &[Dim::Any("M")])?;
-        let offs = array::<i64>(point_offsets, "point_offsets", &[Dim::Any("M + 1")])?;
-        let pts = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
-        let frame = frame_u32(frame_index)?;
-        let (feats, conf, offs, pts) = (
-            slice(&feats, "mask_features")?,
-            slice(&conf, "mask_confidence")?,
-            slice(&offs, "point_offsets")?,
-            slice(&pts, "points")?,
-        );
-        let m = feats.len() / d;
-        check_rows("mask_confidence", conf.len(), m)?;
-        if offs.len() != m + 1 {
+        let dim = self.read()?.config.feature_dim;
+        let features_array = array::<f32>(mask_features, "mask_features", &[Dim::Any("M"), Dim::Fixed(dim)])?;
+        let confidence_array = array::<f32>(mask_confidence, "mask_confidence", &[Dim::Any("M")])?;
+        let offsets_array = array::<i64>(point_offsets, "point_offsets", &[Dim::Any("M + 1")])?;
+        let points_array = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
+        let frame = frame_index.frame_index()?;
+        let features = slice(&features_array, "mask_features")?;
+        let confidence = slice(&confidence_array, "mask_confidence")?;
+        let masks = features.len() / dim;
+        check_rows("mask_confidence", confidence.len(), masks)?;
+        let offsets = slice(&offsets_array, "point_offsets")?;
+        if offsets.len() != masks + 1 {
             return Err(PyValueError::new_err(format!(
                 "point_offsets: expected M + 1 = {} offsets, got {}",
-                m + 1,
-                offs.len()
+                masks + 1,
+                offsets.len()
             )));
         }
-        let offsets: Vec<usize> = offs
-            .iter()
-            .enumerate()
-            .map(|(i, &o)| {
-                usize::try_from(o).map_err(|_| {
-                    PyValueError::new_err(format!("point_offsets: expected values >= 0, got {o} at index {i}"))
-                })
-            })
-            .collect::<PyResult<_>>()?;
-        // finiteness of features and points is checked by the core, with the GIL released
-        let pts = as_points(pts);
+        let offsets = csr_offsets("point_offsets", offsets)?;
+        // finiteness and range of features and points are checked by the core, with the GIL released
+        let points = as_points(slice(&points_array, "points")?);
         let out = self
-            .with_write(py, |map| map.observe_instances(feats, conf, &offsets, pts, frame))?
+            .with_write(py, |map| map.observe_instances(features, confidence, &offsets, points, frame))?
             .py()?;
         Ok(assignments(py, out))
     }
@@ -108,113 +92,130 @@ impl PyVoxelMap {
         extents_min: &Bound<'py, PyAny>,
         extents_max: &Bound<'py, PyAny>,
         point_counts: &Bound<'py, PyAny>,
-        frame_index: i64,
+        frame_index: IntArg,
     ) -> PyResult<Assignments<'py>> {
-        let d = self.read()?.config.feature_dim;
-        let feats = array::<f32>(mask_features, "mask_features", &[Dim::Any("M"), Dim::Fixed(d)])?;
-        let conf = array::<f32>(mask_confidence, "mask_confidence", &[Dim::Any("M")])?;
-        let cen = array::<f32>(centroids, "centroids", &[Dim::Any("M"), Dim::Fixed(3)])?;
-        let lo = array::<f32>(extents_min, "extents_min", &[Dim::Any("M"), Dim::Fixed(3)])?;
-        let hi = array::<f32>(extents_max, "extents_max", &[Dim::Any("M"), Dim::Fixed(3)])?;
-        let counts = array::<i64>(point_counts, "point_counts", &[Dim::Any("M")])?;
-        let frame = frame_u32(frame_index)?;
-        let feats = slice(&feats, "mask_features")?;
-        let conf = slice(&conf, "mask_confidence")?;
-        let m = feats.len() / d;
-        check_rows("mask_confidence", conf.len(), m)?;
-        let mut cols = Vec::with_capacity(3);
-        for (arr, name) in [(&cen, "centroids"), (&lo, "extents_min"), (&hi, "extents_max")] {
-            let s = slice(arr, name)?;
-            check_rows(name, s.len() / 3, m)?;
-            require_finite(name, s)?;
-            cols.push(as_points(s));
+        let dim = self.read()?.config.feature_dim;
+        let features_array = array::<f32>(mask_features, "mask_features", &[Dim::Any("M"), Dim::Fixed(dim)])?;
+        let confidence_array = array::<f32>(mask_confidence, "mask_confidence", &[Dim::Any("M")])?;
+        let corner_shape = [Dim::Any("M"), Dim::Fixed(3)];
+        let centroids_array = array::<f32>(centroids, "centroids", &corner_shape)?;
+        let minima_array = array::<f32>(extents_min, "extents_min", &corner_shape)?;
+        let maxima_array = array::<f32>(extents_max, "extents_max", &corner_shape)?;
+        let counts_array = array::<i64>(point_counts, "point_counts", &[Dim::Any("M")])?;
+        let frame = frame_index.frame_index()?;
+        let features = slice(&features_array, "mask_features")?;
+        let confidence = slice(&confidence_array, "mask_confidence")?;
+        let masks = features.len() / dim;
+        check_rows("mask_confidence", confidence.len(), masks)?;
+        let mut columns = Vec::with_capacity(3);
+        for (values, name) in [
+            (&centroids_array, "centroids"),
+            (&minima_array, "extents_min"),
+            (&maxima_array, "extents_max"),
+        ] {
+            let values = slice(values, name)?;
+            check_rows(name, values.len() / 3, masks)?;
+            require_finite(name, values)?;
+            columns.push(as_points(values));
         }
-        let counts = slice(&counts, "point_counts")?;
-        check_rows("point_counts", counts.len(), m)?;
-        let mut boxes = Vec::with_capacity(m);
-        for j in 0..m {
+        let (centers, minima, maxima) = (columns[0], columns[1], columns[2]);
+        let counts = slice(&counts_array, "point_counts")?;
+        check_rows("point_counts", counts.len(), masks)?;
+        let mut boxes = Vec::with_capacity(masks);
+        for j in 0..masks {
             let point_count = u64::try_from(counts[j]).map_err(|_| {
                 PyValueError::new_err(format!(
                     "point_counts: expected values >= 0, got {} at index {j}",
                     counts[j]
                 ))
             })?;
-            if cols[1][j].cmpgt(cols[2][j]).any() {
+            if minima[j].cmpgt(maxima[j]).any() {
                 return Err(PyValueError::new_err(format!(
                     "extents_min: expected extents_min <= extents_max, row {j} has {:?} > {:?}",
-                    cols[1][j].to_array(),
-                    cols[2][j].to_array()
+                    minima[j].to_array(),
+                    maxima[j].to_array()
                 )));
             }
             boxes.push(CandidateBox {
-                centroid: cols[0][j],
-                extent_min: cols[1][j],
-                extent_max: cols[2][j],
+                centroid: centers[j],
+                extent_min: minima[j],
+                extent_max: maxima[j],
                 point_count,
             });
         }
         let out = self
-            .with_write(py, |map| map.observe_instance_boxes(feats, conf, &boxes, frame))?
+            .with_write(py, |map| map.observe_instance_boxes(features, confidence, &boxes, frame))?
             .py()?;
         Ok(assignments(py, out))
     }
 
-    /// The `top_k` instances per text feature (T, D): `(ids (T,K) int64, scores (T,K) float32, centroids (T,K,3),
-    /// extent_min (T,K,3), extent_max (T,K,3))` with `K = top_k`; rows are padded with id -1, score -inf and NaN
-    /// boxes when fewer than `top_k` instances exist.
+    /// The `top_k` instances per text feature (T, D) with their LERF relevancy against `negative_features` (Nn, D)
+    /// (see `_core.pyi`): `(ids (T,K) int64, scores (T,K) float32, centroids (T,K,3), extent_min (T,K,3),
+    /// extent_max (T,K,3), relevancy (T,K) float32)` with `K = top_k`, padded with id -1, score -inf, NaN boxes and
+    /// NaN relevancy; relevancy is NaN everywhere when `negative_features` is None.
+    #[pyo3(signature = (text_features, top_k, negative_features = None))]
     fn query_instances<'py>(
         &self,
         py: Python<'py>,
         text_features: &Bound<'py, PyAny>,
-        top_k: i64,
+        top_k: IntArg,
+        negative_features: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<QueryArrays<'py>> {
-        let d = self.read()?.config.feature_dim;
-        let text = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(d)])?;
-        let text = slice(&text, "text_features")?;
-        let k = usize::try_from(top_k)
-            .ok()
-            .filter(|&k| (1..=1 << 20).contains(&k))
-            .ok_or_else(|| PyValueError::new_err(format!("top_k: expected 1 <= top_k <= 1048576, got {top_k}")))?;
-        let t = text.len() / d;
+        let dim = self.read()?.config.feature_dim;
+        let text_array = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(dim)])?;
+        let text = slice(&text_array, "text_features")?;
+        let negatives_array = match negative_features {
+            None => None,
+            Some(n) => Some(array::<f32>(n, "negative_features", &[Dim::Any("Nn"), Dim::Fixed(dim)])?),
+        };
+        let negatives = match &negatives_array {
+            None => None,
+            Some(a) => Some(slice(a, "negative_features")?),
+        };
+        let k: usize = top_k.within("top_k", 1, 1 << 20)?;
+        let texts = text.len() / dim;
         let out = self.with_read(py, |map| {
-            map.query_instances(text, k).map(|hits| {
-                let mut ids = vec![-1i64; t * k];
-                let mut scores = vec![f32::NEG_INFINITY; t * k];
-                let mut cen = vec![f32::NAN; t * k * 3];
-                let mut lo = vec![f32::NAN; t * k * 3];
-                let mut hi = vec![f32::NAN; t * k * 3];
-                for (q, h) in hits.iter().enumerate() {
-                    for (r, &id) in h.ids.iter().enumerate() {
-                        let at = q * k + r;
+            map.query_instances(text, negatives, k).map(|hits| {
+                let mut ids = vec![-1i64; texts * k];
+                let mut scores = vec![f32::NEG_INFINITY; texts * k];
+                let mut relevancy = vec![f32::NAN; texts * k];
+                let mut centroids = vec![f32::NAN; texts * k * 3];
+                let mut minima = vec![f32::NAN; texts * k * 3];
+                let mut maxima = vec![f32::NAN; texts * k * 3];
+                for (query, hit) in hits.iter().enumerate() {
+                    for (rank, &id) in hit.ids.iter().enumerate() {
+                        let at = query * k + rank;
                         ids[at] = id as i64;
-                        scores[at] = h.scores[r];
-                        cen[at * 3..at * 3 + 3].copy_from_slice(&h.centroids[r].to_array());
-                        lo[at * 3..at * 3 + 3].copy_from_slice(&h.extent_min[r].to_array());
-                        hi[at * 3..at * 3 + 3].copy_from_slice(&h.extent_max[r].to_array());
+                        scores[at] = hit.scores[rank];
+                        relevancy[at] = hit.relevancy[rank];
+                        centroids[at * 3..at * 3 + 3].copy_from_slice(&hit.centroids[rank].to_array());
+                        minima[at * 3..at * 3 + 3].copy_from_slice(&hit.extent_min[rank].to_array());
+                        maxima[at * 3..at * 3 + 3].copy_from_slice(&hit.extent_max[rank].to_array());
                     }
                 }
-                (ids, scores, cen, lo, hi)
+                (ids, scores, centroids, minima, maxima, relevancy)
             })
         })?;
-        let (ids, scores, cen, lo, hi) = out.py()?;
+        let (ids, scores, centroids, minima, maxima, relevancy) = out.py()?;
         Ok((
             to_2d(py, ids, k),
             to_2d(py, scores, k),
-            to_3d(py, cen, t, k, 3),
-            to_3d(py, lo, t, k, 3),
-            to_3d(py, hi, t, k, 3),
+            to_3d(py, centroids, texts, k, 3),
+            to_3d(py, minima, texts, k, 3),
+            to_3d(py, maxima, texts, k, 3),
+            to_2d(py, relevancy, k),
         ))
     }
 
     /// All instances as a dict of arrays indexed by instance id (see `_core.pyi`).
     fn instances<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let (table, d) = self.with_read(py, |map| (map.instances.table().clone(), map.instances.dim()))?;
-        let n = table.len();
+        let (table, dim) = self.with_read(py, |map| (map.instances.table().clone(), map.instances.dim()))?;
+        let count = table.len();
         let flat = |v: &[glam::Vec3]| v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>();
         let wide = |v: Vec<u32>| v.into_iter().map(i64::from).collect::<Vec<i64>>();
         let dict = PyDict::new(py);
-        dict.set_item("ids", to_1d(py, (0..n as i64).collect()))?;
-        dict.set_item("features", to_2d(py, table.features, d))?;
+        dict.set_item("ids", to_1d(py, (0..count as i64).collect()))?;
+        dict.set_item("features", to_2d(py, table.features, dim))?;
         dict.set_item("weights", to_1d(py, table.weights))?;
         dict.set_item("centroids", to_2d(py, flat(&table.centroids), 3))?;
         dict.set_item("extent_min", to_2d(py, flat(&table.extent_min), 3))?;

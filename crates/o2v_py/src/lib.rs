@@ -1,6 +1,7 @@
 //! The Python extension module `o2vmap._core`: a thin binding of `o2v_core` (validation, GIL release, numpy in/out).
 //! One file per exposed concept; no algorithms here.
 
+mod args;
 mod arrays;
 mod errors;
 mod fusion;

@@ -2,7 +2,8 @@
 //! Other methods of the class live in their concept's file (`raycast.rs`, `fusion.rs`, ...), each a `#[pymethods]`
 //! block; this binding holds no algorithms.
 
-use crate::arrays::{Dim, array, as_points, slice, to_1d, to_2d};
+use crate::args::{IntArg, budget};
+use crate::arrays::{Dim, array, as_points, require_finite, slice, to_1d, to_2d};
 use crate::errors::{IntoPyResult, poisoned};
 use crate::threads::run;
 use numpy::{PyArray1, PyArray2};
@@ -79,6 +80,8 @@ pub fn config_dict<'py>(py: Python<'py>, c: &MapConfig) -> PyResult<Bound<'py, P
     d.set_item("instance_alpha", f(c.retrieval.alpha))?;
     d.set_item("instance_distance_eps", f(c.retrieval.distance_eps))?;
     d.set_item("instance_min_points", c.retrieval.min_points)?;
+    d.set_item("max_leaves", c.max_leaves)?;
+    d.set_item("max_feature_bytes", c.max_feature_bytes)?;
     Ok(d)
 }
 
@@ -90,47 +93,103 @@ fn ids_of(v: Vec<Option<u32>>) -> Vec<i64> {
 impl PyVoxelMap {
     #[new]
     #[pyo3(signature = (
-        voxel_size = 0.16, max_depth = 1, feature_dim = 512, num_scales = 3, queue_capacity = 4,
-        merge_threshold = 0.85, split_threshold = 0.75, split_min_pixels = 4, feature_precision = "f16",
-        depth_min = 0.05, depth_max = 12.0, instance_alpha = 3.0, instance_distance_eps = 0.1,
-        instance_min_points = 20
+        voxel_size = 0.16, max_depth = IntArg::of(1), feature_dim = IntArg::of(512), num_scales = IntArg::of(3),
+        queue_capacity = IntArg::of(4), merge_threshold = 0.85, split_threshold = 0.75,
+        split_min_pixels = IntArg::of(4), feature_precision = "f16", depth_min = 0.05, depth_max = 12.0,
+        instance_alpha = 3.0, instance_distance_eps = 0.1, instance_min_points = IntArg::of(20), max_leaves = None,
+        max_feature_bytes = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         voxel_size: f32,
-        max_depth: u8,
-        feature_dim: usize,
-        num_scales: usize,
-        queue_capacity: usize,
+        max_depth: IntArg,
+        feature_dim: IntArg,
+        num_scales: IntArg,
+        queue_capacity: IntArg,
         merge_threshold: f32,
         split_threshold: f32,
-        split_min_pixels: u32,
+        split_min_pixels: IntArg,
         feature_precision: &str,
         depth_min: f32,
         depth_max: f32,
         instance_alpha: f32,
         instance_distance_eps: f32,
-        instance_min_points: u32,
+        instance_min_points: IntArg,
+        max_leaves: Option<IntArg>,
+        max_feature_bytes: Option<IntArg>,
     ) -> PyResult<Self> {
+        let any_count = i64::MAX as i128; // the core checks the real range and names the field
         let config = MapConfig {
             voxel_size,
-            max_depth,
-            feature_dim,
-            num_scales,
-            queue_capacity,
+            max_depth: max_depth.within("max_depth", 0, u8::MAX as i128)?,
+            feature_dim: feature_dim.within("feature_dim", 0, any_count)?,
+            num_scales: num_scales.within("num_scales", 0, any_count)?,
+            queue_capacity: queue_capacity.within("queue_capacity", 0, any_count)?,
             merge_threshold,
             split_threshold,
-            split_min_pixels,
+            split_min_pixels: split_min_pixels.within("split_min_pixels", 0, u32::MAX as i128)?,
             feature_precision: parse_precision(feature_precision)?,
             depth_min,
             depth_max,
             retrieval: RetrievalConfig {
                 alpha: instance_alpha,
                 distance_eps: instance_distance_eps,
-                min_points: instance_min_points,
+                min_points: instance_min_points.within("instance_min_points", 0, u32::MAX as i128)?,
             },
+            max_leaves: budget(&max_leaves, "max_leaves")?,
+            max_feature_bytes: budget(&max_feature_bytes, "max_feature_bytes")?,
         };
         Ok(PyVoxelMap::from_core(VoxelMap::new(config).py()?))
+    }
+
+    /// Set the memory budget (`None` or 0: unbounded); it is a runtime limit, not saved with the map, so a loaded
+    /// map is unbounded until this is called. Shrinking it below what the map holds removes nothing; growth stops.
+    #[pyo3(signature = (max_leaves = None, max_feature_bytes = None))]
+    fn set_budget(&self, py: Python<'_>, max_leaves: Option<IntArg>, max_feature_bytes: Option<IntArg>) -> PyResult<()> {
+        let leaves = budget(&max_leaves, "max_leaves")?;
+        let bytes = budget(&max_feature_bytes, "max_feature_bytes")?;
+        self.with_write(py, |map| {
+            map.config.max_leaves = leaves;
+            map.config.max_feature_bytes = bytes;
+        })
+    }
+
+    /// Where the map stands against its memory budget (see `_core.pyi`).
+    fn budget<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let status = self.read()?.budget_status();
+        let d = PyDict::new(py);
+        d.set_item("leaves", status.leaves)?;
+        d.set_item("max_leaves", status.max_leaves)?;
+        d.set_item("feature_bytes", status.feature_bytes)?;
+        d.set_item("max_feature_bytes", status.max_feature_bytes)?;
+        d.set_item("full", status.is_full())?;
+        Ok(d)
+    }
+
+    /// Heap bytes held by the map's parts (see `_core.pyi`).
+    fn memory_bytes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let map = self.read()?;
+        let d = PyDict::new(py);
+        let (octree, queues, instances) = (
+            map.octree.memory_bytes(),
+            map.queues.memory_bytes(),
+            map.instances.memory_bytes(),
+        );
+        d.set_item("octree", octree)?;
+        d.set_item("queues", queues)?;
+        d.set_item("instances", instances)?;
+        d.set_item("total", octree + queues + instances)?;
+        d.set_item("feature_bytes", map.feature_bytes())?;
+        d.set_item(
+            "observed_leaves",
+            (0..map.octree.num_nodes() as u32)
+                .filter(|&n| {
+                    map.octree.nodes()[n as usize].is_leaf()
+                        && (0..map.config.num_scales).any(|s| map.queues.block_of(n, s).is_some())
+                })
+                .count(),
+        )?;
+        Ok(d)
     }
 
     /// The settings of this map, as constructor keyword arguments.
@@ -170,22 +229,33 @@ impl PyVoxelMap {
     }
 
     fn __repr__(&self) -> PyResult<String> {
-        let m = self.read()?;
+        let map = self.read()?;
         Ok(format!(
             "VoxelMap(voxel_size={}, base_voxels={}, leaves={}, corners={}, feature_dim={})",
-            m.config.voxel_size,
-            m.octree.num_base_voxels(),
-            m.octree.num_leaves(),
-            m.octree.num_corners(),
-            m.config.feature_dim
+            map.config.voxel_size,
+            map.octree.num_base_voxels(),
+            map.octree.num_leaves(),
+            map.octree.num_corners(),
+            map.config.feature_dim
         ))
     }
 
-    /// Allocate the base voxels holding `points` (N, 3) float32; non-finite points are skipped. Returns how many new.
-    fn allocate_points(&self, py: Python<'_>, points: &Bound<'_, PyAny>) -> PyResult<usize> {
-        let arr = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
-        let pts = as_points(slice(&arr, "points")?);
-        self.with_write(py, |map| map.octree.allocate_points(pts))
+    /// Allocate the base voxels holding `points` (N, 3) float32; non-finite points are skipped; within the leaf
+    /// budget, nearest to `origin` (3,) first. Returns how many new.
+    #[pyo3(signature = (points, origin = None))]
+    fn allocate_points(&self, py: Python<'_>, points: &Bound<'_, PyAny>, origin: Option<&Bound<'_, PyAny>>) -> PyResult<usize> {
+        let points_array = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
+        let points = as_points(slice(&points_array, "points")?);
+        let camera = match origin {
+            None => None,
+            Some(o) => {
+                let origin_array = array::<f32>(o, "origin", &[Dim::Fixed(3)])?;
+                let values = slice(&origin_array, "origin")?;
+                require_finite("origin", values)?;
+                Some(glam::Vec3::from_slice(values))
+            }
+        };
+        Ok(self.with_write(py, |map| map.allocate_points(points, camera))?.allocated)
     }
 
     /// Trilinear corner lookup: `(corner_ids (N,8) int64, weights (N,8) float32, valid (N,) bool)`.
@@ -199,27 +269,31 @@ impl PyVoxelMap {
         Bound<'py, PyArray2<f32>>,
         Bound<'py, PyArray1<bool>>,
     )> {
-        let arr = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
-        let pts = as_points(slice(&arr, "points")?);
-        let r = self.with_read(py, |map| map.octree.trilinear(pts))?;
-        Ok((to_2d(py, r.corner_ids, 8), to_2d(py, r.weights, 8), to_1d(py, r.valid)))
+        let points_array = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
+        let points = as_points(slice(&points_array, "points")?);
+        let lookup = self.with_read(py, |map| map.octree.trilinear(points))?;
+        Ok((
+            to_2d(py, lookup.corner_ids, 8),
+            to_2d(py, lookup.weights, 8),
+            to_1d(py, lookup.valid),
+        ))
     }
 
     /// Leaf node id holding each point, `-1` where no voxel is allocated: `(N,) int64`.
     fn leaf_of_points<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<i64>>> {
-        let arr = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
-        let pts = as_points(slice(&arr, "points")?);
-        let ids = self.with_read(py, |map| ids_of(map.octree.leaves_of_points(pts)))?;
+        let points_array = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
+        let points = as_points(slice(&points_array, "points")?);
+        let ids = self.with_read(py, |map| ids_of(map.octree.leaves_of_points(points)))?;
         Ok(to_1d(py, ids))
     }
 
     /// Base voxel id holding each point, `-1` where none is allocated: `(N,) int64`.
     fn base_of_points<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<i64>>> {
-        let arr = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
-        let pts = as_points(slice(&arr, "points")?);
+        let points_array = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
+        let points = as_points(slice(&points_array, "points")?);
         let ids = self.with_read(py, |map| {
             use rayon::prelude::*;
-            ids_of(pts.par_iter().map(|&p| map.octree.base_of_point(p)).collect())
+            ids_of(points.par_iter().map(|&p| map.octree.base_of_point(p)).collect())
         })?;
         Ok(to_1d(py, ids))
     }
@@ -231,7 +305,17 @@ impl PyVoxelMap {
                 "node id {node} not found"
             )));
         };
-        let children = self.with_write(py, |map| map.split_node(id))?.py()?;
+        let children = self
+            .with_write(py, |map| {
+                if map.octree.can_split(id) && !map.split_fits_budget(id) {
+                    return Err(o2v_core::O2vError::invalid(
+                        "node",
+                        format!("splitting node {id} would exceed the memory budget (max_leaves / max_feature_bytes)"),
+                    ));
+                }
+                map.split_node(id)
+            })?
+            .py()?;
         Ok(to_1d(py, children.iter().map(|&c| c as i64).collect()))
     }
 
@@ -255,13 +339,13 @@ impl PyVoxelMap {
         Bound<'py, PyArray1<bool>>,
     )> {
         let map = self.read()?;
-        let t = &map.octree;
-        let n = t.num_nodes() as u32;
-        let centers: Vec<f32> = (0..n).flat_map(|i| t.node_center(i).to_array()).collect();
-        let sizes = (0..n).map(|i| t.node_size(i)).collect();
-        let depths = t.nodes().iter().map(|x| x.depth).collect();
-        let bases = t.nodes().iter().map(|x| x.base as i64).collect();
-        let leaf = t.nodes().iter().map(|x| x.is_leaf()).collect();
+        let octree = &map.octree;
+        let count = octree.num_nodes() as u32;
+        let centers: Vec<f32> = (0..count).flat_map(|i| octree.node_center(i).to_array()).collect();
+        let sizes = (0..count).map(|i| octree.node_size(i)).collect();
+        let depths = octree.nodes().iter().map(|node| node.depth).collect();
+        let bases = octree.nodes().iter().map(|node| node.base as i64).collect();
+        let leaf = octree.nodes().iter().map(|node| node.is_leaf()).collect();
         Ok((
             to_2d(py, centers, 3),
             to_1d(py, sizes),
@@ -282,22 +366,26 @@ impl PyVoxelMap {
         Bound<'py, PyArray2<i64>>,
     )> {
         let map = self.read()?;
-        let t = &map.octree;
-        let keys: Vec<i32> = t.bases().iter().flat_map(|b| b.key.to_array()).collect();
-        let centers: Vec<f32> = (0..t.num_base_voxels() as u32)
-            .flat_map(|i| t.base_center(i).to_array())
+        let octree = &map.octree;
+        let keys: Vec<i32> = octree.bases().iter().flat_map(|base| base.key.to_array()).collect();
+        let centers: Vec<f32> = (0..octree.num_base_voxels() as u32)
+            .flat_map(|i| octree.base_center(i).to_array())
             .collect();
-        let corners: Vec<i64> = t.bases().iter().flat_map(|b| b.corners.map(|c| c as i64)).collect();
+        let corners: Vec<i64> = octree
+            .bases()
+            .iter()
+            .flat_map(|base| base.corners.map(|c| c as i64))
+            .collect();
         Ok((to_2d(py, keys, 3), to_2d(py, centers, 3), to_2d(py, corners, 8)))
     }
 
     /// World positions of all corners, indexed by corner id: `(C, 3) float32`.
     fn corner_positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let map = self.read()?;
-        let t = &map.octree;
-        let pos: Vec<f32> = (0..t.num_corners() as u32)
-            .flat_map(|i| t.corner_position(i).to_array())
+        let octree = &map.octree;
+        let positions: Vec<f32> = (0..octree.num_corners() as u32)
+            .flat_map(|i| octree.corner_position(i).to_array())
             .collect();
-        Ok(to_2d(py, pos, 3))
+        Ok(to_2d(py, positions, 3))
     }
 }

@@ -1,11 +1,12 @@
 //! `VoxelMap.raycast` and `VoxelMap.sample_rays`: ray traversal of the base grid and render sampling
 //! (`o2v_core::raycast`). Validation and numpy conversion only.
 
+use crate::args::IntArg;
 use crate::arrays::{Dim, array, as_points, require_finite, slice, to_1d, to_2d};
 use crate::errors::IntoPyResult;
 use crate::map::PyVoxelMap;
 use numpy::{PyArray1, PyArray2, PyUntypedArrayMethods};
-use o2v_core::raycast::RaySampling;
+use o2v_core::raycast::{MAX_SAMPLES_PER_RAY, RaySampling};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -21,25 +22,25 @@ fn rays<'py>(
     directions: &Bound<'py, PyAny>,
     t_max: &Bound<'py, PyAny>,
 ) -> PyResult<Rays<'py>> {
-    let o = array::<f32>(origins, "origins", &[Dim::Any("R"), Dim::Fixed(3)])?;
-    let d = array::<f32>(directions, "directions", &[Dim::Any("R"), Dim::Fixed(3)])?;
-    let t = array::<f32>(t_max, "t_max", &[Dim::Any("R")])?;
-    let r = o.shape()[0];
-    same_rays("directions", d.shape()[0], r)?;
-    same_rays("t_max", t.shape()[0], r)?;
-    require_finite("origins", slice(&o, "origins")?)?;
-    require_finite("t_max", slice(&t, "t_max")?)?;
+    let origins = array::<f32>(origins, "origins", &[Dim::Any("R"), Dim::Fixed(3)])?;
+    let directions = array::<f32>(directions, "directions", &[Dim::Any("R"), Dim::Fixed(3)])?;
+    let t_max = array::<f32>(t_max, "t_max", &[Dim::Any("R")])?;
+    let rays = origins.shape()[0];
+    same_rays("directions", directions.shape()[0], rays)?;
+    same_rays("t_max", t_max.shape()[0], rays)?;
+    require_finite("origins", slice(&origins, "origins")?)?;
+    require_finite("t_max", slice(&t_max, "t_max")?)?;
     Ok(Rays {
-        origins: o,
-        directions: d,
-        t_max: t,
+        origins,
+        directions,
+        t_max,
     })
 }
 
-fn same_rays(name: &str, got: usize, r: usize) -> PyResult<()> {
-    if got != r {
+fn same_rays(name: &str, got: usize, rays: usize) -> PyResult<()> {
+    if got != rays {
         return Err(PyValueError::new_err(format!(
-            "{name}: expected {r} rays (as many as origins), got {got}"
+            "{name}: expected {rays} rays (as many as origins), got {got}"
         )));
     }
     Ok(())
@@ -62,22 +63,27 @@ impl PyVoxelMap {
         Bound<'py, PyArray1<f32>>,
         Bound<'py, PyArray1<f32>>,
     )> {
-        let a = rays(origins, directions, t_max)?;
-        let o = as_points(slice(&a.origins, "origins")?);
-        let d = as_points(slice(&a.directions, "directions")?);
-        let t = slice(&a.t_max, "t_max")?;
-        let h = self.with_read(py, |map| map.raycast(o, d, t))?.py()?;
+        let checked = rays(origins, directions, t_max)?;
+        let origins = as_points(slice(&checked.origins, "origins")?);
+        let directions = as_points(slice(&checked.directions, "directions")?);
+        let t_max = slice(&checked.t_max, "t_max")?;
+        let hits = self
+            .with_read(py, |map| map.raycast(origins, directions, t_max))?
+            .py()?;
         Ok((
-            to_1d(py, h.offsets),
-            to_1d(py, h.voxel_ids),
-            to_1d(py, h.t_near),
-            to_1d(py, h.t_far),
+            to_1d(py, hits.offsets),
+            to_1d(py, hits.voxel_ids),
+            to_1d(py, hits.t_near),
+            to_1d(py, hits.t_far),
         ))
     }
 
     /// Render samples per ray: `(t (R, k+j) float32, valid (R, k+j) bool)` with `k = n_stratified` samples over the
     /// crossed voxels and `j = n_surface` around `depth` (see `_core.pyi`).
-    #[pyo3(signature = (origins, directions, t_max, depth, n_stratified, n_surface, surface_band = 0.05, seed = 0, jitter = true))]
+    #[pyo3(signature = (
+        origins, directions, t_max, depth, n_stratified, n_surface, surface_band = 0.05, seed = IntArg::of(0),
+        jitter = true
+    ))]
     #[allow(clippy::too_many_arguments, clippy::type_complexity)]
     fn sample_rays<'py>(
         &self,
@@ -86,37 +92,40 @@ impl PyVoxelMap {
         directions: &Bound<'py, PyAny>,
         t_max: &Bound<'py, PyAny>,
         depth: &Bound<'py, PyAny>,
-        n_stratified: usize,
-        n_surface: usize,
+        n_stratified: IntArg,
+        n_surface: IntArg,
         surface_band: f32,
-        seed: u64,
+        seed: IntArg,
         jitter: bool,
     ) -> PyResult<(Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<bool>>)> {
-        let a = rays(origins, directions, t_max)?;
-        let dep = array::<f32>(depth, "depth", &[Dim::Any("R")])?;
-        same_rays("depth", dep.shape()[0], a.origins.shape()[0])?;
-        let o = as_points(slice(&a.origins, "origins")?);
-        let d = as_points(slice(&a.directions, "directions")?);
-        let t = slice(&a.t_max, "t_max")?;
-        let dp = slice(&dep, "depth")?;
-        let cfg = RaySampling {
-            n_stratified,
-            n_surface,
+        let checked = rays(origins, directions, t_max)?;
+        let depth_array = array::<f32>(depth, "depth", &[Dim::Any("R")])?;
+        same_rays("depth", depth_array.shape()[0], checked.origins.shape()[0])?;
+        let most = MAX_SAMPLES_PER_RAY as i128;
+        let sampling = RaySampling {
+            n_stratified: n_stratified.within("n_stratified", 0, most)?,
+            n_surface: n_surface.within("n_surface", 0, most)?,
             surface_band,
-            seed,
+            seed: seed.within("seed", 0, u64::MAX as i128)?,
             jitter,
         };
-        let s = self.with_read(py, |map| map.sample_rays(o, d, t, dp, &cfg))?.py()?;
-        let n = s.samples_per_ray;
-        let r = o.len();
-        if n == 0 {
-            let t0 = numpy::ndarray::Array2::<f32>::zeros((r, 0));
-            let v0 = numpy::ndarray::Array2::<bool>::from_elem((r, 0), false);
+        let origins = as_points(slice(&checked.origins, "origins")?);
+        let directions = as_points(slice(&checked.directions, "directions")?);
+        let t_max = slice(&checked.t_max, "t_max")?;
+        let depth = slice(&depth_array, "depth")?;
+        let samples = self
+            .with_read(py, |map| map.sample_rays(origins, directions, t_max, depth, &sampling))?
+            .py()?;
+        let per_ray = samples.samples_per_ray;
+        let rays = origins.len();
+        if per_ray == 0 {
+            let t = numpy::ndarray::Array2::<f32>::zeros((rays, 0));
+            let valid = numpy::ndarray::Array2::<bool>::from_elem((rays, 0), false);
             return Ok((
-                numpy::IntoPyArray::into_pyarray(t0, py),
-                numpy::IntoPyArray::into_pyarray(v0, py),
+                numpy::IntoPyArray::into_pyarray(t, py),
+                numpy::IntoPyArray::into_pyarray(valid, py),
             ));
         }
-        Ok((to_2d(py, s.t, n), to_2d(py, s.valid, n)))
+        Ok((to_2d(py, samples.t, per_ray), to_2d(py, samples.valid, per_ray)))
     }
 }

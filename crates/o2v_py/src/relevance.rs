@@ -22,18 +22,18 @@ impl PyVoxelMap {
         Bound<'py, PyArray2<bool>>,
     )> {
         let (scales, dim) = {
-            let m = self.read()?;
-            (m.config.num_scales, m.config.feature_dim)
+            let map = self.read()?;
+            (map.config.num_scales, map.config.feature_dim)
         };
-        let text_a = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(dim)])?;
-        let text = slice(&text_a, "text_features")?;
-        let t = text.len() / dim.max(1);
-        let r = self.with_read(py, |map| map.leaf_scores(text))?.py()?;
-        let l = r.leaf_ids.len();
+        let text_array = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(dim)])?;
+        let text = slice(&text_array, "text_features")?;
+        let texts = text.len() / dim.max(1);
+        let scores = self.with_read(py, |map| map.leaf_scores(text))?.py()?;
+        let leaves = scores.leaf_ids.len();
         Ok((
-            to_1d(py, r.leaf_ids.into_iter().map(|i| i as i64).collect()),
-            to_3d(py, r.cosine, t, l, scales),
-            to_2d(py, r.observed, scales),
+            to_1d(py, scores.leaf_ids.into_iter().map(|i| i as i64).collect()),
+            to_3d(py, scores.cosine, texts, leaves, scales),
+            to_2d(py, scores.observed, scales),
         ))
     }
 
@@ -51,24 +51,28 @@ impl PyVoxelMap {
         Bound<'py, PyArray2<i64>>,
     )> {
         let dim = self.read()?.config.feature_dim;
-        let text_a = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(dim)])?;
-        let neg_a = array::<f32>(
+        let text_array = array::<f32>(text_features, "text_features", &[Dim::Any("T"), Dim::Fixed(dim)])?;
+        let negatives_array = array::<f32>(
             negative_features,
             "negative_features",
             &[Dim::Any("Nn"), Dim::Fixed(dim)],
         )?;
-        let text = slice(&text_a, "text_features")?;
-        let neg = slice(&neg_a, "negative_features")?;
-        let r = self.with_read(py, |map| map.leaf_relevance(text, neg))?.py()?;
-        let (t, l) = (text.len() / dim.max(1), r.leaf_ids.len());
-        let best: Vec<i64> = r.best_scale.into_iter().map(|x| x as i64).collect();
+        let text = slice(&text_array, "text_features")?;
+        let negatives = slice(&negatives_array, "negative_features")?;
+        let relevance = self
+            .with_read(py, |map| map.leaf_relevance(text, negatives))?
+            .py()?;
+        let (texts, leaves) = (text.len() / dim.max(1), relevance.leaf_ids.len());
+        let best: Vec<i64> = relevance.best_scale.into_iter().map(|x| x as i64).collect();
         let shaped = "a (T, L) buffer matches its shape";
         Ok((
-            to_1d(py, r.leaf_ids.into_iter().map(|i| i as i64).collect()),
-            Array2::from_shape_vec((t, l), r.relevancy)
+            to_1d(py, relevance.leaf_ids.into_iter().map(|i| i as i64).collect()),
+            Array2::from_shape_vec((texts, leaves), relevance.relevancy)
                 .expect(shaped)
                 .into_pyarray(py),
-            Array2::from_shape_vec((t, l), best).expect(shaped).into_pyarray(py),
+            Array2::from_shape_vec((texts, leaves), best)
+                .expect(shaped)
+                .into_pyarray(py),
         ))
     }
 }

@@ -1,6 +1,6 @@
 //! The rayon thread pool used by every heavy call: size settable from Python, rebuilt after `fork`.
 
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use rayon::{ThreadPool, ThreadPoolBuilder};
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -59,10 +59,8 @@ pub fn run<T: Send>(py: Python<'_>, f: impl FnOnce() -> T + Send) -> PyResult<T>
 
 /// Set the number of worker threads of o2vmap's core (0 = one per core, or `$O2V_NUM_THREADS`).
 #[pyfunction]
-pub fn set_num_threads(n: usize) -> PyResult<()> {
-    if n > 1024 {
-        return Err(PyValueError::new_err(format!("n: expected 0..=1024 threads, got {n}")));
-    }
+pub fn set_num_threads(n: crate::args::IntArg) -> PyResult<()> {
+    let n: usize = n.within("n", 0, 1024)?;
     let mut st = POOL.lock().unwrap_or_else(|e| e.into_inner());
     st.threads = n;
     st.pool = None;

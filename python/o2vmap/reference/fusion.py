@@ -279,9 +279,14 @@ class ReferenceMap:
                 "splits",
                 "votes",
                 "pairs",
+                "budget_refused_voxels",
+                "budget_refused_points",
+                "budget_refused_splits",
+                "budget_refused_votes",
             ],
             0,
         )
+        stats["budget_reached"] = False  # the reference has no memory budget (an unbounded map never refuses)
         stats["pixels_total"] = len(pts)
         finite = np.isfinite(pts).all(axis=1)
         stats["rejected_invalid"] = int((~finite).sum())

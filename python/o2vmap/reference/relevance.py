@@ -50,6 +50,21 @@ def text_scores(fused: np.ndarray, observed: np.ndarray, text: np.ndarray) -> np
     return np.where(observed[None], cos, -np.inf).astype(np.float32)
 
 
+def lerf(cos_text: np.ndarray, cos_negatives: np.ndarray) -> np.ndarray:
+    """LERF relevancy ``min_j exp(10 c) / (exp(10 c) + exp(10 c_j))`` in float64.
+
+    Args:
+        cos_text: ``(...)`` cosines ``c`` with the text feature.
+        cos_negatives: ``(Nn, ...)`` cosines ``c_j`` with each canonical negative (same trailing shape).
+
+    Returns:
+        ``(...)`` float64 relevancy (cosines lie in [-1, 1], so the exponentials cannot overflow).
+    """
+    ep = np.exp(10 * np.asarray(cos_text, np.float64))[None]
+    en = np.exp(10 * np.asarray(cos_negatives, np.float64))
+    return (ep / (ep + en)).min(axis=0)
+
+
 def relevance(
     fused: np.ndarray, observed: np.ndarray, text: np.ndarray, negatives: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -71,9 +86,7 @@ def relevance(
     f = fused.astype(np.float64)
     c = np.einsum("td,lsd->tls", _unit(text).astype(np.float64), f)
     cn = np.einsum("nd,lsd->nls", _unit(negatives).astype(np.float64), f)
-    ep = np.exp(10 * c)[:, None]  # (T, 1, L, S)
-    en = np.exp(10 * cn)[None]  # (1, Nn, L, S)
-    rel = (ep / (ep + en)).min(axis=1)  # (T, L, S)
+    rel = np.stack([lerf(c[t], cn) for t in range(c.shape[0])]) if c.shape[0] else np.zeros(c.shape)  # (T, L, S)
     rel = np.where(observed[None], rel, -1.0)
     best = np.argmax(rel, axis=2)
     score = np.take_along_axis(rel, best[..., None], axis=2)[..., 0]

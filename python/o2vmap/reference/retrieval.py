@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from o2vmap.reference.relevance import lerf
+
 EXTENT_QUANTILE = 0.02
 """Lower quantile of the robust per-axis extent (the upper corner uses ``1 - EXTENT_QUANTILE``)."""
 
@@ -236,9 +238,13 @@ class RetrievalReference:
         self.observations[i] += 1
 
     def query(
-        self, text_features: npt.NDArray[np.float32], top_k: int
+        self,
+        text_features: npt.NDArray[np.float32],
+        top_k: int,
+        negative_features: npt.NDArray[np.float32] | None = None,
     ) -> tuple[
         npt.NDArray[np.int64],
+        npt.NDArray[np.float32],
         npt.NDArray[np.float32],
         npt.NDArray[np.float32],
         npt.NDArray[np.float32],
@@ -246,8 +252,9 @@ class RetrievalReference:
     ]:
         """Top-``top_k`` instances per text feature, as ``VoxelMap.query_instances`` returns them.
 
-        Scores are cosines with the normalised text feature, descending, ties by ascending id; rows are padded
-        with id -1, score -inf and NaN boxes.
+        Scores are cosines with the normalised text feature, descending, ties by ascending id; each hit's LERF
+        relevancy against the normalised negatives (:func:`o2vmap.reference.relevance.lerf`, float64; NaN
+        without negatives); rows are padded with id -1, score -inf, NaN boxes and NaN relevancy.
         """
         text = _normalise_rows(text_features).astype(np.float64)
         t = text.shape[0]
@@ -258,13 +265,19 @@ class RetrievalReference:
         cen = np.full((t, top_k, 3), np.nan, np.float32)
         lo = np.full((t, top_k, 3), np.nan, np.float32)
         hi = np.full((t, top_k, 3), np.nan, np.float32)
+        rel = np.full((t, top_k), np.nan, np.float32)
         k = min(top_k, n)
         if k:
             inst = np.broadcast_to(np.arange(n), scores.shape)
             order = np.lexsort((inst, -scores), axis=-1)[:, :k]  # primary: score desc; then id asc
             ids[:, :k] = order
-            out_scores[:, :k] = np.take_along_axis(scores, order, axis=1)
+            top = np.take_along_axis(scores, order, axis=1)
+            out_scores[:, :k] = top
             cen[:, :k] = self.centroids[order]
             lo[:, :k] = self.extent_min[order]
             hi[:, :k] = self.extent_max[order]
-        return ids, out_scores, cen, lo, hi
+            if negative_features is not None:
+                neg = _normalise_rows(negative_features).astype(np.float64)
+                cos_neg = np.einsum("nd,tkd->ntk", neg, self.features.astype(np.float64)[order])
+                rel[:, :k] = lerf(top, cos_neg)
+        return ids, out_scores, cen, lo, hi, rel

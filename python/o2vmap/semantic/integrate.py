@@ -1,4 +1,4 @@
-"""Masks of one frame into the core map: label maps -> ``integrate_frame``, mask points -> ``observe_instances``."""
+"""Masks of one frame into the core map in one core call: label maps (voxels) and mask pixels (instances)."""
 
 from __future__ import annotations
 
@@ -94,6 +94,37 @@ def backproject_masks(
     return offsets, np.ascontiguousarray(world, dtype=np.float32)
 
 
+def mask_pixel_csr(masks: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Flat pixel indices ``v * W + u`` of each mask on a ``stride`` grid, in CSR form (row-major within a mask).
+
+    Args:
+        masks: bool ``(M, H, W)``.
+        stride: Keep pixels with ``u % stride == 0`` and ``v % stride == 0``, >= 1.
+
+    Returns:
+        ``(offsets (M + 1,) int64, pixels (P,) int64)``: mask ``m`` owns ``pixels[offsets[m]:offsets[m + 1]]``.
+
+    Raises:
+        ValueError: ``masks`` is not 3-D or ``stride`` < 1.
+    """
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks: expected (M, H, W), got shape {masks.shape}")
+    if int(stride) < 1:
+        raise ValueError(f"stride: expected >= 1, got {stride}")
+    stride = int(stride)
+    count, _, width = masks.shape
+    grid = masks[:, ::stride, ::stride]
+    grid_h, grid_w = grid.shape[1:]
+    flat = np.flatnonzero(grid)  # mask-major, then row-major: the order of the instance points
+    owner, cell = np.divmod(flat, grid_h * grid_w)
+    v, u = np.divmod(cell, grid_w)
+    pixels = v * (stride * width) + u * stride
+    offsets = np.zeros(count + 1, dtype=np.int64)
+    np.cumsum(np.bincount(owner, minlength=count), out=offsets[1:])
+    return offsets, pixels.astype(np.int64, copy=False)
+
+
 def integrate_observation(
     voxel_map: Any,
     depth: np.ndarray,
@@ -103,11 +134,12 @@ def integrate_observation(
     frame_index: int,
     point_stride: int = 2,
 ) -> tuple[dict[str, Any], np.ndarray]:
-    """Integrate one frame's masks into the feature queues and the retrieval map.
+    """Integrate one frame's masks into the feature queues and the retrieval map, in one core call.
 
     The masks become ``num_scales`` label maps (each pixel keeps its best masks by score), which the core
     back-projects through ``depth`` into voxels (allocation, adaptive splitting, one vote per voxel, scale and
-    mask). Each mask's valid-depth pixels (on a ``point_stride`` grid) become its instance candidate's 3D points.
+    mask). From the same back-projection, each mask's valid-depth pixels (on a ``point_stride`` grid) become its
+    instance candidate's 3D points (``VoxelMap.integrate_semantic_frame``).
 
     Args:
         voxel_map: The core ``o2vmap._core.VoxelMap``.
@@ -119,34 +151,28 @@ def integrate_observation(
         point_stride: Pixel step of the instance points.
 
     Returns:
-        ``(stats, instance_ids)``: the core's integration counters plus ``masks``, ``instances_observed``,
-        ``instances_new``, ``instances_merged``; and the instance id of each mask (-1 where the mask had too few
-        3D points).
+        ``(stats, instance_ids)``: the core's integration counters (including ``instances_observed``,
+        ``instances_new``, ``instances_merged`` and the memory budget's ``budget_*`` counters) plus ``masks``; and
+        the instance id of each mask (-1 where the mask had too few 3D points or the budget refused a new instance).
     """
     cfg = voxel_map.config
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     K32 = np.ascontiguousarray(K, dtype=np.float32)
     T32 = np.ascontiguousarray(pose, dtype=np.float32)
     labels = to_label_maps(observation.masks, num_scales=int(cfg["num_scales"]), min_area=0)
-    stats: dict[str, Any] = dict(
-        voxel_map.integrate_frame(
-            depth, K32, T32, labels, observation.features, observation.confidence, int(frame_index)
-        )
-    )
-    offsets, points = backproject_masks(
-        observation.masks.masks,
+    offsets, pixels = mask_pixel_csr(observation.masks.masks, point_stride)
+    stats, ids, _ = voxel_map.integrate_semantic_frame(
         depth,
-        K,
-        pose,
-        point_stride,
-        float(cfg["depth_min"]),
-        float(cfg["depth_max"]),
+        K32,
+        T32,
+        labels,
+        observation.features,
+        observation.confidence,
+        offsets,
+        pixels,
+        int(point_stride),
+        int(frame_index),
     )
-    ids, merged = voxel_map.observe_instances(
-        observation.features, observation.confidence, offsets, points, int(frame_index)
-    )
+    stats = dict(stats)
     stats["masks"] = len(observation.masks)
-    stats["instances_observed"] = int((ids >= 0).sum())
-    stats["instances_merged"] = int(merged.sum())
-    stats["instances_new"] = int(((ids >= 0) & ~merged).sum())
     return stats, ids

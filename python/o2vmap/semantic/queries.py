@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 
 from o2vmap.perception.embedder import Embedder
-from o2vmap.perception.relevancy import relevancy
 
 
 @dataclass(frozen=True)
@@ -87,7 +86,10 @@ class TextEncoder:
 def query_instances(
     voxel_map: Any, text_feature: np.ndarray, negative_features: np.ndarray, top_k: int = 5
 ) -> list[InstanceHit]:
-    """Instances of the retrieval map ranked by cosine with a text feature.
+    """Instances of the retrieval map ranked by cosine with a text feature, with their LERF relevancy.
+
+    One core call scores every instance, keeps the top ``top_k`` and computes their relevancy against the
+    negatives (``VoxelMap.query_instances``); the instance table never leaves the core.
 
     Args:
         voxel_map: The core map.
@@ -106,16 +108,14 @@ def query_instances(
     if voxel_map.num_instances == 0:
         return []
     text = np.ascontiguousarray(np.asarray(text_feature, dtype=np.float32).reshape(1, -1))
-    ids, scores, cen, lo, hi = voxel_map.query_instances(text, int(top_k))
-    ids, scores, cen, lo, hi = ids[0], scores[0], cen[0], lo[0], hi[0]
-    keep = ids >= 0
-    if not keep.any():
-        return []
-    feats = voxel_map.instances()["features"][ids[keep]]
-    rel = relevancy(feats, text, negative_features)[:, 0]
+    negatives = np.ascontiguousarray(negative_features, dtype=np.float32)
+    ids, scores, centroids, minima, maxima, relevancy = voxel_map.query_instances(text, int(top_k), negatives)
+    keep = ids[0] >= 0
+    columns = (ids[0], scores[0], centroids[0], minima[0], maxima[0], relevancy[0])
+    rows = zip(*(column[keep] for column in columns), strict=True)
     return [
-        InstanceHit(int(i), float(s), c.copy(), a.copy(), b.copy(), float(r))
-        for i, s, c, a, b, r in zip(ids[keep], scores[keep], cen[keep], lo[keep], hi[keep], rel, strict=True)
+        InstanceHit(int(i), float(score), centroid.copy(), low.copy(), high.copy(), float(rel))
+        for i, score, centroid, low, high, rel in rows
     ]
 
 
