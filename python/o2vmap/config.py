@@ -58,6 +58,14 @@ class CoreConfig:
     """Retrieval map: smallest centroid distance (m) used in the merge rule."""
     instance_min_points: int = 20
     """Retrieval map: masks with fewer 3D points are not instance candidates."""
+    max_leaves: int | None = None
+    """Memory budget: most leaf voxels the map may hold (None or 0: unbounded). When reached the map stops growing:
+    new base voxels nearest to the camera are admitted first and the farther ones refused, splits are refused;
+    refusals are counted in the integration stats (``budget_refused_*``, ``budget_reached``)."""
+    max_feature_bytes: int | None = None
+    """Memory budget: most bytes of stored language features (voxel queues and instances; None or 0: unbounded).
+    When reached, votes for voxels with no queue yet and new instances are refused and counted; existing ones still
+    update."""
 
 
 @dataclass

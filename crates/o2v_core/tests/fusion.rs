@@ -253,3 +253,129 @@ fn rejects_bad_inputs_without_changing_the_map() {
     assert!(m.integrate_frame(&f, &masks, 0).is_ok());
     assert_eq!(m.octree.num_base_voxels(), 4); // camera x and y straddle 0: 2 x 2 voxels at z = 1
 }
+
+/// Random labelled points in a 4 m cube (with voxel size 0.25 m): many voxels, disagreeing masks, splits.
+fn random_cloud(seed: u64, n: usize, masks: usize) -> (Vec<Vec3>, Vec<i32>, Vec<f32>) {
+    let u = |i: u64, k: u64| o2v_core::raycast::uniform01(seed, i, k);
+    let pts: Vec<Vec3> = (0..n as u64)
+        .map(|i| Vec3::new(u(i, 0), u(i, 1), u(i, 2)) * 4.0)
+        .collect();
+    let labels: Vec<i32> = (0..n as u64).map(|i| (u(i, 3) * masks as f32) as i32).collect();
+    let feats: Vec<f32> = (0..masks as u64 * 2).map(|i| u(i, 9) - 0.5).collect();
+    (pts, labels, feats)
+}
+
+fn budget_map(max_leaves: Option<usize>, max_feature_bytes: Option<usize>) -> VoxelMap {
+    VoxelMap::new(MapConfig {
+        voxel_size: 0.25,
+        max_depth: 2,
+        feature_dim: 2,
+        num_scales: 1,
+        split_min_pixels: 1,
+        split_threshold: 0.9,
+        max_leaves,
+        max_feature_bytes,
+        ..Default::default()
+    })
+    .unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    /// Whatever arrives, the map never holds more leaves or feature bytes than its budget, every refusal is
+    /// counted, and a budget that is never reached changes nothing.
+    #[test]
+    fn the_budget_bounds_the_map(seed in 0u64..1000, max_leaves in 1usize..400, kib in 1usize..64) {
+        let max_bytes = kib * 1024 / 8;
+        let mut bounded = budget_map(Some(max_leaves), Some(max_bytes));
+        let mut free = budget_map(None, None);
+        let mut refused = 0;
+        for frame in 0..6u64 {
+            let (pts, labels, feats) = random_cloud(seed * 31 + frame, 400, 6);
+            let conf = vec![1.0; 6];
+            let masks = MaskObservations { label_maps: &labels, features: &feats, confidence: &conf };
+            let s = bounded.integrate_points(&pts, &masks, frame as u32).unwrap();
+            free.integrate_points(&pts, &masks, frame as u32).unwrap();
+            prop_assert!(bounded.octree.num_leaves() <= max_leaves);
+            prop_assert!(bounded.feature_bytes() <= max_bytes);
+            prop_assert_eq!(s.pixels_used + s.budget_refused_points, 400);
+            let b = s.budget_refused_voxels + s.budget_refused_splits + s.budget_refused_votes;
+            prop_assert_eq!(s.budget_reached(), b > 0);
+            refused += b;
+        }
+        if refused == 0 {
+            prop_assert_eq!(bounded.to_bytes(), free.to_bytes());
+        } else {
+            prop_assert!(bounded.budget_status().max_leaves == Some(max_leaves));
+        }
+    }
+}
+
+#[test]
+fn the_leaf_budget_keeps_the_voxels_nearest_to_the_camera() {
+    // a 1 x 3 image looking down +z: pixels at depth 1 m (near) and 10 m (far), voxels of 1 m
+    let mut m = VoxelMap::new(MapConfig {
+        voxel_size: 1.0,
+        feature_dim: 2,
+        num_scales: 1,
+        max_leaves: Some(1),
+        ..Default::default()
+    })
+    .unwrap();
+    let depth = [10.0, 1.5, 10.0];
+    let f = DepthFrame {
+        depth: &depth,
+        width: 3,
+        height: 1,
+        intrinsics: [100.0, 0.0, 1.0, 0.0, 100.0, 0.0, 0.0, 0.0, 1.0],
+        pose: IDENTITY,
+    };
+    let masks = MaskObservations {
+        label_maps: &[0, 0, 0],
+        features: &[1.0, 0.0],
+        confidence: &[1.0],
+    };
+    let s = m.integrate_frame(&f, &masks, 0).unwrap();
+    // the far pixels fall in two voxels (x = -0.1 and x = 0.1 m): both refused
+    assert_eq!((s.voxels_allocated, s.budget_refused_voxels, s.budget_refused_points), (1, 2, 2));
+    assert_eq!(s.pixels_used, 1);
+    assert_eq!(m.octree.base_of_point(Vec3::new(0.0, 0.0, 1.5)), Some(0));
+    // the map is full: the next frame adds no voxel but still votes into the one it has
+    let s = m.integrate_frame(&f, &masks, 1).unwrap();
+    assert_eq!((s.voxels_allocated, s.votes, s.budget_refused_voxels), (0, 1, 2));
+    assert!(m.budget_status().is_full());
+}
+
+#[test]
+fn a_refused_split_leaves_the_leaf_whole_with_the_votes() {
+    let (pts, labels) = two_mask_points(5, 5);
+    let feats = angle_features(std::f32::consts::FRAC_PI_2); // orthogonal: the voxel wants to split
+    let mut m = map(1, 1, 1);
+    m.config.max_leaves = Some(7); // one leaf now, a split would make 8
+    let s = integrate(&mut m, &pts, &labels, &feats);
+    assert_eq!((s.splits, s.budget_refused_splits, s.votes), (0, 1, 2));
+    assert_eq!(m.octree.num_leaves(), 1);
+    assert_eq!(m.queues.entries(0, 0).weights, vec![5.0, 5.0]);
+}
+
+#[test]
+fn the_feature_budget_admits_the_heaviest_new_queues() {
+    // two voxels: 6 points of mask 0 in voxel 0, 2 points of mask 1 in voxel 1; room for one queue block
+    let mut m = map(0, 1, 1);
+    let block = o2v_core::budget::block_bytes(&m.config);
+    m.config.max_feature_bytes = Some(block);
+    let mut pts = vec![Vec3::new(0.5, 0.5, 0.5); 6];
+    pts.extend([Vec3::new(1.5, 0.5, 0.5); 2]);
+    let labels = [0, 0, 0, 0, 0, 0, 1, 1];
+    let s = integrate(&mut m, &pts, &labels, &[1.0, 0.0, 0.0, 1.0]);
+    assert_eq!((s.votes, s.budget_refused_votes), (1, 1));
+    assert_eq!(m.queues.entries(0, 0).weights, vec![6.0]);
+    assert!(m.queues.entries(1, 0).weights.is_empty());
+    assert_eq!(m.feature_bytes(), block);
+    // an instance no longer fits either
+    let out = m
+        .observe_instances(&[1.0, 0.0], &[1.0], &[0, 30], &[Vec3::ONE; 30], 0)
+        .unwrap();
+    assert_eq!(out[0], o2v_core::ObservationResult::Refused);
+}

@@ -2,6 +2,12 @@
 
 Before timing, every case checks that the Rust result equals the reference result on the same data; a mismatch is an
 error, not a figure. Timings are the median of ``--repeats`` runs; the ratio is ``reference_ms / rust_ms``.
+
+Two cases time a whole job against the path it replaced (the "before" code is kept here): ``semantic_frame`` is one
+semantic frame's integration (``integrate_observation``: one core call for voxels and instances, against
+``integrate_frame`` + a numpy back-projection of the masks + ``observe_instances``), ``query_instances`` a text query's
+top instances with their relevancy (one core call, against the core's top-k + a copy of the whole instance table to
+numpy + the relevancy in numpy). ``memory`` reports bytes per observed leaf at D = 512 (f16 and f32), untimed.
 """
 
 from __future__ import annotations
@@ -16,8 +22,15 @@ from typing import Any
 
 import numpy as np
 
-#: Speed bars from the core issue (reference_ms / rust_ms must reach these).
-BARS: dict[str, float] = {"integrate_frame": 10.0, "raycast": 20.0, "corner_lookup": 5.0, "relevance": 1.0}
+#: Speed bars from the core issues (reference_ms / rust_ms must reach these).
+BARS: dict[str, float] = {
+    "integrate_frame": 10.0,
+    "raycast": 20.0,
+    "corner_lookup": 5.0,
+    "relevance": 1.0,
+    "semantic_frame": 1.0,
+    "query_instances": 1.0,
+}
 
 
 @dataclass
@@ -200,32 +213,215 @@ def relevance_case(rng: np.random.Generator, n_voxels: int = 200_000, dim: int =
     )
 
 
+def integrate_observation_two_step(
+    voxel_map: Any,
+    depth: np.ndarray,
+    K: np.ndarray,
+    pose: np.ndarray,
+    observation: Any,
+    frame_index: int,
+    point_stride: int = 2,
+) -> tuple[dict[str, Any], np.ndarray]:
+    """The semantic frame integration before the one-call path (the "before" of ``semantic_frame``).
+
+    ``integrate_frame`` back-projects the depth in the core, then numpy back-projects it again (float64, every mask's
+    pixels) for the instance points, which go back to the core through ``observe_instances``.
+    """
+    from o2vmap.perception.masks import to_label_maps
+    from o2vmap.semantic.integrate import backproject_masks
+
+    cfg = voxel_map.config
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    K32 = np.ascontiguousarray(K, dtype=np.float32)
+    T32 = np.ascontiguousarray(pose, dtype=np.float32)
+    labels = to_label_maps(observation.masks, num_scales=int(cfg["num_scales"]), min_area=0)
+    stats: dict[str, Any] = dict(
+        voxel_map.integrate_frame(
+            depth, K32, T32, labels, observation.features, observation.confidence, int(frame_index)
+        )
+    )
+    offsets, points = backproject_masks(
+        observation.masks.masks, depth, K, pose, point_stride, float(cfg["depth_min"]), float(cfg["depth_max"])
+    )
+    ids, merged = voxel_map.observe_instances(
+        observation.features, observation.confidence, offsets, points, int(frame_index)
+    )
+    stats["masks"] = len(observation.masks)
+    stats["instances_observed"] = int((ids >= 0).sum())
+    stats["instances_merged"] = int(merged.sum())
+    stats["instances_new"] = int(((ids >= 0) & ~merged).sum())
+    return stats, ids
+
+
+def query_instances_before(
+    voxel_map: Any, text_feature: np.ndarray, negative_features: np.ndarray, top_k: int = 5
+) -> list[Any]:
+    """A text query's top instances before the one-call path (the "before" of ``query_instances``).
+
+    The core ranks the instances, then the whole instance table is copied to numpy (``instances()``) to compute the
+    hits' relevancy in numpy.
+    """
+    from o2vmap.perception.relevancy import relevancy
+    from o2vmap.semantic.queries import InstanceHit
+
+    if voxel_map.num_instances == 0:
+        return []
+    text = np.ascontiguousarray(np.asarray(text_feature, dtype=np.float32).reshape(1, -1))
+    ids, scores, cen, lo, hi = voxel_map.query_instances(text, int(top_k))[:5]
+    ids, scores, cen, lo, hi = ids[0], scores[0], cen[0], lo[0], hi[0]
+    keep = ids >= 0
+    feats = voxel_map.instances()["features"][ids[keep]]
+    rel = relevancy(feats, text, negative_features)[:, 0]
+    return [
+        InstanceHit(int(i), float(s), c.copy(), a.copy(), b.copy(), float(r))
+        for i, s, c, a, b, r in zip(ids[keep], scores[keep], cen[keep], lo[keep], hi[keep], rel, strict=True)
+    ]
+
+
+def _semantic_observation_640(rng: np.random.Generator, dim: int = 512) -> tuple[dict[str, np.ndarray], Any]:
+    """The 640x480 frame of :func:`_frame_640` with its 50 masks (3 nested scales) as a perception result."""
+    from o2vmap.perception.masks import MaskSet
+    from o2vmap.semantic.integrate import SemanticObservation
+
+    frame = _frame_640(rng, dim=dim)
+    labels = frame["label_maps"]
+    masks = np.stack([(labels == j).any(axis=0) for j in range(len(frame["mask_confidence"]))])
+    scores = np.repeat(np.float32([3.0, 2.0, 1.0]), [30, 15, 5])  # fine masks first per pixel, as the label maps
+    observation = SemanticObservation(
+        MaskSet.from_masks(masks, scores), frame["mask_features"], frame["mask_confidence"]
+    )
+    return frame, observation
+
+
+def semantic_frame_case(rng: np.random.Generator) -> Case:
+    """One semantic 640x480 frame (50 masks, D=512): one core call against the two-step path it replaced."""
+    from o2vmap import _core
+    from o2vmap.semantic.integrate import integrate_observation
+
+    frame, observation = _semantic_observation_640(rng)
+    cfg = {"voxel_size": 0.16, "max_depth": 1, "feature_dim": 512, "num_scales": 3}
+    state: dict[str, Any] = {}
+
+    def run(integrate: Callable[..., Any], key: str) -> Any:
+        m = _core.VoxelMap(**cfg)
+        out = integrate(m, frame["depth"], frame["K"], frame["T_wc"], observation, 0, point_stride=2)
+        state[key] = m
+        return out
+
+    def check(a: Any, b: Any) -> None:
+        (stats, ids), (old_stats, old_ids) = a, b
+        np.testing.assert_array_equal(ids, old_ids)
+        for key, value in old_stats.items():
+            if stats[key] != value:
+                raise AssertionError(f"semantic_frame: {key} is {stats[key]}, before {value}")
+        new, old = state["new"], state["old"]
+        np.testing.assert_array_equal(new.leaf_ids(), old.leaf_ids())
+        _, feats, obs = new.fused_features()
+        _, old_feats, old_obs = old.fused_features()
+        np.testing.assert_array_equal(obs, old_obs)
+        np.testing.assert_array_equal(feats, old_feats)
+        table, old_table = new.instances(), old.instances()
+        for key, value in old_table.items():
+            np.testing.assert_allclose(table[key], value, rtol=1e-6, atol=1e-5, err_msg=key)
+
+    def extra(ms: float, out: Any) -> dict[str, float]:
+        return {"instances": int(out[0]["instances_observed"]), "masks": len(observation.masks)}
+
+    return Case(
+        "semantic_frame",
+        lambda: run(integrate_observation, "new"),
+        lambda: run(integrate_observation_two_step, "old"),
+        check,
+        extra,
+    )
+
+
+def query_instances_case(rng: np.random.Generator, n_instances: int = 2000, dim: int = 512) -> Case:
+    """Top-5 instances of one text query with relevancy over ``n_instances`` instances: one core call vs before."""
+    from o2vmap import _core
+    from o2vmap.semantic.queries import query_instances
+
+    m = _core.VoxelMap(feature_dim=dim, instance_min_points=1, instance_alpha=1e6)
+    feats = rng.normal(size=(n_instances, dim)).astype(np.float32)
+    centroids = rng.uniform(-10, 10, size=(n_instances, 3)).astype(np.float32)
+    counts = np.full(n_instances, 100, np.int64)
+    m.observe_instance_boxes(
+        feats, np.ones(n_instances, np.float32), centroids, centroids - 0.2, centroids + 0.2, counts, 0
+    )
+    text = feats[7] + rng.normal(scale=0.3, size=dim).astype(np.float32)
+    negatives = rng.normal(size=(4, dim)).astype(np.float32)
+
+    def check(a: Any, b: Any) -> None:
+        assert [h.id for h in a] == [h.id for h in b], "query_instances: different hits"
+        np.testing.assert_allclose([h.score for h in a], [h.score for h in b], atol=1e-6)
+        np.testing.assert_allclose([h.relevancy for h in a], [h.relevancy for h in b], atol=1e-5)
+
+    return Case(
+        "query_instances",
+        lambda: query_instances(m, text, negatives, 5),
+        lambda: query_instances_before(m, text, negatives, 5),
+        check,
+        lambda ms, out: {"instances": n_instances},
+    )
+
+
+def memory_report(rng: np.random.Generator, dim: int = 512, frames: int = 4) -> dict[str, float]:
+    """Bytes per observed leaf at feature dimension ``dim`` in f16 and f32, after ``frames`` semantic frames."""
+    from o2vmap import _core
+    from o2vmap.semantic.integrate import integrate_observation
+
+    frame, observation = _semantic_observation_640(rng, dim=dim)
+    out: dict[str, float] = {"feature_dim": dim}
+    for precision in ("f16", "f32"):
+        m = _core.VoxelMap(feature_dim=dim, feature_precision=precision)
+        for i in range(frames):
+            pose = frame["T_wc"].copy()
+            pose[0, 3] += 0.1 * i  # a slowly moving camera: new and revisited voxels
+            integrate_observation(m, frame["depth"], frame["K"], pose, observation, i)
+        mem = m.memory_bytes()
+        leaves = max(int(mem["observed_leaves"]), 1)
+        out[f"bytes_per_observed_leaf_{precision}"] = round(mem["total"] / leaves, 1)
+        out[f"feature_bytes_per_observed_leaf_{precision}"] = round(mem["feature_bytes"] / leaves, 1)
+        out[f"observed_leaves_{precision}"] = leaves
+    return out
+
+
 CASES: dict[str, Callable[[np.random.Generator], Case]] = {
     "integrate_frame": integrate_frame_case,
     "raycast": raycast_case,
     "corner_lookup": corner_lookup_case,
     "relevance": relevance_case,
+    "semantic_frame": semantic_frame_case,
+    "query_instances": query_instances_case,
 }
+
+#: Untimed reports (name -> function of the generator returning figures).
+REPORTS: dict[str, Callable[[np.random.Generator], dict[str, float]]] = {"memory": memory_report}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``o2vmap bench core``."""
     parser.add_argument("--json", action="store_true", help="print only the JSON result")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per implementation (median is reported)")
-    parser.add_argument("--only", default="", help="comma-separated subset of cases: " + ", ".join(CASES))
+    parser.add_argument("--only", default="", help="comma-separated subset of cases: " + ", ".join([*CASES, *REPORTS]))
     parser.add_argument("--seed", type=int, default=0, help="random seed of the generated data")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print JSON ``{op: {rust_ms, reference_ms, ratio, ...}}``; 1 if a bar is missed."""
-    names = [n for n in (args.only.split(",") if args.only else CASES) if n]
-    unknown = [n for n in names if n not in CASES]
+    names = [n for n in (args.only.split(",") if args.only else [*CASES, *REPORTS]) if n]
+    unknown = [n for n in names if n not in CASES and n not in REPORTS]
     if unknown:
-        raise ValueError(f"--only: unknown case(s) {unknown}; expected some of {list(CASES)}")
+        raise ValueError(f"--only: unknown case(s) {unknown}; expected some of {[*CASES, *REPORTS]}")
     if args.repeats < 1:
         raise ValueError(f"--repeats: expected >= 1, got {args.repeats}")
     results: dict[str, dict[str, float]] = {}
     for name in names:
+        if name in REPORTS:
+            results[name] = REPORTS[name](np.random.default_rng(args.seed))
+            if not args.json:
+                print(f"{name}: {results[name]}")
+            continue
         case = CASES[name](np.random.default_rng(args.seed))
         case.check(case.rust(), case.reference())  # equality before any timing (also warms up)
         rust_ms, out = _median_ms(case.rust, args.repeats)
@@ -239,7 +435,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"{name}: rust {rust_ms:.1f} ms, reference {ref_ms:.1f} ms, ratio {ref_ms / rust_ms:.1f}x")
     print(json.dumps(results, indent=None if args.json else 2))
-    missed = [n for n in results if results[n]["ratio"] < BARS.get(n, 0.0)]
+    missed = [n for n in results if n in CASES and results[n]["ratio"] < BARS.get(n, 0.0)]
     if missed and not args.json:
         print(f"below the bar: {missed}")
     return 0

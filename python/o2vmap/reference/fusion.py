@@ -67,6 +67,49 @@ def backproject(
     return pts, pixel.astype(np.int64), counts
 
 
+def mask_points(
+    masks: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    T_wc: np.ndarray,
+    stride: int,
+    voxel_size: float,
+    depth_min: float,
+    depth_max: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The instance points of ``VoxelMap.integrate_semantic_frame``, bit for bit, in CSR form.
+
+    Each mask's pixels on the ``stride`` grid (row-major) whose depth the voxel integration keeps (the pixels of
+    :func:`backproject` whose point lies in the grid range), with the points of :func:`backproject` (the core's f32
+    arithmetic).
+
+    Args:
+        masks: bool ``(M, H, W)``.
+        depth: ``(H, W)`` float32 depth in meters.
+        K: ``(3, 3)`` intrinsics.
+        T_wc: ``(4, 4)`` camera-to-world.
+        stride: Pixel step, >= 1.
+        voxel_size: Base voxel side (for the grid range).
+        depth_min: Nearest depth kept.
+        depth_max: Farthest depth kept.
+
+    Returns:
+        ``(offsets (M + 1,) int64, points (N, 3) float32)``.
+    """
+    pts, pixel, _ = backproject(depth, K, T_wc, depth_min, depth_max)
+    in_grid = np.abs(np.floor(pts / np.float32(voxel_size))).max(axis=1, initial=0) < MAX_GRID_COORD
+    row_of_pixel = np.full(depth.size, -1, np.int64)
+    row_of_pixel[pixel[in_grid]] = np.flatnonzero(in_grid)
+    on_grid = np.zeros(depth.shape, bool)
+    on_grid[::stride, ::stride] = True
+    owner, v, u = np.nonzero(np.asarray(masks, bool) & on_grid[None])
+    rows = row_of_pixel[v * depth.shape[1] + u]
+    keep = rows >= 0
+    offsets = np.zeros(masks.shape[0] + 1, np.int64)
+    np.cumsum(np.bincount(owner[keep], minlength=masks.shape[0]), out=offsets[1:])
+    return offsets, np.ascontiguousarray(pts[rows[keep]])
+
+
 def unit_rows(x: np.ndarray) -> np.ndarray:
     """Rows of ``x`` scaled to unit length (float32)."""
     x = x.astype(np.float32)
