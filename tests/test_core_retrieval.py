@@ -57,6 +57,32 @@ def _assert_same_table(vm: VoxelMap, ref: RetrievalReference) -> None:
     assert inst["point_counts"].dtype == np.int64
 
 
+def test_large_maps_merge_like_the_reference() -> None:
+    """Maps of 64+ instances search merge partners through the centroid BVH: the same decisions as the numpy
+    reference, which scores every instance."""
+    rng = np.random.default_rng(21)
+    vm = VoxelMap(feature_dim=D, instance_min_points=20)
+    ref = RetrievalReference(D, alpha=3.0, distance_eps=0.1, min_points=20)
+    feats, centers, sizes = _scene(rng, objects=150)
+    centers *= 4.0  # a 24 m room: many instances, few of them near each other
+    merged = 0
+    for frame in range(10):
+        f, conf, offsets, pts = _frame(rng, (feats, centers, sizes), 20)
+        ids, m = vm.observe_instances(f, conf, offsets, pts, frame)
+        rids, rm = ref.observe_points(f, conf, offsets, pts, frame)
+        np.testing.assert_array_equal(ids, rids)
+        np.testing.assert_array_equal(m, rm)
+        merged += int(m.sum())
+    assert vm.num_instances > 100 and merged > 100
+    _assert_same_table(vm, ref)
+    # a map loaded from bytes rebuilds the index and keeps merging the same way
+    back = VoxelMap.from_bytes(vm.to_bytes())
+    f, conf, offsets, pts = _frame(rng, (feats, centers, sizes), 20)
+    np.testing.assert_array_equal(
+        back.observe_instances(f, conf, offsets, pts, 10)[0], ref.observe_points(f, conf, offsets, pts, 10)[0]
+    )
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_points_sequence_matches_reference(seed: int) -> None:
     rng = np.random.default_rng(seed)

@@ -204,6 +204,45 @@ pub struct RetrievalMap {
     pub config: RetrievalConfig,
     dim: usize,
     table: InstanceTable,
+    index: CentroidIndex,
+}
+
+/// A candidate can only merge into an instance whose centroid is nearer than `MERGE_RADIUS_SLACK / alpha`: the
+/// cosine of two unit features is at most 1 (plus f32 rounding, below 1e-2 for any D <= 65536), so
+/// `cos / max(dist, eps) <= alpha` beyond that distance.
+const MERGE_RADIUS_SLACK: f32 = 1.01;
+
+/// Below this many instances the merge search scans them all (a BVH query costs more than the scan).
+const INDEX_MIN_INSTANCES: usize = 64;
+
+/// The instance centroids in a BVH (`parry3d::partitioning::Bvh`), one point-sized leaf per instance id, moved when
+/// a merge moves the centroid; it finds the instances near a candidate without scoring all of them.
+#[derive(Clone, Debug, Default)]
+struct CentroidIndex {
+    bvh: parry3d::partitioning::Bvh,
+}
+
+impl CentroidIndex {
+    fn build(centroids: &[Vec3]) -> Self {
+        let mut index = CentroidIndex::default();
+        for (i, &c) in centroids.iter().enumerate() {
+            index.set(i as u32, c);
+        }
+        index
+    }
+
+    /// Insert instance `id` at centroid `c`, or move it there.
+    fn set(&mut self, id: u32, c: Vec3) {
+        self.bvh.insert(parry3d::bounding_volume::Aabb::new(c, c), id);
+    }
+
+    /// Replace `out` by the ids of the instances whose centroid lies in the cube of half-side `radius` around `c`
+    /// (any order).
+    fn near(&self, c: Vec3, radius: f32, out: &mut Vec<u32>) {
+        let query = parry3d::bounding_volume::Aabb::new(c - Vec3::splat(radius), c + Vec3::splat(radius));
+        out.clear();
+        out.extend(self.bvh.intersect_aabb(&query));
+    }
 }
 
 fn check_config(c: &RetrievalConfig) -> Result<()> {
@@ -406,6 +445,7 @@ impl RetrievalMap {
             config,
             dim,
             table: InstanceTable::default(),
+            index: CentroidIndex::default(),
         }
     }
 
@@ -433,7 +473,13 @@ impl RetrievalMap {
                 format!("expected {n} rows in every array and {n} x {dim} feature values"),
             ));
         }
-        Ok(RetrievalMap { config, dim, table })
+        let index = CentroidIndex::build(&table.centroids);
+        Ok(RetrievalMap {
+            config,
+            dim,
+            table,
+            index,
+        })
     }
 
     /// Heap bytes of the instance table (every column at its length).
@@ -652,9 +698,9 @@ impl RetrievalMap {
             let f = &features[j * d..(j + 1) * d];
             let w = b.point_count as f64 * mask_confidence[j] as f64;
             match self.best_match(f, b.centroid) {
-                Some((i, s)) if s > self.config.alpha => {
-                    self.merge(i, f, w, b, frame_index);
-                    out.push(ObservationResult::Merged { id: i as u32, score: s });
+                Some((i, s)) => {
+                    self.merge(i as usize, f, w, b, frame_index);
+                    out.push(ObservationResult::Merged { id: i, score: s });
                 }
                 _ if created >= max_new => out.push(ObservationResult::Refused),
                 _ => {
@@ -666,16 +712,45 @@ impl RetrievalMap {
         out
     }
 
-    /// The instance of highest merge score against unit feature `f` at centroid `c` (ties: lowest id), with its
-    /// score; `None` for an empty map.
-    fn best_match(&self, f: &[f32], c: Vec3) -> Option<(usize, f32)> {
-        self.scores(f, c)
-            .into_iter()
-            .enumerate()
-            .fold(None, |acc: Option<(usize, f32)>, (i, s)| match acc {
-                Some((_, bs)) if bs >= s => acc,
-                _ => Some((i, s)),
-            })
+    /// The instance a candidate with unit feature `f` (`dim` values) at centroid `c` merges into, with its merge
+    /// score: the instance of highest score (ties: lowest id) when that score is `> alpha`, else `None` (the
+    /// candidate opens a new instance). Only instances within `1.01 / alpha` of `c` can score above `alpha`, so
+    /// for maps of 64 instances and more (and `alpha > 0`) only those are scored, found through a BVH of the
+    /// centroids (parry3d); the result is that of scoring all of them ([`RetrievalMap::scores`]).
+    ///
+    /// ```
+    /// let mut r = o2v_core::RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
+    /// r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b], 0).unwrap();
+    /// assert_eq!(r.best_match(&[1.0, 0.0], glam::Vec3::new(0.05, 0.0, 0.0)), Some((0, 10.0)));
+    /// assert_eq!(r.best_match(&[1.0, 0.0], glam::Vec3::new(2.0, 0.0, 0.0)), None); // score 0.5 < alpha = 3
+    /// ```
+    pub fn best_match(&self, f: &[f32], c: Vec3) -> Option<(u32, f32)> {
+        let alpha = self.config.alpha;
+        let best = if alpha > 0.0 && self.len() >= INDEX_MIN_INSTANCES {
+            let mut near = Vec::new();
+            self.index.near(c, MERGE_RADIUS_SLACK / alpha, &mut near);
+            let (d, eps) = (self.dim, self.config.distance_eps);
+            let t = &self.table;
+            near.into_iter()
+                .map(|i| {
+                    let row = &t.features[i as usize * d..(i as usize + 1) * d];
+                    (i, dot(row, f) / t.centroids[i as usize].distance(c).max(eps))
+                })
+                .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
+                    Some((bi, bs)) if bs > s || (bs == s && bi < i) => acc,
+                    _ => Some((i, s)),
+                })
+        } else {
+            self.scores(f, c)
+                .into_iter()
+                .enumerate()
+                .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
+                    Some((_, bs)) if bs >= s => acc,
+                    _ => Some((i as u32, s)),
+                })
+        };
+        best.filter(|&(_, s)| s > alpha)
     }
 
     /// Observe one frame's candidates from their 3D points, as CSR: candidate `j` owns
@@ -743,6 +818,7 @@ impl RetrievalMap {
         t.first_frame.push(frame);
         t.last_frame.push(frame);
         t.observations.push(1);
+        self.index.set(id, b.centroid);
         id
     }
 
@@ -762,6 +838,7 @@ impl RetrievalMap {
         let nj = b.point_count as f64;
         let ci = t.centroids[i].as_dvec3();
         t.centroids[i] = ((ci * ni + b.centroid.as_dvec3() * nj) / (ni + nj)).as_vec3();
+        self.index.set(i as u32, t.centroids[i]);
         t.extent_min[i] = t.extent_min[i].min(b.extent_min);
         t.extent_max[i] = t.extent_max[i].max(b.extent_max);
         t.point_counts[i] += b.point_count;

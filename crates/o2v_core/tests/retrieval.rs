@@ -545,3 +545,65 @@ fn save_load_round_trips_instances_bit_for_bit() {
     let err = RetrievalMap::decode(&mut o2v_core::persist::Decoder::new(&bad), &map.config).unwrap_err();
     assert!(matches!(err, O2vError::Format(_)), "{err}");
 }
+
+/// The merge decision of scoring every instance (the rule as written): best score, ties lowest id, above alpha.
+fn scan_best(r: &RetrievalMap, f: &[f32], c: Vec3) -> Option<(u32, f32)> {
+    r.scores(f, c)
+        .into_iter()
+        .enumerate()
+        .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
+            Some((_, bs)) if bs >= s => acc,
+            _ => Some((i as u32, s)),
+        })
+        .filter(|&(_, s)| s > r.config.alpha)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+
+    /// The BVH-accelerated merge search (maps of 64+ instances) chooses what scoring every instance chooses, through
+    /// a sequence of frames whose merges move centroids (the BVH leaves move with them).
+    #[test]
+    fn indexed_merge_search_equals_the_full_scan(
+        seed in 0u64..10_000,
+        alpha in prop_oneof![Just(3.0f32), 2.0f32..20.0],
+        eps in 0.01f32..0.5,
+    ) {
+        let u = |i: u64, k: u64| o2v_core::raycast::uniform01(seed, i, k);
+        let dim = 6;
+        let mut r = RetrievalMap::new(config(alpha, eps, 1), dim);
+        let mut step = 0u64;
+        for frame in 0..6u32 {
+            let m = 60;
+            let mut feats = Vec::new();
+            let mut boxes = Vec::new();
+            for _ in 0..m {
+                step += 1;
+                // a few feature families so that merges happen, positions in a 3 m cube
+                let family = (u(step, 0) * 4.0) as usize;
+                for d in 0..dim {
+                    feats.push(if d == family { 1.0 } else { 0.0 } + 0.3 * (u(step, 1 + d as u64) - 0.5));
+                }
+                let c = Vec3::new(u(step, 10), u(step, 11), u(step, 12)) * 3.0;
+                boxes.push(boxed(c, 10));
+            }
+            // the decision of every candidate against the map as it is, before this frame changes it
+            let unit: Vec<f32> = feats
+                .chunks(dim)
+                .flat_map(|row| {
+                    let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+                    row.iter().map(move |x| x / n).collect::<Vec<_>>()
+                })
+                .collect();
+            for (j, b) in boxes.iter().enumerate() {
+                let f = &unit[j * dim..(j + 1) * dim];
+                prop_assert_eq!(r.best_match(f, b.centroid), scan_best(&r, f, b.centroid));
+            }
+            let before = r.len();
+            let out = r.observe_instance_boxes(&feats, &vec![1.0; m], &boxes, frame).unwrap();
+            prop_assert!(out.iter().all(|o| o.id().is_some()));
+            prop_assert!(r.len() >= before);
+        }
+        prop_assert!(r.len() >= 64, "the indexed path was exercised ({} instances)", r.len());
+    }
+}
