@@ -72,28 +72,70 @@ ROWS: list[tuple[str, Callable[[VoxelMap], Any], type[Exception], str]] = [
     ("observe_instances frame_index=-1", lambda m: m.observe_instances(*_instances(), -1), ValueError, "frame_index"),
     ("observe_instance_boxes frame_index=-1", lambda m: m.observe_instance_boxes(*_boxes(), -1), ValueError, "frame"),
     # frame_index: a ValueError naming it, not an OverflowError
-    ("integrate_frame frame_index=-1", lambda m: m.integrate_frame(**{**_frame(), "frame_index": -1}), ValueError, "frame_index"),
-    ("integrate_frame frame_index=2**32", lambda m: m.integrate_frame(**{**_frame(), "frame_index": 2**32}), ValueError, "frame_index"),
-    ("integrate_frame frame_index=1.5", lambda m: m.integrate_frame(**{**_frame(), "frame_index": 1.5}), TypeError, "frame_index"),
+    (
+        "integrate_frame frame_index=-1",
+        lambda m: m.integrate_frame(**{**_frame(), "frame_index": -1}),
+        ValueError,
+        "frame_index",
+    ),
+    (
+        "integrate_frame frame_index=2**32",
+        lambda m: m.integrate_frame(**{**_frame(), "frame_index": 2**32}),
+        ValueError,
+        "frame_index",
+    ),
+    (
+        "integrate_frame frame_index=1.5",
+        lambda m: m.integrate_frame(**{**_frame(), "frame_index": 1.5}),
+        TypeError,
+        "frame_index",
+    ),
     (
         "integrate_points frame_index=-1",
-        lambda m: m.integrate_points(np.zeros((1, 3), F32), np.zeros((1, 1), np.int32), np.ones((1, D), F32), np.ones(1, F32), -1),
+        lambda m: m.integrate_points(
+            np.zeros((1, 3), F32), np.zeros((1, 1), np.int32), np.ones((1, D), F32), np.ones(1, F32), -1
+        ),
         ValueError,
         "frame_index",
     ),
     # unsigned parameters: negative values are a ValueError naming the argument
-    ("sample_rays n_stratified=-1", lambda m: m.sample_rays(**{**_rays(), "n_stratified": -1}), ValueError, "n_stratified"),
+    (
+        "sample_rays n_stratified=-1",
+        lambda m: m.sample_rays(**{**_rays(), "n_stratified": -1}),
+        ValueError,
+        "n_stratified",
+    ),
     ("sample_rays n_surface=-1", lambda m: m.sample_rays(**{**_rays(), "n_surface": -1}), ValueError, "n_surface"),
     ("sample_rays seed=-1", lambda m: m.sample_rays(**_rays(), seed=-1), ValueError, "seed"),
     ("sample_rays seed=2**64", lambda m: m.sample_rays(**_rays(), seed=2**64), ValueError, "seed"),
     ("sample_rays seed=2**200", lambda m: m.sample_rays(**_rays(), seed=2**200), ValueError, "seed"),
-    ("sample_rays n_stratified=2.5", lambda m: m.sample_rays(**{**_rays(), "n_stratified": 2.5}), TypeError, "n_stratified"),
+    (
+        "sample_rays n_stratified=2.5",
+        lambda m: m.sample_rays(**{**_rays(), "n_stratified": 2.5}),
+        TypeError,
+        "n_stratified",
+    ),
     ("query_instances top_k=-1", lambda m: m.query_instances(np.ones((1, D), F32), -1), ValueError, "top_k"),
     ("query_instances top_k='3'", lambda m: m.query_instances(np.ones((1, D), F32), "3"), TypeError, "top_k"),
-    ("query_instances no negatives", lambda m: m.query_instances(np.ones((1, D), F32), 3, np.ones((0, D), F32)), ValueError, "negative_features"),
+    (
+        "query_instances no negatives",
+        lambda m: m.query_instances(np.ones((1, D), F32), 3, np.ones((0, D), F32)),
+        ValueError,
+        "negative_features",
+    ),
     ("set_budget max_leaves=-1", lambda m: m.set_budget(max_leaves=-1), ValueError, "max_leaves"),
-    ("allocate_points origin NaN", lambda m: m.allocate_points(np.zeros((1, 3), F32), np.full(3, np.nan, F32)), ValueError, "origin"),
-    ("allocate_points origin (2,)", lambda m: m.allocate_points(np.zeros((1, 3), F32), np.zeros(2, F32)), ValueError, "origin"),
+    (
+        "allocate_points origin NaN",
+        lambda m: m.allocate_points(np.zeros((1, 3), F32), np.full(3, np.nan, F32)),
+        ValueError,
+        "origin",
+    ),
+    (
+        "allocate_points origin (2,)",
+        lambda m: m.allocate_points(np.zeros((1, 3), F32), np.zeros(2, F32)),
+        ValueError,
+        "origin",
+    ),
 ]
 
 CONSTRUCTOR_ROWS: list[tuple[dict[str, Any], type[Exception], str]] = [
@@ -112,7 +154,12 @@ CONSTRUCTOR_ROWS: list[tuple[dict[str, Any], type[Exception], str]] = [
 
 MODULE_ROWS: list[tuple[str, Callable[[], Any], type[Exception], str]] = [
     ("set_num_threads(-1)", lambda: _core.set_num_threads(-1), ValueError, "n"),
-    ("hash_grid_corners table_size=-1", lambda: _core.hash_grid_corners(np.zeros((1, 3), F32), [0.1], -1), ValueError, "table_size"),
+    (
+        "hash_grid_corners table_size=-1",
+        lambda: _core.hash_grid_corners(np.zeros((1, 3), F32), [0.1], -1),
+        ValueError,
+        "table_size",
+    ),
     (
         "scatter_weighted_rows num_rows=-1",
         lambda: _core.scatter_weighted_rows(

@@ -129,9 +129,12 @@ class VoxelMap:
         (no room for one more base voxel or one more queue block).
         """
     def memory_bytes(self) -> dict[str, int]:
-        """Heap bytes of the map's parts: ``octree`` (approximate: arrays and hash indexes at capacity), ``queues``
-        (feature rows, weights, frames, slot table), ``instances``, ``total``; plus ``feature_bytes`` (the budget's
-        measure) and ``observed_leaves`` (leaves with at least one queue)."""
+        """Heap bytes of the map's parts, with the budget's measure.
+
+        Keys: ``octree`` (approximate: arrays and hash indexes at capacity), ``queues`` (feature rows, weights,
+        frames, slot table), ``instances``, ``total``; plus ``feature_bytes`` (the budget's measure) and
+        ``observed_leaves`` (leaves with at least one queue).
+        """
     @property
     def voxel_size(self) -> float: ...
     @property
@@ -328,7 +331,12 @@ class VoxelMap:
         points (under a budget, instances are observed first). Everything is checked before the map changes.
 
         Args:
-            depth, K, T_wc, label_maps, mask_features, mask_confidence: As :meth:`integrate_frame`.
+            depth: ``(H, W)`` float32 depth in meters (as :meth:`integrate_frame`).
+            K: ``(3, 3)`` float32 intrinsics.
+            T_wc: ``(4, 4)`` float32 rigid camera-to-world transform.
+            label_maps: ``(S, H, W)`` int32 mask ids per scale, -1 = none.
+            mask_features: ``(M, D)`` float32 finite non-zero mask features.
+            mask_confidence: ``(M,)`` float32 finite confidences >= 0.
             mask_pixel_offsets: ``(M + 1,)`` int64 CSR offsets, non-decreasing from 0 to P.
             mask_pixels: ``(P,)`` int64 flat pixel indices in ``[0, H * W)``.
             point_stride: Pixel step of the instance points, >= 1.

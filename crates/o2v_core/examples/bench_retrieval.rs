@@ -80,7 +80,13 @@ fn main() {
     for instances in [16usize, 64, 256, 1024, 4096, 16384] {
         // instances on a grid 0.5 m apart (none merge at alpha = 3 / m), random features
         let side = (instances as f32).cbrt().ceil() as usize;
-        let mut r = RetrievalMap::new(RetrievalConfig { min_points: 1, ..Default::default() }, DIM);
+        let mut r = RetrievalMap::new(
+            RetrievalConfig {
+                min_points: 1,
+                ..Default::default()
+            },
+            DIM,
+        );
         let mut centers = Vec::new();
         let mut feats = Vec::new();
         for i in 0..instances {
@@ -89,7 +95,8 @@ fn main() {
             feats.extend(rng.unit(DIM));
         }
         let boxes: Vec<CandidateBox> = centers.iter().map(|&c| boxed(c)).collect();
-        r.observe_instance_boxes(&feats, &vec![1.0; instances], &boxes, 0).unwrap();
+        r.observe_instance_boxes(&feats, &vec![1.0; instances], &boxes, 0)
+            .unwrap();
         assert_eq!(r.len(), instances);
         // candidates: near an instance with a similar feature (merge), or with another feature (new)
         let mut cands: Vec<(Vec<f32>, Vec3)> = Vec::new();
@@ -100,7 +107,11 @@ fn main() {
                 rng.unit(DIM)
             } else {
                 let noise = rng.unit(DIM);
-                let mixed: Vec<f32> = feats[i * DIM..(i + 1) * DIM].iter().zip(&noise).map(|(a, b)| a + 0.3 * b).collect();
+                let mixed: Vec<f32> = feats[i * DIM..(i + 1) * DIM]
+                    .iter()
+                    .zip(&noise)
+                    .map(|(a, b)| a + 0.3 * b)
+                    .collect();
                 let n = mixed.iter().map(|x| x * x).sum::<f32>().sqrt();
                 mixed.into_iter().map(|x| x / n).collect()
             };
@@ -112,11 +123,16 @@ fn main() {
             assert_eq!(a, b, "the BVH search and the full scan disagree");
             merges += a.is_some() as usize;
         }
-        let (scan_ns, _) = median_ns(repeats, || cands.iter().filter(|(f, c)| scan(&r, f, *c).is_some()).count());
-        let (serial_ns, serial_merges) =
-            median_ns(repeats, || cands.iter().filter(|(f, c)| scan_serial(&r, f, *c).is_some()).count());
+        let (scan_ns, _) = median_ns(repeats, || {
+            cands.iter().filter(|(f, c)| scan(&r, f, *c).is_some()).count()
+        });
+        let (serial_ns, serial_merges) = median_ns(repeats, || {
+            cands.iter().filter(|(f, c)| scan_serial(&r, f, *c).is_some()).count()
+        });
         assert_eq!(serial_merges, merges);
-        let (bvh_ns, _) = median_ns(repeats, || cands.iter().filter(|(f, c)| r.best_match(f, *c).is_some()).count());
+        let (bvh_ns, _) = median_ns(repeats, || {
+            cands.iter().filter(|(f, c)| r.best_match(f, *c).is_some()).count()
+        });
         let us = |ns: f64| ns / CANDIDATES as f64 / 1e3;
         println!(
             "{{\"instances\": {instances}, \"candidates\": {CANDIDATES}, \"merges\": {merges}, \

@@ -98,6 +98,13 @@ impl Default for MapConfig {
 
 impl MapConfig {
     /// Check every field; the error names the field and the expected range.
+    ///
+    /// ```
+    /// use o2v_core::MapConfig;
+    /// assert!(MapConfig::default().validate().is_ok());
+    /// let bad = MapConfig { queue_capacity: 0, ..Default::default() };
+    /// assert!(bad.validate().unwrap_err().to_string().contains("queue_capacity"));
+    /// ```
     pub fn validate(&self) -> Result<()> {
         if !(self.voxel_size.is_finite() && self.voxel_size > 1e-3 && self.voxel_size <= 100.0) {
             return Err(O2vError::invalid(

@@ -256,6 +256,13 @@ impl RigidPose {
     }
 
     /// `R p + t` (plain f32, left to right).
+    ///
+    /// ```
+    /// use o2v_core::fusion::RigidPose;
+    /// let t = [0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]; // 90 deg about z, +1 x
+    /// let p = RigidPose::from_matrix(&t).unwrap().apply(glam::Vec3::X);
+    /// assert_eq!(p, glam::Vec3::new(1.0, 1.0, 0.0));
+    /// ```
     #[inline]
     pub fn apply(&self, p: Vec3) -> Vec3 {
         let (r, t) = (&self.rotation, &self.translation);
@@ -645,11 +652,7 @@ impl VoxelMap {
 
     /// Validate a frame and its masks (see [`VoxelMap::integrate_frame`]); returns its back-projection and the unit
     /// mask features.
-    fn check_frame<'a>(
-        &self,
-        frame: &DepthFrame<'a>,
-        masks: &MaskObservations,
-    ) -> Result<(Projection<'a>, Vec<f32>)> {
+    fn check_frame<'a>(&self, frame: &DepthFrame<'a>, masks: &MaskObservations) -> Result<(Projection<'a>, Vec<f32>)> {
         let (w, h) = (frame.width, frame.height);
         if frame.depth.len() != w * h {
             return Err(O2vError::invalid(
@@ -758,16 +761,14 @@ impl VoxelMap {
                 crate::retrieval::candidate_box_min(points, min_points)
             })
             .collect();
-        let instance_features = self.instances.check_candidates(masks.features, masks.confidence, &boxes)?;
+        let instance_features = self
+            .instances
+            .check_candidates(masks.features, masks.confidence, &boxes)?;
         // everything is checked: from here on the map changes
         let room = self.instance_room();
-        let instances = self.instances.observe_checked(
-            &instance_features,
-            masks.confidence,
-            &boxes,
-            frame_index,
-            room,
-        );
+        let instances = self
+            .instances
+            .observe_checked(&instance_features, masks.confidence, &boxes, frame_index, room);
         let stats = self.integrate_projection(&projection, masks, &unit, frame_index);
         Ok(SemanticFrameResult { stats, instances })
     }
@@ -975,7 +976,10 @@ impl VoxelMap {
             run_group.push(g);
         }
         // base ids of the groups: existing voxels, then the new ones the budget admits, in first-point order
-        let mut ids: Vec<u32> = keys.iter().map(|&k| self.octree.base_id(k).unwrap_or(NO_NODE)).collect();
+        let mut ids: Vec<u32> = keys
+            .iter()
+            .map(|&k| self.octree.base_id(k).unwrap_or(NO_NODE))
+            .collect();
         let fresh: Vec<usize> = (0..keys.len()).filter(|&g| ids[g] == NO_NODE).collect();
         let fresh_keys: Vec<IVec3> = fresh.iter().map(|&g| keys[g]).collect();
         let admit = self.admit_new_voxels(&fresh_keys, camera);

@@ -27,6 +27,11 @@ pub struct VoxelMap {
 
 impl VoxelMap {
     /// An empty map; fails when `config` is out of range.
+    ///
+    /// ```
+    /// assert!(o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).is_ok());
+    /// assert!(o2v_core::VoxelMap::new(o2v_core::MapConfig { voxel_size: -1.0, ..Default::default() }).is_err());
+    /// ```
     pub fn new(config: MapConfig) -> Result<Self> {
         config.validate()?;
         Ok(VoxelMap {
@@ -40,6 +45,15 @@ impl VoxelMap {
 
 impl VoxelMap {
     /// Split leaf `node` into 8 children; the children inherit the parent's feature queues.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 1, ..Default::default() };
+    /// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+    /// map.octree.allocate_points(&[glam::Vec3::splat(0.01)]);
+    /// map.queues.observe(0, 0, &[1.0, 0.0], 2.0, 0).unwrap();
+    /// let kids = map.split_node(0).unwrap();
+    /// assert_eq!(map.queues.entries(kids[3], 0).weights, vec![2.0]); // the children inherit the queue
+    /// ```
     pub fn split_node(&mut self, node: u32) -> Result<[u32; 8]> {
         let children = self.octree.split(node)?;
         self.queues.inherit(node, &children);

@@ -44,6 +44,14 @@ pub struct Node {
 
 impl Node {
     /// Whether this node is a leaf (has no children).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert!(t.nodes()[0].is_leaf());
+    /// t.split(0).unwrap();
+    /// assert!(!t.nodes()[0].is_leaf());
+    /// ```
     #[inline]
     pub fn is_leaf(&self) -> bool {
         self.first_child == NO_NODE
@@ -76,6 +84,13 @@ impl ChildLocator {
     /// The index (0..8, bit 0 -> x, bit 1 -> y, bit 2 -> z) of the child that holds `point`; points outside the node
     /// are clamped into it. A coordinate `q = point / child_size` is in the high child when `floor(q) >= middle`,
     /// i.e. `q >= middle` (`middle` is an integer), so no float-to-integer conversion is needed.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!(t.child_locator(0).index(glam::Vec3::new(0.9, 0.1, 0.1)), 1); // x high only
+    /// ```
     #[inline]
     pub fn index(&self, point: Vec3) -> u32 {
         let q = point / self.child_size;
@@ -110,6 +125,12 @@ pub struct Octree {
 
 impl Octree {
     /// An empty octree with base voxels of side `voxel_size` (meters) that split at most `max_depth` times.
+    ///
+    /// ```
+    /// assert!(o2v_core::Octree::new(0.16, 1).is_ok());
+    /// assert!(o2v_core::Octree::new(0.0, 1).is_err());
+    /// assert!(o2v_core::Octree::new(0.16, 7).is_err());
+    /// ```
     pub fn new(voxel_size: f32, max_depth: u8) -> Result<Self> {
         if !(voxel_size.is_finite() && voxel_size > 1e-3) {
             return Err(O2vError::invalid(
@@ -136,6 +157,14 @@ impl Octree {
     }
 
     /// Rebuild an octree from its parts (used by persistence); checks that the parts are consistent.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// let copy = o2v_core::Octree::from_parts(1.0, 1, t.bases().to_vec(), t.corner_keys().to_vec(), t.nodes().to_vec());
+    /// assert_eq!(copy.unwrap().num_leaves(), 1);
+    /// assert!(o2v_core::Octree::from_parts(1.0, 1, t.bases().to_vec(), vec![], t.nodes().to_vec()).is_err());
+    /// ```
     pub fn from_parts(
         voxel_size: f32,
         max_depth: u8,
@@ -193,66 +222,131 @@ impl Octree {
     }
 
     /// Side of a base voxel in meters.
+    ///
+    /// ```
+    /// assert_eq!(o2v_core::Octree::new(0.16, 1).unwrap().voxel_size(), 0.16);
+    /// ```
     #[inline]
     pub fn voxel_size(&self) -> f32 {
         self.voxel_size
     }
 
     /// Maximum number of splits of a base voxel.
+    ///
+    /// ```
+    /// assert_eq!(o2v_core::Octree::new(0.16, 2).unwrap().max_depth(), 2);
+    /// ```
     #[inline]
     pub fn max_depth(&self) -> u8 {
         self.max_depth
     }
 
     /// Number of allocated base voxels.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5), glam::Vec3::splat(0.6), glam::Vec3::splat(1.5)]);
+    /// assert_eq!(t.num_base_voxels(), 2);
+    /// ```
     #[inline]
     pub fn num_base_voxels(&self) -> usize {
         self.bases.len()
     }
 
     /// Number of corner ids (shared corners counted once).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!(t.num_corners(), 8);
+    /// ```
     #[inline]
     pub fn num_corners(&self) -> usize {
         self.corner_keys.len()
     }
 
     /// Number of semantic nodes ever created (leaves and split ones).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!(t.num_nodes(), 9); // the root keeps its id
+    /// ```
     #[inline]
     pub fn num_nodes(&self) -> usize {
         self.nodes.len()
     }
 
     /// Number of current leaf nodes.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!(t.num_leaves(), 8);
+    /// ```
     #[inline]
     pub fn num_leaves(&self) -> usize {
         self.num_leaves
     }
 
     /// All base voxels, indexed by base voxel id.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::new(2.5, 0.5, -0.5)]);
+    /// assert_eq!(t.bases()[0].key, glam::IVec3::new(2, 0, -1));
+    /// ```
     #[inline]
     pub fn bases(&self) -> &[BaseVoxel] {
         &self.bases
     }
 
     /// All nodes, indexed by node id.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!((t.nodes()[0].depth, t.nodes()[0].parent), (0, o2v_core::NO_NODE));
+    /// ```
     #[inline]
     pub fn nodes(&self) -> &[Node] {
         &self.nodes
     }
 
     /// Lattice keys of all corners, indexed by corner id (world position = key * voxel_size).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!(t.corner_keys()[7], glam::IVec3::ONE);
+    /// ```
     #[inline]
     pub fn corner_keys(&self) -> &[IVec3] {
         &self.corner_keys
     }
 
     /// The base voxel id of `key`, if allocated.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!((t.base_id(glam::IVec3::ZERO), t.base_id(glam::IVec3::ONE)), (Some(0), None));
+    /// ```
     #[inline]
     pub fn base_id(&self, key: IVec3) -> Option<u32> {
         self.base_index.get(&key).copied()
     }
 
     /// The base voxel id that holds `point`, if allocated.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!(t.base_of_point(glam::Vec3::splat(0.9)), Some(0));
+    /// assert_eq!(t.base_of_point(glam::Vec3::splat(1.1)), None);
+    /// ```
     #[inline]
     pub fn base_of_point(&self, point: Vec3) -> Option<u32> {
         voxel_key(point, self.voxel_size).and_then(|k| self.base_id(k))
@@ -260,6 +354,12 @@ impl Octree {
 
     /// Allocate the base voxel `key` (and its root node and missing corners) if it does not exist; returns its id and
     /// whether it was new.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// assert_eq!(t.allocate_key(glam::IVec3::ZERO), (0, true));
+    /// assert_eq!(t.allocate_key(glam::IVec3::ZERO), (0, false));
+    /// ```
     pub fn allocate_key(&mut self, key: IVec3) -> (u32, bool) {
         if let Some(&id) = self.base_index.get(&key) {
             return (id, false);
@@ -290,6 +390,11 @@ impl Octree {
 
     /// Allocate the base voxels that hold `points` (non-finite points are skipped); returns how many were new.
     /// New voxels get ids in the order of their first point.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// assert_eq!(t.allocate_points(&[glam::Vec3::splat(0.5), glam::Vec3::splat(f32::NAN)]), 1);
+    /// ```
     pub fn allocate_points(&mut self, points: &[Vec3]) -> usize {
         let s = self.voxel_size;
         let keys: Vec<Option<IVec3>> = points.par_iter().map(|&p| voxel_key(p, s)).collect();
@@ -297,6 +402,11 @@ impl Octree {
     }
 
     /// Allocate every key of `keys` that is not yet allocated; returns how many were new.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// assert_eq!(t.allocate_keys([glam::IVec3::ZERO, glam::IVec3::X, glam::IVec3::ZERO]), 2);
+    /// ```
     pub fn allocate_keys(&mut self, keys: impl IntoIterator<Item = IVec3>) -> usize {
         let mut added = 0;
         for k in keys {
@@ -309,6 +419,13 @@ impl Octree {
     }
 
     /// The leaf node that holds `point` within base voxel `base` (the point is assumed to lie in it).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// let kids = t.split(0).unwrap();
+    /// assert_eq!(t.leaf_in_base(0, glam::Vec3::splat(0.9)), kids[7]);
+    /// ```
     #[inline]
     pub fn leaf_in_base(&self, base: u32, point: Vec3) -> u32 {
         let mut node = self.bases[base as usize].root;
@@ -320,6 +437,13 @@ impl Octree {
 
     /// The child of the split node `node` that holds `point` (the point is assumed to lie in `node`; points on the
     /// far boundary by rounding are clamped into it). [`Octree::leaf_in_base`] takes this step once per level.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// let kids = t.split(0).unwrap();
+    /// assert_eq!(t.child_containing(0, glam::Vec3::new(0.1, 0.9, 0.1)), kids[2]);
+    /// ```
     #[inline]
     pub fn child_containing(&self, node: u32, point: Vec3) -> u32 {
         let locator = self.child_locator(node);
@@ -327,6 +451,13 @@ impl Octree {
     }
 
     /// The per-node constants of [`Octree::child_containing`] for the split node `node`, to locate many points.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!(t.child_locator(0).child_size, 0.5);
+    /// ```
     #[inline]
     pub fn child_locator(&self, node: u32) -> ChildLocator {
         let n = &self.nodes[node as usize];
@@ -339,18 +470,39 @@ impl Octree {
     }
 
     /// The leaf node that holds `point`, if its base voxel is allocated.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!(t.leaf_of_point(glam::Vec3::splat(0.2)), Some(0));
+    /// assert_eq!(t.leaf_of_point(glam::Vec3::splat(-0.2)), None);
+    /// ```
     #[inline]
     pub fn leaf_of_point(&self, point: Vec3) -> Option<u32> {
         self.base_of_point(point).map(|b| self.leaf_in_base(b, point))
     }
 
     /// Leaf node ids for many points (`None` where not allocated), in parallel.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!(t.leaves_of_points(&[glam::Vec3::splat(0.2), glam::Vec3::splat(3.0)]), vec![Some(0), None]);
+    /// ```
     pub fn leaves_of_points(&self, points: &[Vec3]) -> Vec<Option<u32>> {
         points.par_iter().map(|&p| self.leaf_of_point(p)).collect()
     }
 
     /// Split leaf `node` into 8 children; returns their ids (child `i` at offset [`corner_offset`]`(i)`).
     /// Errors when the node is not a leaf or already at `max_depth`.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert_eq!(t.split(0).unwrap(), [1, 2, 3, 4, 5, 6, 7, 8]);
+    /// assert!(t.split(0).is_err()); // already split
+    /// assert!(t.split(1).is_err()); // at max_depth
+    /// ```
     pub fn split(&mut self, node: u32) -> Result<[u32; 8]> {
         let len = self.nodes.len();
         let n = self.nodes.get(node as usize).cloned().ok_or(O2vError::NotFound {
@@ -385,6 +537,12 @@ impl Octree {
     }
 
     /// Whether `node` may still be split (is a leaf below `max_depth`).
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// assert!(t.can_split(0) && !t.can_split(1));
+    /// ```
     #[inline]
     pub fn can_split(&self, node: u32) -> bool {
         self.nodes
@@ -393,6 +551,13 @@ impl Octree {
     }
 
     /// Ids of all current leaf nodes, ascending.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!(t.leaf_ids(), (1..=8).collect::<Vec<u32>>());
+    /// ```
     pub fn leaf_ids(&self) -> Vec<u32> {
         (0..self.nodes.len() as u32)
             .filter(|&i| self.nodes[i as usize].is_leaf())
@@ -400,12 +565,26 @@ impl Octree {
     }
 
     /// Side length of `node` in meters.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!((t.node_size(0), t.node_size(1)), (1.0, 0.5));
+    /// ```
     #[inline]
     pub fn node_size(&self, node: u32) -> f32 {
         self.voxel_size / (1u32 << self.nodes[node as usize].depth) as f32
     }
 
     /// World-space center of `node`.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+    /// t.split(0).unwrap();
+    /// assert_eq!(t.node_center(1), glam::Vec3::splat(0.25));
+    /// ```
     #[inline]
     pub fn node_center(&self, node: u32) -> Vec3 {
         let n = &self.nodes[node as usize];
@@ -414,12 +593,24 @@ impl Octree {
     }
 
     /// World-space center of base voxel `base`.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::new(-0.5, 0.5, 1.5)]);
+    /// assert_eq!(t.base_center(0), glam::Vec3::new(-0.5, 0.5, 1.5));
+    /// ```
     #[inline]
     pub fn base_center(&self, base: u32) -> Vec3 {
         key_origin(self.bases[base as usize].key, self.voxel_size) + Vec3::splat(0.5 * self.voxel_size)
     }
 
     /// World-space position of corner `corner`.
+    ///
+    /// ```
+    /// let mut t = o2v_core::Octree::new(0.5, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.1)]);
+    /// assert_eq!(t.corner_position(7), glam::Vec3::splat(0.5));
+    /// ```
     #[inline]
     pub fn corner_position(&self, corner: u32) -> Vec3 {
         key_origin(self.corner_keys[corner as usize], self.voxel_size)

@@ -59,18 +59,32 @@ pub struct RayHits {
 
 impl RayHits {
     /// Number of rays.
+    ///
+    /// ```
+    /// let hits = o2v_core::RayHits { offsets: vec![0, 2, 2], ..Default::default() };
+    /// assert_eq!(hits.num_rays(), 2);
+    /// ```
     #[inline]
     pub fn num_rays(&self) -> usize {
         self.offsets.len().saturating_sub(1)
     }
 
     /// Number of hits of all rays together.
+    ///
+    /// ```
+    /// let hits = o2v_core::RayHits { voxel_ids: vec![3, 4], ..Default::default() };
+    /// assert_eq!(hits.len(), 2);
+    /// ```
     #[inline]
     pub fn len(&self) -> usize {
         self.voxel_ids.len()
     }
 
     /// Whether no ray crossed any allocated voxel.
+    ///
+    /// ```
+    /// assert!(o2v_core::RayHits::default().is_empty());
+    /// ```
     #[inline]
     pub fn is_empty(&self) -> bool {
         self.voxel_ids.is_empty()
@@ -688,6 +702,15 @@ impl VoxelMap {
     }
 
     /// [`Octree::sample_rays`] on this map's base grid.
+    ///
+    /// ```
+    /// use o2v_core::raycast::RaySampling;
+    /// let mut map = o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).unwrap();
+    /// map.octree.allocate_points(&[glam::Vec3::new(0.05, 0.05, 0.05)]);
+    /// let cfg = RaySampling { n_stratified: 2, n_surface: 0, jitter: false, ..Default::default() };
+    /// let s = map.sample_rays(&[glam::Vec3::new(0.05, 0.05, -1.0)], &[glam::Vec3::Z], &[2.0], &[0.0], &cfg).unwrap();
+    /// assert_eq!(s.valid, vec![true, true]);
+    /// ```
     pub fn sample_rays(
         &self,
         origins: &[Vec3],

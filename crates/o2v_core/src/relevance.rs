@@ -51,6 +51,12 @@ pub struct FusedFeatures {
 }
 
 /// `1 / (1 + exp(-x))` without overflow.
+///
+/// ```
+/// use o2v_core::relevance::sigmoid;
+/// assert_eq!(sigmoid(0.0), 0.5);
+/// assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0); // no overflow
+/// ```
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {
     if x >= 0.0 {

@@ -76,11 +76,20 @@ pub struct InstanceTable {
 
 impl InstanceTable {
     /// Number of instances.
+    ///
+    /// ```
+    /// let t = o2v_core::InstanceTable::default();
+    /// assert_eq!(t.len(), 0);
+    /// ```
     pub fn len(&self) -> usize {
         self.weights.len()
     }
 
     /// Whether there are no instances.
+    ///
+    /// ```
+    /// assert!(o2v_core::InstanceTable::default().is_empty());
+    /// ```
     pub fn is_empty(&self) -> bool {
         self.weights.is_empty()
     }
@@ -145,6 +154,12 @@ impl ObservationResult {
     }
 
     /// Whether the candidate merged into an existing instance.
+    ///
+    /// ```
+    /// use o2v_core::ObservationResult;
+    /// assert!(ObservationResult::Merged { id: 2, score: 4.0 }.merged());
+    /// assert!(!ObservationResult::Created(2).merged());
+    /// ```
     pub fn merged(&self) -> bool {
         matches!(self, ObservationResult::Merged { .. })
     }
@@ -494,21 +509,38 @@ impl RetrievalMap {
     }
 
     /// Feature dimension D.
+    ///
+    /// ```
+    /// assert_eq!(o2v_core::RetrievalMap::new(Default::default(), 64).dim(), 64);
+    /// ```
     pub fn dim(&self) -> usize {
         self.dim
     }
 
     /// Number of instances (ids are `0..len`).
+    ///
+    /// ```
+    /// assert_eq!(o2v_core::RetrievalMap::new(Default::default(), 4).len(), 0);
+    /// ```
     pub fn len(&self) -> usize {
         self.table.len()
     }
 
     /// Whether no instance exists yet.
+    ///
+    /// ```
+    /// assert!(o2v_core::RetrievalMap::new(Default::default(), 4).is_empty());
+    /// ```
     pub fn is_empty(&self) -> bool {
         self.table.is_empty()
     }
 
     /// All instances as struct-of-arrays.
+    ///
+    /// ```
+    /// let r = o2v_core::RetrievalMap::new(Default::default(), 4);
+    /// assert!(r.table().features.is_empty());
+    /// ```
     pub fn table(&self) -> &InstanceTable {
         &self.table
     }
@@ -545,6 +577,13 @@ impl RetrievalMap {
 
     /// Merge score of every instance against a unit feature `f` (`dim` values) at centroid `c`:
     /// `cos / max(dist, eps)` in 1/m, indexed by instance id.
+    ///
+    /// ```
+    /// let mut r = o2v_core::RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
+    /// r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b], 0).unwrap();
+    /// assert_eq!(r.scores(&[1.0, 0.0], glam::Vec3::new(0.5, 0.0, 0.0)), vec![2.0]); // cos 1 / 0.5 m
+    /// ```
     pub fn scores(&self, f: &[f32], c: Vec3) -> Vec<f32> {
         let eps = self.config.distance_eps;
         let score = |(row, ci): (&[f32], &Vec3)| dot(row, f) / ci.distance(c).max(eps);
@@ -773,7 +812,14 @@ impl RetrievalMap {
         points: &[Vec3],
         frame_index: u32,
     ) -> Result<Vec<ObservationResult>> {
-        self.observe_instances_within(mask_features, mask_confidence, point_offsets, points, frame_index, usize::MAX)
+        self.observe_instances_within(
+            mask_features,
+            mask_confidence,
+            point_offsets,
+            points,
+            frame_index,
+            usize::MAX,
+        )
     }
 
     /// [`RetrievalMap::observe_instances`] creating at most `max_new` instances (see
@@ -882,7 +928,7 @@ impl RetrievalMap {
         let texts = normalised_rows("text_features", text_features, d)?;
         let negatives = match negative_features {
             None => None,
-            Some(n) if n.is_empty() => {
+            Some([]) => {
                 return Err(O2vError::invalid(
                     "negative_features",
                     "expected at least one canonical negative (or none at all)",
@@ -993,8 +1039,14 @@ impl VoxelMap {
         require_finite_points("points", points)?;
         require_in_grid("points", points.iter().copied(), self.octree.voxel_size())?;
         let room = self.instance_room();
-        self.instances
-            .observe_instances_within(mask_features, mask_confidence, point_offsets, points, frame_index, room)
+        self.instances.observe_instances_within(
+            mask_features,
+            mask_confidence,
+            point_offsets,
+            points,
+            frame_index,
+            room,
+        )
     }
 
     /// [`RetrievalMap::observe_instance_boxes`] on this map's instances, within the memory budget; centroids and
@@ -1017,7 +1069,10 @@ impl VoxelMap {
     ) -> Result<Vec<ObservationResult>> {
         let vs = self.octree.voxel_size();
         for (name, pick) in [
-            ("centroids", (|b: &CandidateBox| b.centroid) as fn(&CandidateBox) -> Vec3),
+            (
+                "centroids",
+                (|b: &CandidateBox| b.centroid) as fn(&CandidateBox) -> Vec3,
+            ),
             ("extents_min", |b| b.extent_min),
             ("extents_max", |b| b.extent_max),
         ] {

@@ -338,7 +338,10 @@ fn the_leaf_budget_keeps_the_voxels_nearest_to_the_camera() {
     };
     let s = m.integrate_frame(&f, &masks, 0).unwrap();
     // the far pixels fall in two voxels (x = -0.1 and x = 0.1 m): both refused
-    assert_eq!((s.voxels_allocated, s.budget_refused_voxels, s.budget_refused_points), (1, 2, 2));
+    assert_eq!(
+        (s.voxels_allocated, s.budget_refused_voxels, s.budget_refused_points),
+        (1, 2, 2)
+    );
     assert_eq!(s.pixels_used, 1);
     assert_eq!(m.octree.base_of_point(Vec3::new(0.0, 0.0, 1.5)), Some(0));
     // the map is full: the next frame adds no voxel but still votes into the one it has

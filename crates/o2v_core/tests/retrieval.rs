@@ -436,7 +436,10 @@ fn bad_inputs_name_the_argument() {
         ),
         "points"
     );
-    assert_eq!(arg_name(r.query(&[1.0, 0.0, 0.0], None, 3).unwrap_err()), "text_features");
+    assert_eq!(
+        arg_name(r.query(&[1.0, 0.0, 0.0], None, 3).unwrap_err()),
+        "text_features"
+    );
     assert_eq!(arg_name(r.query(&[0.0; 4], None, 3).unwrap_err()), "text_features");
     assert!(r.is_empty(), "failed calls must not change the map");
     assert!(matches!(r.instance(0), Err(O2vError::NotFound { .. })));

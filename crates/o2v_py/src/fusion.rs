@@ -11,6 +11,13 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+/// `(stats dict, instance_ids (M,) int64, merged (M,) bool)` of `integrate_semantic_frame`.
+type SemanticFrameOutput<'py> = (
+    Bound<'py, PyDict>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<bool>>,
+);
+
 fn stats_dict<'py>(py: Python<'py>, s: &IntegrationStats) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("pixels_total", s.pixels_total)?;
@@ -157,7 +164,7 @@ impl PyVoxelMap {
         mask_pixels: &Bound<'py, PyAny>,
         point_stride: IntArg,
         frame_index: IntArg,
-    ) -> PyResult<(Bound<'py, PyDict>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<bool>>)> {
+    ) -> PyResult<SemanticFrameOutput<'py>> {
         let arrays = FrameArrays::new(self, depth, K, T_wc, label_maps, mask_features, mask_confidence)?;
         let masks_count = arrays.features.shape()[0];
         let offsets_array = array::<i64>(mask_pixel_offsets, "mask_pixel_offsets", &[Dim::Fixed(masks_count + 1)])?;

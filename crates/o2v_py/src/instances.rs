@@ -3,8 +3,8 @@
 
 use crate::args::IntArg;
 use crate::arrays::{Dim, array, as_points, require_finite, slice, to_1d, to_2d, to_3d};
-use crate::fusion::csr_offsets;
 use crate::errors::IntoPyResult;
+use crate::fusion::csr_offsets;
 use crate::map::PyVoxelMap;
 use numpy::{PyArray1, PyArray2, PyArray3};
 use o2v_core::retrieval::{CandidateBox, ObservationResult};
@@ -12,7 +12,8 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-type Assignments<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<bool>>);
+/// `(instance_ids (M,) int64, merged (M,) bool)`.
+pub type Assignments<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<bool>>);
 
 #[allow(clippy::type_complexity)]
 type QueryArrays<'py> = (
@@ -75,7 +76,9 @@ impl PyVoxelMap {
         // finiteness and range of features and points are checked by the core, with the GIL released
         let points = as_points(slice(&points_array, "points")?);
         let out = self
-            .with_write(py, |map| map.observe_instances(features, confidence, &offsets, points, frame))?
+            .with_write(py, |map| {
+                map.observe_instances(features, confidence, &offsets, points, frame)
+            })?
             .py()?;
         Ok(assignments(py, out))
     }
@@ -144,7 +147,9 @@ impl PyVoxelMap {
             });
         }
         let out = self
-            .with_write(py, |map| map.observe_instance_boxes(features, confidence, &boxes, frame))?
+            .with_write(py, |map| {
+                map.observe_instance_boxes(features, confidence, &boxes, frame)
+            })?
             .py()?;
         Ok(assignments(py, out))
     }
@@ -166,7 +171,11 @@ impl PyVoxelMap {
         let text = slice(&text_array, "text_features")?;
         let negatives_array = match negative_features {
             None => None,
-            Some(n) => Some(array::<f32>(n, "negative_features", &[Dim::Any("Nn"), Dim::Fixed(dim)])?),
+            Some(n) => Some(array::<f32>(
+                n,
+                "negative_features",
+                &[Dim::Any("Nn"), Dim::Fixed(dim)],
+            )?),
         };
         let negatives = match &negatives_array {
             None => None,

@@ -145,7 +145,12 @@ impl PyVoxelMap {
     /// Set the memory budget (`None` or 0: unbounded); it is a runtime limit, not saved with the map, so a loaded
     /// map is unbounded until this is called. Shrinking it below what the map holds removes nothing; growth stops.
     #[pyo3(signature = (max_leaves = None, max_feature_bytes = None))]
-    fn set_budget(&self, py: Python<'_>, max_leaves: Option<IntArg>, max_feature_bytes: Option<IntArg>) -> PyResult<()> {
+    fn set_budget(
+        &self,
+        py: Python<'_>,
+        max_leaves: Option<IntArg>,
+        max_feature_bytes: Option<IntArg>,
+    ) -> PyResult<()> {
         let leaves = budget(&max_leaves, "max_leaves")?;
         let bytes = budget(&max_feature_bytes, "max_feature_bytes")?;
         self.with_write(py, |map| {
@@ -243,7 +248,12 @@ impl PyVoxelMap {
     /// Allocate the base voxels holding `points` (N, 3) float32; non-finite points are skipped; within the leaf
     /// budget, nearest to `origin` (3,) first. Returns how many new.
     #[pyo3(signature = (points, origin = None))]
-    fn allocate_points(&self, py: Python<'_>, points: &Bound<'_, PyAny>, origin: Option<&Bound<'_, PyAny>>) -> PyResult<usize> {
+    fn allocate_points(
+        &self,
+        py: Python<'_>,
+        points: &Bound<'_, PyAny>,
+        origin: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<usize> {
         let points_array = array::<f32>(points, "points", &[Dim::Any("N"), Dim::Fixed(3)])?;
         let points = as_points(slice(&points_array, "points")?);
         let camera = match origin {
@@ -255,7 +265,9 @@ impl PyVoxelMap {
                 Some(glam::Vec3::from_slice(values))
             }
         };
-        Ok(self.with_write(py, |map| map.allocate_points(points, camera))?.allocated)
+        Ok(self
+            .with_write(py, |map| map.allocate_points(points, camera))?
+            .allocated)
     }
 
     /// Trilinear corner lookup: `(corner_ids (N,8) int64, weights (N,8) float32, valid (N,) bool)`.

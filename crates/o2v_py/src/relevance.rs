@@ -59,9 +59,7 @@ impl PyVoxelMap {
         )?;
         let text = slice(&text_array, "text_features")?;
         let negatives = slice(&negatives_array, "negative_features")?;
-        let relevance = self
-            .with_read(py, |map| map.leaf_relevance(text, negatives))?
-            .py()?;
+        let relevance = self.with_read(py, |map| map.leaf_relevance(text, negatives))?.py()?;
         let (texts, leaves) = (text.len() / dim.max(1), relevance.leaf_ids.len());
         let best: Vec<i64> = relevance.best_scale.into_iter().map(|x| x as i64).collect();
         let shaped = "a (T, L) buffer matches its shape";
