@@ -851,41 +851,36 @@ impl VoxelMap {
         if self.config.max_feature_bytes.is_none() {
             return votes;
         }
-        // contiguous runs of one (leaf, scale): (start, end, needs a new block, total weight)
-        let mut runs: Vec<(usize, usize, bool, f64)> = Vec::new();
-        let mut start = 0;
-        while start < votes.len() {
-            let (node, scale) = (votes[start].node, votes[start].scale);
-            let mut end = start + 1;
-            while end < votes.len() && votes[end].node == node && votes[end].scale == scale {
-                end += 1;
-            }
-            let fresh = self.queues.block_of(node, scale as usize).is_none();
-            let weight = votes[start..end].iter().map(|v| v.k as f64).sum();
-            runs.push((start, end, fresh, weight));
-            start = end;
-        }
-        let fresh: Vec<usize> = (0..runs.len()).filter(|&r| runs[r].2).collect();
+        // the votes of one (leaf, scale) queue are contiguous
+        let runs: Vec<&[Vote]> = votes.chunk_by(|a, b| (a.node, a.scale) == (b.node, b.scale)).collect();
+        let fresh: Vec<usize> = (0..runs.len())
+            .filter(|&r| {
+                self.queues
+                    .block_of(runs[r][0].node, runs[r][0].scale as usize)
+                    .is_none()
+            })
+            .collect();
         let room = self.feature_bytes_left() / crate::budget::block_bytes(&self.config).max(1);
         if fresh.len() <= room {
             return votes;
         }
-        let mut ranked = fresh.clone();
-        ranked.sort_by(|&a, &b| runs[b].3.total_cmp(&runs[a].3).then(a.cmp(&b)));
+        let weight = |r: usize| runs[r].iter().map(|v| v.k as f64).sum::<f64>();
+        let mut ranked: Vec<(usize, f64)> = fresh.iter().map(|&r| (r, weight(r))).collect();
+        ranked.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let mut refused = vec![false; runs.len()];
-        for &r in &ranked[room..] {
+        for &(r, _) in &ranked[room..] {
             refused[r] = true;
         }
-        let mut out = Vec::with_capacity(votes.len());
-        for (r, &(a, b, _, _)) in runs.iter().enumerate() {
-            if refused[r] {
-                stats.budget_refused_votes += (b - a) as u64;
-                stats.votes -= (b - a) as u64;
+        let mut kept = Vec::with_capacity(votes.len());
+        for (run, refuse) in runs.iter().zip(refused) {
+            if refuse {
+                stats.budget_refused_votes += run.len() as u64;
+                stats.votes -= run.len() as u64;
             } else {
-                out.extend_from_slice(&votes[a..b]);
+                kept.extend_from_slice(run);
             }
         }
-        out
+        kept
     }
 
     /// Count the labels of each leaf in `ranges` (of the grouped label columns `order`), split the leaves whose

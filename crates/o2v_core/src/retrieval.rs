@@ -766,30 +766,44 @@ impl RetrievalMap {
     /// ```
     pub fn best_match(&self, f: &[f32], c: Vec3) -> Option<(u32, f32)> {
         let alpha = self.config.alpha;
-        let best = if alpha > 0.0 && self.len() >= INDEX_MIN_INSTANCES {
-            let mut near = Vec::new();
-            self.index.near(c, MERGE_RADIUS_SLACK / alpha, &mut near);
-            let (d, eps) = (self.dim, self.config.distance_eps);
-            let t = &self.table;
-            near.into_iter()
-                .map(|i| {
-                    let row = &t.features[i as usize * d..(i as usize + 1) * d];
-                    (i, dot(row, f) / t.centroids[i as usize].distance(c).max(eps))
-                })
-                .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
-                    Some((bi, bs)) if bs > s || (bs == s && bi < i) => acc,
-                    _ => Some((i, s)),
-                })
-        } else {
-            self.scores(f, c)
-                .into_iter()
-                .enumerate()
-                .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
-                    Some((_, bs)) if bs >= s => acc,
-                    _ => Some((i as u32, s)),
-                })
+        if !(alpha > 0.0 && self.len() >= INDEX_MIN_INSTANCES) {
+            return self.best_match_by_scan(f, c);
+        }
+        let mut near = Vec::new();
+        self.index.near(c, MERGE_RADIUS_SLACK / alpha, &mut near);
+        let (d, eps, t) = (self.dim, self.config.distance_eps, &self.table);
+        let score = |i: u32| {
+            let row = &t.features[i as usize * d..(i as usize + 1) * d];
+            dot(row, f) / t.centroids[i as usize].distance(c).max(eps)
         };
-        best.filter(|&(_, s)| s > alpha)
+        // highest score, ties: lowest id (the BVH yields ids in any order)
+        near.into_iter()
+            .map(|i| (i, score(i)))
+            .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
+                Some((bi, bs)) if bs > s || (bs == s && bi < i) => acc,
+                _ => Some((i, s)),
+            })
+            .filter(|&(_, s)| s > alpha)
+    }
+
+    /// [`RetrievalMap::best_match`] by scoring every instance ([`RetrievalMap::scores`]): the merge rule as
+    /// written, what `best_match` computes for small maps, and its reference for larger ones.
+    ///
+    /// ```
+    /// let mut r = o2v_core::RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
+    /// r.observe_instance_boxes(&[1.0, 0.0, 1.0, 0.0], &[1.0, 1.0], &[b, b], 0).unwrap(); // the second merges
+    /// assert_eq!(r.best_match_by_scan(&[1.0, 0.0], glam::Vec3::ZERO), Some((0, 10.0)));
+    /// ```
+    pub fn best_match_by_scan(&self, f: &[f32], c: Vec3) -> Option<(u32, f32)> {
+        self.scores(f, c)
+            .into_iter()
+            .enumerate()
+            .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
+                Some((_, bs)) if bs >= s => acc,
+                _ => Some((i as u32, s)),
+            })
+            .filter(|&(_, s)| s > self.config.alpha)
     }
 
     /// Observe one frame's candidates from their 3D points, as CSR: candidate `j` owns

@@ -549,18 +549,6 @@ fn save_load_round_trips_instances_bit_for_bit() {
     assert!(matches!(err, O2vError::Format(_)), "{err}");
 }
 
-/// The merge decision of scoring every instance (the rule as written): best score, ties lowest id, above alpha.
-fn scan_best(r: &RetrievalMap, f: &[f32], c: Vec3) -> Option<(u32, f32)> {
-    r.scores(f, c)
-        .into_iter()
-        .enumerate()
-        .fold(None, |acc: Option<(u32, f32)>, (i, s)| match acc {
-            Some((_, bs)) if bs >= s => acc,
-            _ => Some((i as u32, s)),
-        })
-        .filter(|&(_, s)| s > r.config.alpha)
-}
-
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(32))]
 
@@ -600,7 +588,7 @@ proptest! {
                 .collect();
             for (j, b) in boxes.iter().enumerate() {
                 let f = &unit[j * dim..(j + 1) * dim];
-                prop_assert_eq!(r.best_match(f, b.centroid), scan_best(&r, f, b.centroid));
+                prop_assert_eq!(r.best_match(f, b.centroid), r.best_match_by_scan(f, b.centroid));
             }
             let before = r.len();
             let out = r.observe_instance_boxes(&feats, &vec![1.0; m], &boxes, frame).unwrap();
