@@ -307,3 +307,28 @@ def test_instances_survive_save_and_load() -> None:
     np.testing.assert_array_equal(
         vm.observe_instances(f, conf, offsets, pts, 3)[0], back.observe_instances(f, conf, offsets, pts, 3)[0]
     )
+
+
+def test_query_instances_in_one_call_matches_the_previous_path() -> None:
+    """``semantic.queries.query_instances`` (one core call, relevancy in the core) gives the hits of the path it
+    replaced (core top-k, the whole table copied to numpy, relevancy in numpy)."""
+    from o2vmap.bench.core import query_instances_before
+    from o2vmap.semantic.queries import query_instances
+
+    rng = np.random.default_rng(17)
+    vm = VoxelMap(feature_dim=D)
+    scene = _scene(rng, objects=40)
+    for frame in range(4):
+        vm.observe_instances(*_frame(rng, scene, 20), frame)
+    negatives = rng.normal(size=(4, D)).astype(np.float32)
+    for j in range(5):
+        text = scene[0][j] + rng.normal(0, 0.2, D).astype(np.float32)
+        for k in (1, 3, 100):
+            new, old = query_instances(vm, text, negatives, k), query_instances_before(vm, text, negatives, k)
+            assert [h.id for h in new] == [h.id for h in old] and len(new) == min(k, vm.num_instances)
+            np.testing.assert_allclose([h.score for h in new], [h.score for h in old], atol=1e-6)
+            np.testing.assert_allclose([h.relevancy for h in new], [h.relevancy for h in old], atol=1e-5)
+            for a, b in zip(new, old, strict=True):
+                np.testing.assert_array_equal(a.centroid, b.centroid)
+                np.testing.assert_array_equal(a.extent_min, b.extent_min)
+    assert query_instances(VoxelMap(feature_dim=D), scene[0][0], negatives, 3) == []
