@@ -57,6 +57,32 @@ def _assert_same_table(vm: VoxelMap, ref: RetrievalReference) -> None:
     assert inst["point_counts"].dtype == np.int64
 
 
+def test_large_maps_merge_like_the_reference() -> None:
+    """Maps of 64+ instances search merge partners through the centroid BVH: the same decisions as the numpy
+    reference, which scores every instance."""
+    rng = np.random.default_rng(21)
+    vm = VoxelMap(feature_dim=D, instance_min_points=20)
+    ref = RetrievalReference(D, alpha=3.0, distance_eps=0.1, min_points=20)
+    feats, centers, sizes = _scene(rng, objects=150)
+    centers *= 4.0  # a 24 m room: many instances, few of them near each other
+    merged = 0
+    for frame in range(10):
+        f, conf, offsets, pts = _frame(rng, (feats, centers, sizes), 20)
+        ids, m = vm.observe_instances(f, conf, offsets, pts, frame)
+        rids, rm = ref.observe_points(f, conf, offsets, pts, frame)
+        np.testing.assert_array_equal(ids, rids)
+        np.testing.assert_array_equal(m, rm)
+        merged += int(m.sum())
+    assert vm.num_instances > 100 and merged > 100
+    _assert_same_table(vm, ref)
+    # a map loaded from bytes rebuilds the index and keeps merging the same way
+    back = VoxelMap.from_bytes(vm.to_bytes())
+    f, conf, offsets, pts = _frame(rng, (feats, centers, sizes), 20)
+    np.testing.assert_array_equal(
+        back.observe_instances(f, conf, offsets, pts, 10)[0], ref.observe_points(f, conf, offsets, pts, 10)[0]
+    )
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_points_sequence_matches_reference(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -142,16 +168,22 @@ def test_query_matches_reference_with_ties_and_padding() -> None:
     assert vm.num_instances == 25
     text = rng.normal(size=(4, D)).astype(np.float32)
     text[0] = base[2] * 3.0
+    negatives = rng.normal(size=(3, D)).astype(np.float32) * 2.0  # not unit: the core normalises
     for k in (1, 5, 25, 40):
-        got = vm.query_instances(text, k)
-        want = ref.query(text, k)
-        assert got[0].shape == (4, k) and got[2].shape == (4, k, 3)
-        np.testing.assert_array_equal(got[0], want[0])
-        np.testing.assert_allclose(got[1], want[1], atol=1e-5)
-        for g, w in zip(got[2:], want[2:], strict=True):
-            np.testing.assert_allclose(g, w, atol=1e-6)
-    ids, scores, cen, _, _ = vm.query_instances(text, 40)
+        for neg in (None, negatives):
+            got = vm.query_instances(text, k, neg)
+            want = ref.query(text, k, neg)
+            assert got[0].shape == (4, k) and got[2].shape == (4, k, 3) and got[5].shape == (4, k)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_allclose(got[1], want[1], atol=1e-5)
+            for g, w in zip(got[2:5], want[2:5], strict=True):
+                np.testing.assert_allclose(g, w, atol=1e-6)
+            np.testing.assert_allclose(got[5], want[5], atol=1e-5)  # NaN where padded or without negatives
+            filled = got[5][:, : min(k, 25)]
+            assert np.isnan(filled).all() if neg is None else not np.isnan(filled).any()
+    ids, scores, cen, _, _, rel = vm.query_instances(text, 40, negatives)
     assert (ids[:, 25:] == -1).all() and np.isneginf(scores[:, 25:]).all() and np.isnan(cen[:, 25:]).all()
+    assert np.isnan(rel[:, 25:]).all() and ((rel[:, :25] > 0) & (rel[:, :25] < 1)).all()
     assert np.all(np.diff(scores[:, :25], axis=1) <= 0)
     # the exact copies of base[2] come first, with cosine 1, ascending ids
     expect = np.flatnonzero(pick == 2)
@@ -161,8 +193,9 @@ def test_query_matches_reference_with_ties_and_padding() -> None:
 
 def test_empty_map_query_is_padding() -> None:
     vm = VoxelMap(feature_dim=D)
-    ids, scores, cen, lo, hi = vm.query_instances(np.ones((2, D), np.float32), 3)
+    ids, scores, cen, lo, hi, rel = vm.query_instances(np.ones((2, D), np.float32), 3, np.ones((1, D), np.float32))
     assert (ids == -1).all() and np.isneginf(scores).all() and np.isnan(lo).all() and np.isnan(hi).all()
+    assert np.isnan(cen).all() and np.isnan(rel).all()
     inst = vm.instances()
     assert inst["features"].shape == (0, D) and inst["ids"].shape == (0,)
 
@@ -274,3 +307,28 @@ def test_instances_survive_save_and_load() -> None:
     np.testing.assert_array_equal(
         vm.observe_instances(f, conf, offsets, pts, 3)[0], back.observe_instances(f, conf, offsets, pts, 3)[0]
     )
+
+
+def test_query_instances_in_one_call_matches_the_previous_path() -> None:
+    """``semantic.queries.query_instances`` (one core call, relevancy in the core) gives the hits of the path it
+    replaced (core top-k, the whole table copied to numpy, relevancy in numpy)."""
+    from o2vmap.bench.core import query_instances_before
+    from o2vmap.semantic.queries import query_instances
+
+    rng = np.random.default_rng(17)
+    vm = VoxelMap(feature_dim=D)
+    scene = _scene(rng, objects=40)
+    for frame in range(4):
+        vm.observe_instances(*_frame(rng, scene, 20), frame)
+    negatives = rng.normal(size=(4, D)).astype(np.float32)
+    for j in range(5):
+        text = scene[0][j] + rng.normal(0, 0.2, D).astype(np.float32)
+        for k in (1, 3, 100):
+            new, old = query_instances(vm, text, negatives, k), query_instances_before(vm, text, negatives, k)
+            assert [h.id for h in new] == [h.id for h in old] and len(new) == min(k, vm.num_instances)
+            np.testing.assert_allclose([h.score for h in new], [h.score for h in old], atol=1e-6)
+            np.testing.assert_allclose([h.relevancy for h in new], [h.relevancy for h in old], atol=1e-5)
+            for a, b in zip(new, old, strict=True):
+                np.testing.assert_array_equal(a.centroid, b.centroid)
+                np.testing.assert_array_equal(a.extent_min, b.extent_min)
+    assert query_instances(VoxelMap(feature_dim=D), scene[0][0], negatives, 3) == []

@@ -7,6 +7,7 @@ import re
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from o2vmap.io.run_log import LOG_FILE, frame_line, run_log
@@ -31,6 +32,45 @@ def test_frame_line_format() -> None:
     )
     plain = frame_line(1, 1, {"frame": 0, "seconds": {"field": 0.5, "total": 0.5}}, 2.0)
     assert plain == "frame 0 [1/1] field 0.500s total 0.500s, 2.00 fps (avg 2.00)"
+
+
+def test_frame_line_says_when_the_memory_budget_was_met() -> None:
+    base = {"frame": 3, "seconds": {"total": 0.5}, "leaves": 300, "instances": 2}
+    assert "budget" not in frame_line(4, 9, base, 1.0)
+    assert "budget" not in frame_line(4, 9, {**base, "budget_reached": False, "budget_refused_voxels": 0}, 1.0)
+    full = frame_line(4, 9, {**base, "budget_reached": True}, 1.0)
+    assert full.endswith("budget met (core.max_leaves / max_feature_bytes)")
+    refused = frame_line(
+        4, 9, {**base, "budget_reached": True, "budget_refused_splits": 7, "budget_refused_voxels": 3}, 1.0
+    )
+    assert refused.endswith("refused 7 splits, 3 voxels")
+
+
+def test_mapper_reports_the_leaf_budget_and_a_loaded_map_keeps_it() -> None:
+    """``core.max_leaves`` holds on the field's allocation too, the stats say so, and a map rebuilt from state keeps it."""
+    from mapper_fakes import FixedSegmenter, TableEmbedder
+    from o2vmap.config import MapperConfig
+    from o2vmap.datasets import Frame, Intrinsics
+    from o2vmap.mapper import Mapper
+
+    config = MapperConfig()
+    config.field.enabled = False
+    config.core.max_leaves = 300
+    config.semantic_every = 1000
+    models = {"segmenter": FixedSegmenter(np.ones((1, 48, 64), bool)), "embedder": TableEmbedder(["wall"])}
+    mapper = Mapper(config, **models)
+    intrinsics = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    reached = []
+    for i in range(6):
+        pose = np.eye(4)
+        pose[0, 3] = 0.5 * i
+        depth = np.full((48, 64), 2.0 + 0.3 * i, np.float32)
+        stats = mapper.add_frame(Frame(np.zeros((48, 64, 3), np.uint8), depth, pose, intrinsics, i, float(i)))
+        assert mapper.map.num_leaves <= 300
+        reached.append(stats["budget_reached"])
+    assert reached[-1] and not reached[0]
+    again = Mapper.from_state(config, mapper.state_dict(), **models)
+    assert again.map.budget()["max_leaves"] == 300
 
 
 def test_run_log_captures_records_warnings_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

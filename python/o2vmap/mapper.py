@@ -233,6 +233,9 @@ class Mapper:
         stats["integrated"] = integrated
         stats["base_voxels"] = int(self.map.num_base_voxels)
         stats["leaves"] = int(self.map.num_leaves)
+        if self.config.core.max_leaves or self.config.core.max_feature_bytes:
+            # the field's allocation refuses silently at the budget: say when the map is full
+            stats["budget_reached"] = bool(stats.get("budget_reached")) or bool(self.map.budget()["full"])
         stats["instances"] = int(self.map.num_instances)
         seconds["total"] = time.perf_counter() - t0
         stats["seconds"] = seconds
@@ -312,7 +315,8 @@ class Mapper:
             depth_min=self.config.core.depth_min,
             depth_max=self.config.core.depth_max,
         )
-        return int(self.map.allocate_points(points))
+        origin = np.ascontiguousarray(frame.pose[:3, 3], dtype=np.float32)  # within a budget, nearest first
+        return int(self.map.allocate_points(points, origin))
 
     @property
     def fps(self) -> float:
@@ -695,6 +699,8 @@ def _map_and_trainer(config: MapperConfig, feature_dim: int, state: _State | Non
         except ValueError as exc:  # O2vFormatError
             raise MapperStateError("map", f"cannot decode the core map: {exc}") from exc
     if state is not None:
+        # the budget is a setting of this run, not part of the map's file: apply the config's to a loaded map
+        voxel_map.set_budget(config.core.max_leaves or 0, config.core.max_feature_bytes or 0)
         saved_dim = int(voxel_map.config.get("feature_dim", feature_dim))
         if saved_dim != feature_dim:
             raise MapperStateError("map", f"feature_dim {saved_dim} differs from the embedder's {feature_dim}")

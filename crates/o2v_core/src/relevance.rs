@@ -12,7 +12,8 @@
 //! the order of [`crate::Octree::leaf_ids`].
 
 use crate::error::{O2vError, Result};
-use crate::features::{dot, normalize_in_place};
+use crate::features::dot;
+use crate::fusion::normalize_feature;
 use crate::map::VoxelMap;
 use rayon::prelude::*;
 
@@ -50,6 +51,12 @@ pub struct FusedFeatures {
 }
 
 /// `1 / (1 + exp(-x))` without overflow.
+///
+/// ```
+/// use o2v_core::relevance::sigmoid;
+/// assert_eq!(sigmoid(0.0), 0.5);
+/// assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0); // no overflow
+/// ```
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {
     if x >= 0.0 {
@@ -93,7 +100,7 @@ fn unit_rows(name: &'static str, data: &[f32], dim: usize) -> Result<Vec<f32>> {
                 format!("expected finite values, row {i} has a NaN or inf"),
             ));
         }
-        if !normalize_in_place(row) {
+        if !normalize_feature(row) {
             return Err(O2vError::invalid(name, format!("row {i} has zero norm")));
         }
     }

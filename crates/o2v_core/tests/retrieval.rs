@@ -63,7 +63,7 @@ fn merges(alpha: f32, eps: f32, cos: f32, dist: f32) -> bool {
             assert_eq!(r.len(), 2);
             false
         }
-        ObservationResult::Skipped => panic!("not skipped"),
+        ObservationResult::Skipped | ObservationResult::Refused => panic!("neither skipped nor refused"),
     }
 }
 
@@ -163,6 +163,7 @@ proptest! {
                     ObservationResult::Skipped => prop_assert!(*n < 10),
                     ObservationResult::Created(id) => { prop_assert_eq!(id, next_new); next_new += 1; }
                     ObservationResult::Merged { id, .. } => { prop_assert!(id < next_new); touched.insert(id); }
+                    ObservationResult::Refused => prop_assert!(false, "no budget, nothing is refused"),
                 }
             }
             prop_assert_eq!(r.len() as u32, next_new);
@@ -193,7 +194,7 @@ proptest! {
         r.observe_instance_boxes(&feats, &vec![1.0; picks.len()], &boxes, 0).unwrap();
         prop_assert_eq!(r.len(), picks.len());
         prop_assume!(text.iter().any(|v| *v != 0.0));
-        let hits = &r.query(&text, top_k).unwrap()[0];
+        let hits = &r.query(&text, None, top_k).unwrap()[0];
         let tn = text.iter().map(|v| v * v).sum::<f32>().sqrt();
         let brute_all = |i: u32| r.instance(i).unwrap().feature.iter().zip(&text).map(|(a, b)| a * b / tn).sum::<f32>();
         let mut brute: Vec<(u32, f32)> = (0..r.len() as u32).map(|i| (i, brute_all(i))).collect();
@@ -357,7 +358,7 @@ fn large_maps_score_in_parallel_like_brute_force() {
             / inst.centroid.length().max(0.1);
         assert!((si - want).abs() < 1e-5);
     }
-    let hits = &r.query(&q, 3).unwrap()[0];
+    let hits = &r.query(&q, None, 3).unwrap()[0];
     assert_eq!(hits.ids[0], 0);
     assert!((hits.scores[0] - 1.0).abs() < 1e-5);
 }
@@ -435,8 +436,11 @@ fn bad_inputs_name_the_argument() {
         ),
         "points"
     );
-    assert_eq!(arg_name(r.query(&[1.0, 0.0, 0.0], 3).unwrap_err()), "text_features");
-    assert_eq!(arg_name(r.query(&[0.0; 4], 3).unwrap_err()), "text_features");
+    assert_eq!(
+        arg_name(r.query(&[1.0, 0.0, 0.0], None, 3).unwrap_err()),
+        "text_features"
+    );
+    assert_eq!(arg_name(r.query(&[0.0; 4], None, 3).unwrap_err()), "text_features");
     assert!(r.is_empty(), "failed calls must not change the map");
     assert!(matches!(r.instance(0), Err(O2vError::NotFound { .. })));
     r.config.distance_eps = 0.0;
@@ -459,7 +463,7 @@ fn voxel_map_delegates_to_its_instances() {
         .unwrap();
     assert_eq!(out[0], ObservationResult::Created(0));
     assert_eq!(map.instances.len(), 1);
-    let hits = map.query_instances(&[0.0, 1.0, 0.0, 0.0], 4).unwrap();
+    let hits = map.query_instances(&[0.0, 1.0, 0.0, 0.0], None, 4).unwrap();
     assert_eq!(hits[0].ids, vec![0]);
     assert_eq!(hits[0].scores, vec![1.0]);
 }
@@ -543,4 +547,54 @@ fn save_load_round_trips_instances_bit_for_bit() {
     let bad = section(&[]);
     let err = RetrievalMap::decode(&mut o2v_core::persist::Decoder::new(&bad), &map.config).unwrap_err();
     assert!(matches!(err, O2vError::Format(_)), "{err}");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+
+    /// The BVH-accelerated merge search (maps of 64+ instances) chooses what scoring every instance chooses, through
+    /// a sequence of frames whose merges move centroids (the BVH leaves move with them).
+    #[test]
+    fn indexed_merge_search_equals_the_full_scan(
+        seed in 0u64..10_000,
+        alpha in prop_oneof![Just(3.0f32), 2.0f32..20.0],
+        eps in 0.01f32..0.5,
+    ) {
+        let u = |i: u64, k: u64| o2v_core::raycast::uniform01(seed, i, k);
+        let dim = 6;
+        let mut r = RetrievalMap::new(config(alpha, eps, 1), dim);
+        let mut step = 0u64;
+        for frame in 0..6u32 {
+            let m = 60;
+            let mut feats = Vec::new();
+            let mut boxes = Vec::new();
+            for _ in 0..m {
+                step += 1;
+                // a few feature families so that merges happen, positions in a 3 m cube
+                let family = (u(step, 0) * 4.0) as usize;
+                for d in 0..dim {
+                    feats.push(if d == family { 1.0 } else { 0.0 } + 0.3 * (u(step, 1 + d as u64) - 0.5));
+                }
+                let c = Vec3::new(u(step, 10), u(step, 11), u(step, 12)) * 3.0;
+                boxes.push(boxed(c, 10));
+            }
+            // the decision of every candidate against the map as it is, before this frame changes it
+            let unit: Vec<f32> = feats
+                .chunks(dim)
+                .flat_map(|row| {
+                    let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+                    row.iter().map(move |x| x / n).collect::<Vec<_>>()
+                })
+                .collect();
+            for (j, b) in boxes.iter().enumerate() {
+                let f = &unit[j * dim..(j + 1) * dim];
+                prop_assert_eq!(r.best_match(f, b.centroid), r.best_match_by_scan(f, b.centroid));
+            }
+            let before = r.len();
+            let out = r.observe_instance_boxes(&feats, &vec![1.0; m], &boxes, frame).unwrap();
+            prop_assert!(out.iter().all(|o| o.id().is_some()));
+            prop_assert!(r.len() >= before);
+        }
+        prop_assert!(r.len() >= 64, "the indexed path was exercised ({} instances)", r.len());
+    }
 }

@@ -389,7 +389,8 @@ class FieldTrainer:
         kf.alloc = None  # not needed once allocated (keyframes stay lean)
         o, dr = camera_rays(kf.pose, kf.K, gu, gv)  # validated by _prepare
         pts = o + dr * depth[:, None]
-        return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32)))
+        origin = np.ascontiguousarray(kf.pose[:3, 3], dtype=np.float32)  # within a leaf budget, nearest first
+        return int(self.voxel_map.allocate_points(np.ascontiguousarray(pts, dtype=np.float32), origin))
 
     def _batch(self, kf: _Keyframe, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
         """Draw M pixels from the current frame and the keyframe window.

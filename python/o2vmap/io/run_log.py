@@ -97,6 +97,10 @@ def frame_line(position: int, total: int, stats: dict[str, Any], session_fps: fl
     fps = 1.0 / total_s if total_s > 0 else float("inf")
     line = " ".join(parts) + f" total {total_s:.3f}s, {fps:.2f} fps (avg {session_fps:.2f})"
     extras = [f"{k} {stats[k]}" for k in ("leaves", "instances") if k in stats]
+    refused = {k[len("budget_refused_") :]: int(v) for k, v in stats.items() if k.startswith("budget_refused_") and v}
+    if stats.get("budget_reached") or refused:  # the memory budget (core.max_leaves / max_feature_bytes) was met
+        what = ", ".join(f"{n} {k}" for k, n in sorted(refused.items()))
+        extras.append(f"budget met (core.max_leaves / max_feature_bytes){': refused ' + what if what else ''}")
     return line + (", " + ", ".join(extras) if extras else "")
 
 
