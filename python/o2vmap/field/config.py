@@ -212,6 +212,11 @@ class OptimConfig(Checked):
     """Keyframes mixed into each batch: the newest plus random earlier ones (seeded)."""
     max_keyframes: PositiveInt = 200
     """Keyframes kept in memory (oldest dropped beyond this)."""
+    keyframe_pixels: PositiveInt | None = 32768
+    """Pixels a keyframe keeps for the window's draws: a seeded uniform subset of its sampled pixels (None: all of
+    them). Stored compactly (9 bytes a pixel), 32768 pixels are 0.3 MB a keyframe, 59 MB for 200; a whole
+    640x480 frame would be 2.8 MB. A keyframe serves a few thousand draws over a long CPU run (``o2vmap bench
+    memory``; held-out PSNR in the :mod:`o2vmap.field.trainer` notes)."""
     allocate_stride: PositiveInt = 4
     """Back-project every allocate_stride-th pixel (in u and v) of a frame's depth to allocate voxels."""
 

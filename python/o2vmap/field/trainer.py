@@ -23,10 +23,11 @@ from o2vmap.geometry import camera_rays, check_intrinsics, check_pose, fill_dept
 
 @dataclass
 class _Keyframe:
-    """A stored frame: colors in [0, 1] and depth as flat arrays over its valid-depth pixels, then its holes.
+    """The frame being mapped: colors in [0, 1] and depth as flat float arrays over its valid-depth pixels, then its holes.
 
     The first ``measured`` pixels have measured depth; the rest (``sampling.hole_rays``) are pixels without a
-    measurement, whose ``depth`` is the inpainted depth that guides their samples (never a loss target).
+    measurement, whose ``depth`` is the inpainted depth that guides their samples (never a loss target). Once
+    mapped, a keyframe is kept as a :class:`_CompactKeyframe`.
     """
 
     pose: npt.NDArray[np.float64]
@@ -40,12 +41,125 @@ class _Keyframe:
     alloc: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
     """(u, v, depth) of the valid pixels on the allocation stride grid (dropped after allocation)."""
 
+    @property
+    def count(self) -> int:
+        """Number of pixels the sampler draws from."""
+        return int(self.depth.shape[0])
+
     def depth_target(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
         """The measured depth of pixels ``idx``, NaN for hole pixels (no depth term)."""
-        target = self.depth[idx]
-        if self.measured is None or self.measured >= self.depth.shape[0]:
-            return target
-        return np.where(idx < self.measured, target, np.float32(np.nan)).astype(np.float32)
+        return _depth_target(self.depth[idx], idx, self.measured)
+
+    def pixels(self, idx: npt.NDArray[np.int64]) -> tuple[np.ndarray, ...]:
+        """``(u, v, depth, depth target, rgb)`` float32 of pixels ``idx`` (target NaN on holes)."""
+        return self.u[idx], self.v[idx], self.depth[idx], self.depth_target(idx), self.rgb[idx]
+
+
+@dataclass
+class _CompactKeyframe:
+    """A keyframe of the window, stored compactly: 9 bytes a pixel instead of 24, over at most ``keyframe_pixels``.
+
+    Pixel coordinates are integers (uint16 up to 65535 pixels a side), colors given as uint8 stay uint8 (float
+    colors are kept as float16), and depth is uint16 in steps of ``depth_step`` meters (``max depth / 65535``: at
+    most 0.12 mm for the 8 m ``sampling.far``, so the decoded depth is within 0.06 mm of the measured one).
+    :meth:`pixels` decodes to the float arrays the :class:`_Keyframe` it came from gives for the same pixels:
+    coordinates and uint8 colors bit for bit (``uint8 / 255`` in float32, as :meth:`FieldTrainer._prepare`
+    computes them), depth to half a step. The first ``measured`` pixels have measured depth, the rest are holes.
+    """
+
+    pose: npt.NDArray[np.float64]
+    K: npt.NDArray[np.float64]
+    u: npt.NDArray[np.unsignedinteger]
+    v: npt.NDArray[np.unsignedinteger]
+    depth: npt.NDArray[np.uint16]
+    """Depth in units of :attr:`depth_step`."""
+    depth_step: float
+    """Meters per depth unit."""
+    rgb: npt.NDArray[np.uint8] | npt.NDArray[np.float16]
+    """uint8 colors (0..255), or float16 colors in [0, 1] when the frame's colors were floats."""
+    measured: int | None = None
+    """Number of leading pixels with measured depth (None: all of them)."""
+
+    @property
+    def count(self) -> int:
+        """Number of pixels the sampler draws from."""
+        return int(self.depth.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the pixel arrays."""
+        return int(self.u.nbytes + self.v.nbytes + self.depth.nbytes + self.rgb.nbytes)
+
+    def depth_target(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+        """The measured depth of pixels ``idx``, NaN for hole pixels (no depth term)."""
+        return _depth_target(self._depth(idx), idx, self.measured)
+
+    def pixels(self, idx: npt.NDArray[np.int64]) -> tuple[np.ndarray, ...]:
+        """``(u, v, depth, depth target, rgb)`` float32 of pixels ``idx`` (target NaN on holes)."""
+        depth = self._depth(idx)
+        col = self.rgb[idx]
+        rgb = col.astype(np.float32) / 255.0 if col.dtype == np.uint8 else col.astype(np.float32)
+        return (
+            self.u[idx].astype(np.float32),
+            self.v[idx].astype(np.float32),
+            depth,
+            _depth_target(depth, idx, self.measured),
+            rgb,
+        )
+
+    def _depth(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+        return self.depth[idx].astype(np.float32) * np.float32(self.depth_step)
+
+    @classmethod
+    def from_frame(cls, kf: _Keyframe, keep: npt.NDArray[np.int64] | None = None) -> _CompactKeyframe:
+        """The compact form of a frame's pixels ``keep`` (ascending; None: all of them)."""
+        u, v, depth, rgb, measured = kf.u, kf.v, kf.depth, kf.rgb, kf.measured
+        if keep is not None:
+            if measured is not None:
+                measured = int(np.searchsorted(keep, measured))  # kept pixels before the first hole
+            u, v, depth, rgb = u[keep], v[keep], depth[keep], rgb[keep]
+        return cls(
+            pose=kf.pose,
+            K=kf.K,
+            u=_pixel_coordinates(u),
+            v=_pixel_coordinates(v),
+            **_quantized_depth(depth),
+            rgb=_compact_colors(rgb),
+            measured=measured,
+        )
+
+
+def _depth_target(depth: np.ndarray, idx: npt.NDArray[np.int64], measured: int | None) -> npt.NDArray[np.float32]:
+    """``depth`` with NaN where ``idx`` is a hole pixel (at or past ``measured``)."""
+    if measured is None:
+        return depth
+    return np.where(idx < measured, depth, np.float32(np.nan)).astype(np.float32)
+
+
+def _pixel_coordinates(values: np.ndarray) -> np.ndarray:
+    """Integer pixel coordinates (exact) in the smallest unsigned type that holds them."""
+    top = float(values.max()) if values.size else 0.0
+    dtype = np.uint16 if top <= np.iinfo(np.uint16).max else np.uint32
+    out = values.astype(dtype)
+    if not np.array_equal(out, values):
+        raise ValueError("keyframe pixel coordinates: expected non-negative integers")
+    return out
+
+
+def _quantized_depth(depth: np.ndarray) -> dict[str, Any]:
+    """``depth`` (positive meters) as uint16 steps of ``max / 65535`` meters: ``{"depth": ..., "depth_step": ...}``."""
+    top = float(depth.max()) if depth.size else 0.0
+    step = top / float(np.iinfo(np.uint16).max) if top > 0 else 1.0
+    q = np.clip(np.rint(depth.astype(np.float64) / step), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+    return {"depth": q, "depth_step": step}
+
+
+def _compact_colors(rgb: np.ndarray) -> np.ndarray:
+    """Colors in [0, 1] as uint8 when they are ``k / 255`` in float32 (colors of uint8 frames), else float16."""
+    q = np.clip(np.rint(rgb.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    if np.array_equal(q.astype(np.float32) / 255.0, rgb):
+        return q
+    return rgb.astype(np.float16)
 
 
 @dataclass
@@ -137,7 +251,8 @@ class FieldTrainer:
                 ],
                 fused=fused,
             )
-        self.keyframes: list[_Keyframe] = []
+        self.keyframes: list[_CompactKeyframe] = []
+        """The keyframe window, oldest first (compact: see :meth:`keyframe_bytes`)."""
         self.frames_seen = 0
         self.total_iterations = 0
         self.color_sum = np.zeros(3, np.float64)
@@ -190,7 +305,7 @@ class FieldTrainer:
             self.total_iterations += 1
             del it
         if is_key:
-            self.keyframes.append(kf)
+            self.keyframes.append(self._keep(kf, index))
             if len(self.keyframes) > oc.max_keyframes:
                 self.keyframes.pop(0)
         self.frames_seen += 1
@@ -238,8 +353,10 @@ class FieldTrainer:
             ``field`` (the module's state dict: corner tables, color grid, decoders), ``optimizer``,
             ``table_optimizer`` and ``grid_optimizer`` (None when not used), ``table_capacity``, ``frames_seen``,
             ``total_iterations``, ``color_sum`` (3 floats), ``color_count`` and ``keyframes`` (one dict per
-            keyframe window entry: ``pose``, ``K``, ``u``, ``v``, ``depth``, ``rgb`` tensors and ``measured``, -1
-            for all pixels).
+            keyframe window entry, its compact form: ``pose`` and ``K`` float64, ``u`` and ``v`` uint16 (uint32
+            past 65535), ``depth`` uint16 in units of ``depth_step`` (a float, meters), ``rgb`` uint8 (float16 for
+            float colors) tensors and ``measured``, -1 for all pixels). States saved before the compact form hold
+            float32 ``u``, ``v``, ``depth``, ``rgb`` and no ``depth_step``; :meth:`load_state_dict` reads both.
         """
         return {
             "field": {name: t.detach().clone() for name, t in self.field.state_dict().items()},
@@ -254,6 +371,7 @@ class FieldTrainer:
             "keyframes": [
                 {
                     **{name: torch.from_numpy(np.array(getattr(kf, name))) for name in _KEYFRAME_ARRAYS},
+                    "depth_step": float(kf.depth_step),
                     "measured": -1 if kf.measured is None else int(kf.measured),
                 }
                 for kf in self.keyframes
@@ -380,6 +498,24 @@ class FieldTrainer:
         kf.alloc = (gu.astype(np.float32), gv.astype(np.float32), depth_used[gv, gu])
         return kf
 
+    def _keep(self, kf: _Keyframe, index: int) -> _CompactKeyframe:
+        """The compact keyframe of a mapped frame: at most ``optim.keyframe_pixels`` of its pixels (seeded choice).
+
+        The pixels are a uniform random subset (without replacement, in their order: measured ones, then holes)
+        drawn by a generator of its own (seeded by ``config.seed`` and the frame index), so the batches' draws
+        are not shifted by it.
+        """
+        limit = self.config.optim.keyframe_pixels
+        keep = None
+        if limit is not None and kf.count > limit:
+            pick = np.random.default_rng([self.config.seed, index, 1]).choice(kf.count, size=int(limit), replace=False)
+            keep = np.sort(pick)
+        return _CompactKeyframe.from_frame(kf, keep)
+
+    def keyframe_bytes(self) -> int:
+        """Bytes held by the keyframe window's pixel arrays."""
+        return sum(kf.nbytes for kf in self.keyframes)
+
     def _allocate(self, kf: _Keyframe) -> int:
         """Allocate base voxels at the back-projected depth (every allocate_stride-th pixel in u and v)."""
         if kf.alloc is not None and kf.alloc[0].size:
@@ -400,7 +536,7 @@ class FieldTrainer:
         """
         sc, oc = self.config.sampling, self.config.optim
         m = int(sc.num_rays)
-        sources: list[tuple[_Keyframe, int]] = []
+        sources: list[tuple[_Keyframe | _CompactKeyframe, int]] = []
         if self.keyframes and oc.window > 0:
             m_cur = int(round(m * sc.current_fraction))
             n_win = min(oc.window, len(self.keyframes))
@@ -417,13 +553,14 @@ class FieldTrainer:
         for src, n in sources:
             if n <= 0:
                 continue
-            idx = rng.integers(0, src.depth.shape[0], size=n)
-            o, d = camera_rays(src.pose, src.K, src.u[idx], src.v[idx])  # validated by _prepare
+            idx = rng.integers(0, src.count, size=n)
+            u, v, depth, depth_target, rgb = src.pixels(idx)
+            o, d = camera_rays(src.pose, src.K, u, v)  # validated by _prepare
             orig.append(o)
             dirs.append(d)
-            dep.append(src.depth[idx])
-            target.append(src.depth_target(idx))
-            col.append(src.rgb[idx])
+            dep.append(depth)
+            target.append(depth_target)
+            col.append(rgb)
         return (
             np.concatenate(orig),
             np.concatenate(dirs),
@@ -502,8 +639,12 @@ def _state_list(state: Mapping[str, Any], key: str) -> list[Any]:
     return list(value)
 
 
-def _keyframe(saved: Any, position: int) -> _Keyframe:
-    """A keyframe from its saved tensors (copied); states saved before hole rays have no ``measured``."""
+def _keyframe(saved: Any, position: int) -> _CompactKeyframe:
+    """A keyframe from its saved tensors (copied), compact or of the float form saved before it.
+
+    States saved before hole rays have no ``measured``; states saved before the compact form have float32 ``u``,
+    ``v``, ``depth`` and ``rgb`` and no ``depth_step``: they are converted (every pixel kept).
+    """
     where = f"field state: 'keyframes'[{position}]"
     if not isinstance(saved, Mapping):
         raise ValueError(f"{where}: expected a dict, got {type(saved).__name__}")
@@ -528,4 +669,30 @@ def _keyframe(saved: Any, position: int) -> _Keyframe:
         measured = measured.item()
     if isinstance(measured, bool) or not isinstance(measured, (int, np.integer)) or not -1 <= int(measured) <= n:
         raise ValueError(f"{where}: 'measured': expected -1 or a pixel count in [0, {n}], got {measured!r}")
-    return _Keyframe(**arrays, measured=None if int(measured) < 0 else int(measured))
+    measured = None if int(measured) < 0 else int(measured)
+    pose, K = arrays["pose"].astype(np.float64), arrays["K"].astype(np.float64)
+    if "depth_step" not in saved:  # the float form
+        floats = {k: arrays[k].astype(np.float32) for k in ("u", "v", "depth", "rgb")}
+        try:
+            return _CompactKeyframe.from_frame(_Keyframe(pose, K, **floats, measured=measured))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from exc
+    step = saved["depth_step"]
+    if isinstance(step, torch.Tensor) and step.numel() == 1:
+        step = step.item()
+    if isinstance(step, bool) or not isinstance(step, (int, float)) or not (np.isfinite(step) and step > 0):
+        raise ValueError(f"{where}: 'depth_step': expected a positive number of meters, got {step!r}")
+    dtypes = {"u": ("uint16", "uint32"), "v": ("uint16", "uint32"), "depth": ("uint16",), "rgb": ("uint8", "float16")}
+    for name, allowed in dtypes.items():
+        if arrays[name].dtype.name not in allowed:
+            raise ValueError(f"{where}: {name!r}: expected dtype {' or '.join(allowed)}, got {arrays[name].dtype}")
+    return _CompactKeyframe(
+        pose=pose,
+        K=K,
+        u=arrays["u"],
+        v=arrays["v"],
+        depth=arrays["depth"],
+        depth_step=float(step),
+        rgb=arrays["rgb"],
+        measured=measured,
+    )
