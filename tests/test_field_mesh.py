@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from o2vmap import _core
-from o2vmap.field import FieldConfig, Mesh, NeuralField, extract_mesh, read_ply, write_ply
+from o2vmap.field import FieldConfig, Mesh, NeuralField, extract_mesh
 from o2vmap.field.losses import occupancy_bce
+from o2vmap.io.mesh_ply import read_mesh_ply, write_mesh_ply
 
 RADIUS = 0.3
 
@@ -47,8 +48,8 @@ def test_sphere_mesh_is_closed_and_near_radius(sphere_field, tmp_path):
     assert abs(np.median(r) - RADIUS) < 0.02
     assert np.abs(r - RADIUS).max() < 0.06
     assert np.abs(mesh.colors.astype(float).mean(0) - [204, 51, 25]).max() < 25
-    path = write_ply(tmp_path / "sphere.ply", mesh)
-    back = read_ply(path)
+    path = write_mesh_ply(tmp_path / "sphere.ply", mesh)
+    back = read_mesh_ply(path)
     np.testing.assert_array_equal(back.vertices, mesh.vertices)
     np.testing.assert_array_equal(back.faces, mesh.faces)
     np.testing.assert_array_equal(back.colors, mesh.colors)
@@ -61,13 +62,13 @@ def test_ply_is_binary_little_endian(tmp_path):
         np.array([[0, 1, 2]], np.int32),
         np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8),
     )
-    data = (write_ply(tmp_path / "t.ply", mesh)).read_bytes()
+    data = (write_mesh_ply(tmp_path / "t.ply", mesh)).read_bytes()
     head, body = data.split(b"end_header\n")
     assert b"format binary_little_endian 1.0" in head
     assert b"property uchar red" in head and b"property list uchar int vertex_indices" in head
     assert len(body) == 3 * 15 + 13
     with pytest.raises(ValueError, match="mesh.faces"):
-        write_ply(tmp_path / "bad.ply", Mesh(mesh.vertices, np.array([[0, 1, 5]], np.int32), mesh.colors))
+        write_mesh_ply(tmp_path / "bad.ply", Mesh(mesh.vertices, np.array([[0, 1, 5]], np.int32), mesh.colors))
 
 
 def test_empty_map_gives_empty_mesh():

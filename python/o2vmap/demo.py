@@ -91,7 +91,7 @@ def run_demo(
     from o2vmap.config import MapperConfig
     from o2vmap.datasets import load
     from o2vmap.datasets.sim import make_scene
-    from o2vmap.field.mesh import write_ply
+    from o2vmap.io.mesh_ply import write_mesh_ply
     from o2vmap.mapper import Mapper
 
     width, height = _check_size(size, "size")
@@ -174,7 +174,7 @@ def run_demo(
     if mapper.trainer is not None:
         t2 = time.perf_counter()
         mesh = mapper.mesh()
-        write_ply(out / "mesh.ply", mesh)
+        write_mesh_ply(out / "mesh.ply", mesh)
         mesh_info = {
             "written": True,
             "path": "mesh.ply",

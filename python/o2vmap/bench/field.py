@@ -312,7 +312,8 @@ def run_field_bench(options: FieldBenchOptions, cfg: Any) -> dict[str, Any]:
             file=sys.stderr,
         )
     if options.mesh is not None:
-        from o2vmap.field.mesh import extract_mesh, write_ply
+        from o2vmap.field.mesh import extract_mesh
+        from o2vmap.io.mesh_ply import write_mesh_ply
 
-        write_ply(options.mesh, extract_mesh(trainer.field))
+        write_mesh_ply(options.mesh, extract_mesh(trainer.field))
     return result

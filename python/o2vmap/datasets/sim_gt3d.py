@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from o2vmap.datasets.gt3d_form import write_labelled_points
-from o2vmap.datasets.sim import FAR, NEAR, camera_intrinsics, linearize_depth, projection_matrix
+from o2vmap.datasets.sim_camera import FAR, NEAR, camera_intrinsics, linearize_depth, projection_matrix
 from o2vmap.geometry import Intrinsics, look_at
 
 if TYPE_CHECKING:

@@ -19,7 +19,7 @@ from o2vmap.field.config import (
     SamplingConfig,
     TableConfig,
 )
-from o2vmap.field.mesh import Mesh, extract_mesh, read_ply, write_ply
+from o2vmap.field.mesh import Mesh, extract_mesh
 from o2vmap.field.model import NeuralField
 from o2vmap.field.rendering import ImageRender, RayRender, ray_weights, render, render_rays, render_samples
 from o2vmap.field.tables import CornerTables
@@ -43,9 +43,7 @@ __all__ = [
     "TableConfig",
     "extract_mesh",
     "ray_weights",
-    "read_ply",
     "render",
     "render_rays",
     "render_samples",
-    "write_ply",
 ]
