@@ -131,11 +131,15 @@ impl MapConfig {
                 ));
             }
         }
-        if !(self.depth_min.is_finite() && self.depth_min >= 0.0 && self.depth_max > self.depth_min) {
+        if !(self.depth_min.is_finite()
+            && self.depth_min >= 0.0
+            && self.depth_max.is_finite()
+            && self.depth_max > self.depth_min)
+        {
             return Err(O2vError::invalid(
                 "depth_min/depth_max",
                 format!(
-                    "expected 0 <= depth_min < depth_max, got {} and {}",
+                    "expected finite 0 <= depth_min < depth_max, got {} and {}",
                     self.depth_min, self.depth_max
                 ),
             ));

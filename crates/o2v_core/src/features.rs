@@ -28,6 +28,7 @@
 //!   first `lens[b]` rows). So one queue is one cache-friendly `Q x D` tile, and memory is `Q * D * (2 or 4) + 8 Q + 1`
 //!   bytes per observed (node, scale) pair, nothing for unobserved ones.
 
+use crate::codec::{Decoder, Encoder};
 use crate::config::{FeaturePrecision, MapConfig};
 use crate::error::{O2vError, Result};
 use half::f16;
@@ -35,7 +36,23 @@ use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
 /// Marker for "no block" in the slot table.
+///
+/// ```
+/// let q = o2v_core::features::FeatureQueues::new(&Default::default());
+/// assert_eq!(q.block_of(0, 0), None); // a slot of NO_BLOCK, or no slot at all
+/// assert_eq!(o2v_core::features::NO_BLOCK, u32::MAX);
+/// ```
 pub const NO_BLOCK: u32 = u32::MAX;
+
+/// Largest norm a queue row in use may have in a saved map. A row is a weighted mean of unit vectors (norm `<= 1`
+/// in exact arithmetic); rounding of the f32 merges and of f16 storage can lift it a little above 1 (at most a few
+/// times `1e-3` in long runs, see `tests/features.rs`), so the decoder allows this margin and refuses anything
+/// larger as corrupt.
+///
+/// ```
+/// assert!(o2v_core::features::MAX_ROW_NORM > 1.0 && o2v_core::features::MAX_ROW_NORM < 1.1);
+/// ```
+pub const MAX_ROW_NORM: f64 = 1.05;
 
 /// The contiguous arena of queue feature rows, in the storage precision of the map.
 #[derive(Clone, Debug, PartialEq)]
@@ -516,15 +533,27 @@ impl FeatureQueues {
 }
 
 impl FeatureQueues {
-    /// Write the queues section (tag `QUEU`): precision (0 = f16, 1 = f32), slot table, lengths, weights, last-seen
-    /// frames and the row arena (f16 as bit patterns), so a save -> load round trip is bit for bit.
-    pub fn encode(&self, e: &mut crate::persist::Encoder) {
+    /// Write the `QUEU` section: precision (0 = f16, 1 = f32) and the row arena of the blocks in use (f16 as bit
+    /// patterns), then the slot table, the block lengths, the weights and the last-seen frames, so a save -> load
+    /// round trip is bit for bit.
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, codec::{Decoder, Encoder}, features::FeatureQueues};
+    /// let config = MapConfig { feature_dim: 2, ..Default::default() };
+    /// let mut q = FeatureQueues::new(&config);
+    /// q.observe(0, 1, &[3.0, 4.0], 2.0, 7).unwrap();
+    /// let mut e = Encoder::default();
+    /// q.encode(&mut e);
+    /// let back = FeatureQueues::decode(&mut Decoder::new(&e.buf), &config, 1).unwrap();
+    /// assert_eq!(back.to_parts(), q.to_parts());
+    /// ```
+    pub fn encode(&self, e: &mut Encoder) {
         e.tag(b"QUEU");
         let n = self.rows_in_use();
         match &self.rows {
             FeatureRows::F16(v) => {
                 e.u8(0);
-                e.u16s(&v[..n].iter().map(|x| x.to_bits()).collect::<Vec<u16>>());
+                e.f16s(&v[..n]);
             }
             FeatureRows::F32(v) => {
                 e.u8(1);
@@ -537,29 +566,50 @@ impl FeatureQueues {
         e.u32s(&self.last_seen);
     }
 
-    /// Read the queues section written by [`FeatureQueues::encode`]; checks it against `config` and the node count.
-    pub fn decode(d: &mut crate::persist::Decoder, config: &MapConfig, num_nodes: usize) -> Result<Self> {
+    /// Read the `QUEU` section written by [`FeatureQueues::encode`] for a map of settings `config` with `num_nodes`
+    /// nodes. Checks the sizes against `config` and each other, that every slot names a node of the octree, and
+    /// every value: rows finite, a row in use of norm at most [`MAX_ROW_NORM`], weights finite and `>= 0`.
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, codec::{Decoder, Encoder}, features::FeatureQueues};
+    /// let config = MapConfig { feature_dim: 2, feature_precision: o2v_core::FeaturePrecision::F32, ..Default::default() };
+    /// let mut e = Encoder::default();
+    /// e.tag(b"QUEU");
+    /// e.u8(1); // f32 rows
+    /// e.f32s(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]); // one block of 4 rows
+    /// e.u32s(&[0, u32::MAX, u32::MAX]); // node 0, scale 0 -> block 0
+    /// e.u32s(&[1]);
+    /// e.f32s(&[f32::NAN, 0.0, 0.0, 0.0]);
+    /// e.u32s(&[0; 4]);
+    /// let err = FeatureQueues::decode(&mut Decoder::new(&e.buf), &config, 1).unwrap_err().to_string();
+    /// assert!(err.contains("section QUEU, weights: weights[0] = NaN"), "{err}");
+    /// ```
+    pub fn decode(d: &mut Decoder, config: &MapConfig, num_nodes: usize) -> Result<Self> {
         d.tag(b"QUEU")?;
-        let rows = match d.u8("queue precision")? {
-            0 => FeatureRows::F16(d.u16s("queue rows")?.into_iter().map(f16::from_bits).collect()),
-            1 => FeatureRows::F32(d.f32s("queue rows")?),
-            p => return Err(O2vError::Format(format!("unknown queue precision code {p}"))),
+        let rows = match d.u8("precision")? {
+            0 => FeatureRows::F16(d.finite_f16s("rows")?),
+            1 => FeatureRows::F32(d.finite_f32s("rows")?),
+            p => return Err(d.error("precision", format!("unknown code {p} (expected 0 or 1)"))),
         };
-        let slots = d.u32s("queue slots")?;
-        let lens32 = d.u32s("queue lengths")?;
-        if lens32.iter().any(|&l| l > u8::MAX as u32) {
-            return Err(O2vError::Format("a queue length does not fit".into()));
+        let slots = d.u32s("slots")?;
+        let lens32 = d.u32s("lengths")?;
+        if let Some(i) = lens32.iter().position(|&l| l > u8::MAX as u32) {
+            return Err(d.error("lengths", format!("block {i} holds {} entries", lens32[i])));
         }
         let lens = lens32.into_iter().map(|l| l as u8).collect();
-        let weights = d.f32s("queue weights")?;
-        let last_seen = d.u32s("queue last-seen frames")?;
-        let limit = num_nodes * config.num_scales;
-        if slots.iter().enumerate().any(|(i, &b)| b != NO_BLOCK && i >= limit) {
-            return Err(O2vError::Format(
-                "a queue belongs to a node the octree does not hold".into(),
+        let weights = d.f32s_where("weights", "finite and >= 0", |w| w.is_finite() && w >= 0.0)?;
+        let last_seen = d.u32s("last-seen frames")?;
+        let limit = num_nodes.saturating_mul(config.num_scales);
+        if let Some(i) = slots.iter().enumerate().position(|(i, &b)| b != NO_BLOCK && i >= limit) {
+            return Err(d.error(
+                "slots",
+                format!(
+                    "slot {i} (node {}) has a queue but the octree holds {num_nodes} nodes",
+                    i / config.num_scales.max(1)
+                ),
             ));
         }
-        FeatureQueues::from_parts(
+        let q = FeatureQueues::from_parts(
             config,
             QueueParts {
                 slots,
@@ -569,6 +619,25 @@ impl FeatureQueues {
                 lens,
             },
         )
+        .map_err(|e| match e {
+            O2vError::Format(m) => d.error("queues", m),
+            other => other,
+        })?;
+        let (cap, dim) = (q.capacity, q.dim);
+        let mut row = vec![0f32; dim];
+        for (b, &len) in q.lens.iter().enumerate() {
+            for e in 0..len as usize {
+                q.rows.load((b * cap + e) * dim, &mut row);
+                let norm = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+                if norm > MAX_ROW_NORM {
+                    return Err(d.error(
+                        "rows",
+                        format!("entry {e} of block {b} has norm {norm} (expected <= {MAX_ROW_NORM})"),
+                    ));
+                }
+            }
+        }
+        Ok(q)
     }
 }
 
@@ -697,11 +766,21 @@ fn vote_into(
             best = Some((e, c));
         }
     }
+    // a weight that overflowed f32 upstream (pixels x confidence) counts as the largest finite one, so no row or
+    // weight ever becomes NaN or infinite
+    let k = k.min(f32::MAX);
     if let Some((e, c)) = best {
         if c >= merge_threshold {
             let kk = weights[e];
-            let total = kk + k;
-            let (a, b) = (kk / total, k / total);
+            let mut total = kk + k;
+            let (a, b) = if total.is_finite() {
+                (kk / total, k / total)
+            } else {
+                // the sum overflows: mix with the exact shares and saturate the weight
+                let exact = kk as f64 + k as f64;
+                total = f32::MAX;
+                ((kk as f64 / exact) as f32, (k as f64 / exact) as f32)
+            };
             for (m, &x) in rows[e * d..(e + 1) * d].iter_mut().zip(f) {
                 *m = a * *m + b * x;
             }

@@ -10,6 +10,7 @@
 
 #![warn(missing_docs)]
 
+pub mod codec;
 pub mod config;
 pub mod corners;
 pub mod error;

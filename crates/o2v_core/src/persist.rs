@@ -1,14 +1,38 @@
 //! Versioned, checksummed binary save/load of the whole map, with atomic writes.
 //!
-//! File layout (all integers little-endian):
+//! File layout (all integers little-endian; primitives in [`crate::codec`]):
 //!
 //! | bytes | content |
 //! |---|---|
 //! | 8 | magic `b"O2VMAP\x00\x01"` |
 //! | 4 | format version ([`FORMAT_VERSION`]) |
 //! | 8 | payload length `n` |
-//! | n | payload: config, octree, feature queues, instances (each section starts with a 4-byte tag) |
+//! | n | payload: the sections `CONF`, `OCTR`, `QUEU`, `INST` in this order (each starts with its 4-byte tag) |
 //! | 4 | CRC-32 (IEEE) of the payload |
+//!
+//! This module frames the file ([`frame`], [`payload`]) and orders the sections; each section is written and read
+//! by the type that holds its data (see [`crate::codec`] for the convention). The `CONF` ([`MapConfig`]) and `OCTR`
+//! ([`Octree`]) codecs sit here.
+//!
+//! # What a decoder accepts
+//!
+//! Every value read is checked against what the code that writes maps can produce, so a file with a valid checksum
+//! but impossible content (a NaN weight, a node that is its own child) is refused with [`O2vError::Format`] naming
+//! the section and the field, instead of loading and misbehaving later. Floats:
+//!
+//! | section | field | rule |
+//! |---|---|---|
+//! | `CONF` | every float | finite; then the ranges of [`MapConfig::validate`] (e.g. `0.001 < voxel_size <= 100`, cosines in `[-1, 1]`, `0 <= depth_min < depth_max`, `alpha >= 0`, `distance_eps > 0`) |
+//! | `QUEU` | rows (f16 or f32) | finite; a row in use (the first `len` of its block) has norm `<=` [`crate::features::MAX_ROW_NORM`] (a weighted mean of unit vectors) |
+//! | `QUEU` | weights | finite, `>= 0` |
+//! | `INST` | features | finite, each row of unit norm within [`crate::retrieval::UNIT_NORM_TOLERANCE`] |
+//! | `INST` | weights | finite, `>= 0` |
+//! | `INST` | centroids, extent corners | finite, `extent_min <= extent_max` per axis |
+//!
+//! Integers: base keys inside the grid range ([`crate::key::MAX_GRID_COORD`]), each base's corners at its key's
+//! lattice points, roots and children linked both ways with consistent depth, base and coordinates (so every walk
+//! down the tree ends), queue slots of existing nodes, instance point counts and observations `>= 1` and
+//! `first_frame <= last_frame`.
 //!
 //! [`VoxelMap::save`] writes to a temporary file in the target's folder, syncs it and renames it over the target, so
 //! a crash or a full disk never leaves a half-written map under the target name. [`VoxelMap::load`] rejects files
@@ -17,293 +41,156 @@
 
 use crate::config::{FeaturePrecision, MapConfig, RetrievalConfig};
 use crate::error::{O2vError, Result};
+use crate::key::{MAX_GRID_COORD, corner_offset};
 use crate::map::VoxelMap;
-use crate::octree::{BaseVoxel, Node, Octree};
+use crate::octree::{BaseVoxel, NO_NODE, Node, Octree};
 use glam::IVec3;
 use std::io::Write;
 use std::path::Path;
+
+pub use crate::codec::{Decoder, Encoder, crc32};
 
 /// File magic: "O2VMAP", a zero byte and the major layout number.
 pub const MAGIC: [u8; 8] = *b"O2VMAP\x00\x01";
 /// Current format version; files of other versions are rejected.
 pub const FORMAT_VERSION: u32 = 1;
 
-/// CRC-32 (IEEE 802.3, reflected, polynomial 0xEDB88320) of `data`.
+/// Bytes of the frame around the payload: magic, version, length (20) and the checksum (4).
+const HEADER_BYTES: usize = 20;
+
+/// A map file around `payload`: magic, [`FORMAT_VERSION`], the payload length, the payload and its CRC-32.
 ///
 /// ```
-/// assert_eq!(o2v_core::persist::crc32(b"123456789"), 0xCBF4_3926);
+/// let file = o2v_core::persist::frame(b"abc");
+/// assert_eq!(file.len(), 20 + 3 + 4);
+/// assert_eq!(o2v_core::persist::payload(&file).unwrap(), b"abc");
 /// ```
-pub fn crc32(data: &[u8]) -> u32 {
-    static TABLE: std::sync::OnceLock<[[u32; 256]; 8]> = std::sync::OnceLock::new();
-    let t = TABLE.get_or_init(|| {
-        let mut t = [[0u32; 256]; 8];
-        for i in 0..256u32 {
-            let mut c = i;
-            for _ in 0..8 {
-                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
-            }
-            t[0][i as usize] = c;
-        }
-        for i in 0..256 {
-            for k in 1..8 {
-                let prev = t[k - 1][i];
-                t[k][i] = (prev >> 8) ^ t[0][(prev & 0xff) as usize];
-            }
-        }
-        t
-    });
-    let mut crc = !0u32;
-    let mut chunks = data.chunks_exact(8);
-    for c in &mut chunks {
-        let lo = u32::from_le_bytes([c[0], c[1], c[2], c[3]]) ^ crc;
-        let hi = u32::from_le_bytes([c[4], c[5], c[6], c[7]]);
-        crc = t[7][(lo & 0xff) as usize]
-            ^ t[6][((lo >> 8) & 0xff) as usize]
-            ^ t[5][((lo >> 16) & 0xff) as usize]
-            ^ t[4][(lo >> 24) as usize]
-            ^ t[3][(hi & 0xff) as usize]
-            ^ t[2][((hi >> 8) & 0xff) as usize]
-            ^ t[1][((hi >> 16) & 0xff) as usize]
-            ^ t[0][(hi >> 24) as usize];
-    }
-    for &b in chunks.remainder() {
-        crc = (crc >> 8) ^ t[0][((crc ^ b as u32) & 0xff) as usize];
-    }
-    !crc
+pub fn frame(payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(payload.len() + HEADER_BYTES + 4);
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(payload);
+    out.extend_from_slice(&crc32(payload).to_le_bytes());
+    out
 }
 
-/// Little-endian binary encoder used by the sections.
-#[derive(Default, Debug)]
-pub struct Encoder {
-    /// Bytes written so far.
-    pub buf: Vec<u8>,
+/// The payload of a map file, after checking its magic, version, length and checksum.
+///
+/// ```
+/// let mut file = o2v_core::persist::frame(b"abc");
+/// file[21] ^= 1;
+/// assert!(o2v_core::persist::payload(&file).unwrap_err().to_string().contains("checksum"));
+/// ```
+pub fn payload(bytes: &[u8]) -> Result<&[u8]> {
+    if bytes.len() < HEADER_BYTES + 4 {
+        return Err(O2vError::Format(format!(
+            "file is {} bytes, too short for a map header",
+            bytes.len()
+        )));
+    }
+    if bytes[..8] != MAGIC {
+        return Err(O2vError::Format("not an o2vmap map file (bad magic)".into()));
+    }
+    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    if version != FORMAT_VERSION {
+        return Err(O2vError::Format(format!(
+            "map format version {version} is not supported (this build reads version {FORMAT_VERSION})"
+        )));
+    }
+    let n = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes"));
+    let expected = (HEADER_BYTES as u64 + 4).checked_add(n);
+    if expected != Some(bytes.len() as u64) {
+        return Err(O2vError::Format(format!(
+            "file is {} bytes but its header announces {} (truncated or trailing data)",
+            bytes.len(),
+            expected.map_or("an impossible size".to_string(), |x| x.to_string())
+        )));
+    }
+    let end = HEADER_BYTES + n as usize;
+    let payload = &bytes[HEADER_BYTES..end];
+    let stored = u32::from_le_bytes(bytes[end..].try_into().expect("4 bytes"));
+    let actual = crc32(payload);
+    if stored != actual {
+        return Err(O2vError::Format(format!(
+            "checksum mismatch (stored {stored:08x}, computed {actual:08x}): the file is corrupt"
+        )));
+    }
+    Ok(payload)
 }
 
-impl Encoder {
-    /// Append a section tag (4 ASCII bytes).
-    pub fn tag(&mut self, t: &[u8; 4]) {
-        self.buf.extend_from_slice(t);
+impl MapConfig {
+    /// Write the `CONF` section: every field in declaration order (precision as 0 = f16, 1 = f32).
+    ///
+    /// ```
+    /// let mut e = o2v_core::codec::Encoder::default();
+    /// o2v_core::MapConfig::default().encode(&mut e);
+    /// let back = o2v_core::MapConfig::decode(&mut o2v_core::codec::Decoder::new(&e.buf)).unwrap();
+    /// assert_eq!(back, o2v_core::MapConfig::default());
+    /// ```
+    pub fn encode(&self, e: &mut Encoder) {
+        e.tag(b"CONF");
+        e.f32(self.voxel_size);
+        e.u8(self.max_depth);
+        e.u64(self.feature_dim as u64);
+        e.u64(self.num_scales as u64);
+        e.u64(self.queue_capacity as u64);
+        e.f32(self.merge_threshold);
+        e.f32(self.split_threshold);
+        e.u32(self.split_min_pixels);
+        e.u8(match self.feature_precision {
+            FeaturePrecision::F16 => 0,
+            FeaturePrecision::F32 => 1,
+        });
+        e.f32(self.depth_min);
+        e.f32(self.depth_max);
+        e.f32(self.retrieval.alpha);
+        e.f32(self.retrieval.distance_eps);
+        e.u32(self.retrieval.min_points);
     }
-    /// Append a `u8`.
-    pub fn u8(&mut self, v: u8) {
-        self.buf.push(v);
-    }
-    /// Append a `u32`.
-    pub fn u32(&mut self, v: u32) {
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    /// Append a `u64`.
-    pub fn u64(&mut self, v: u64) {
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    /// Append an `i32`.
-    pub fn i32(&mut self, v: i32) {
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    /// Append an `f32` (bit pattern preserved).
-    pub fn f32(&mut self, v: f32) {
-        self.buf.extend_from_slice(&v.to_le_bytes());
-    }
-    /// Append a length-prefixed slice of `u32`.
-    pub fn u32s(&mut self, v: &[u32]) {
-        self.u64(v.len() as u64);
-        self.buf.reserve(v.len() * 4);
-        for &x in v {
-            self.buf.extend_from_slice(&x.to_le_bytes());
-        }
-    }
-    /// Append a length-prefixed slice of `u16` (e.g. f16 bit patterns).
-    pub fn u16s(&mut self, v: &[u16]) {
-        self.u64(v.len() as u64);
-        self.buf.reserve(v.len() * 2);
-        for &x in v {
-            self.buf.extend_from_slice(&x.to_le_bytes());
-        }
-    }
-    /// Append a length-prefixed slice of `f32` (bit patterns preserved).
-    pub fn f32s(&mut self, v: &[f32]) {
-        self.u64(v.len() as u64);
-        self.buf.reserve(v.len() * 4);
-        for &x in v {
-            self.buf.extend_from_slice(&x.to_le_bytes());
-        }
-    }
-}
 
-/// Little-endian binary decoder; every read is bounds-checked and fails with [`O2vError::Format`].
-#[derive(Debug)]
-pub struct Decoder<'a> {
-    data: &'a [u8],
-    pos: usize,
-}
-
-impl<'a> Decoder<'a> {
-    /// Decode from `data`.
-    pub fn new(data: &'a [u8]) -> Self {
-        Decoder { data, pos: 0 }
-    }
-    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
-        if self.data.len() - self.pos < n {
-            return Err(O2vError::Format(format!(
-                "unexpected end of data while reading {what} (at byte {} of {})",
-                self.pos,
-                self.data.len()
-            )));
-        }
-        let s = &self.data[self.pos..self.pos + n];
-        self.pos += n;
-        Ok(s)
-    }
-    /// Whether every byte was consumed.
-    pub fn is_done(&self) -> bool {
-        self.pos == self.data.len()
-    }
-    /// Expect a section tag.
-    pub fn tag(&mut self, t: &[u8; 4]) -> Result<()> {
-        let got = self.take(4, "a section tag")?;
-        if got != t {
-            return Err(O2vError::Format(format!(
-                "expected section {:?}, found {:?}",
-                String::from_utf8_lossy(t),
-                String::from_utf8_lossy(got)
-            )));
-        }
-        Ok(())
-    }
-    /// Read a `u8`.
-    pub fn u8(&mut self, what: &str) -> Result<u8> {
-        Ok(self.take(1, what)?[0])
-    }
-    /// Read a `u32`.
-    pub fn u32(&mut self, what: &str) -> Result<u32> {
-        Ok(u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
-    }
-    /// Read a `u64`.
-    pub fn u64(&mut self, what: &str) -> Result<u64> {
-        Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
-    }
-    /// Read an `i32`.
-    pub fn i32(&mut self, what: &str) -> Result<i32> {
-        Ok(i32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
-    }
-    /// Read an `f32`.
-    pub fn f32(&mut self, what: &str) -> Result<f32> {
-        Ok(f32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
-    }
-    fn len(&mut self, elem: usize, what: &str) -> Result<usize> {
-        let n = self.u64(what)?;
-        let left = (self.data.len() - self.pos) as u64;
-        if n.checked_mul(elem as u64).is_none_or(|b| b > left) {
-            return Err(O2vError::Format(format!(
-                "{what}: length {n} exceeds the remaining {left} bytes"
-            )));
-        }
-        Ok(n as usize)
-    }
-    /// Read a length-prefixed slice of `u32`.
-    pub fn u32s(&mut self, what: &str) -> Result<Vec<u32>> {
-        let n = self.len(4, what)?;
-        let b = self.take(n * 4, what)?;
-        Ok(b.chunks_exact(4)
-            .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect())
-    }
-    /// Read a length-prefixed slice of `u16`.
-    pub fn u16s(&mut self, what: &str) -> Result<Vec<u16>> {
-        let n = self.len(2, what)?;
-        let b = self.take(n * 2, what)?;
-        Ok(b.chunks_exact(2)
-            .map(|c| u16::from_le_bytes(c.try_into().expect("2 bytes")))
-            .collect())
-    }
-    /// Read a length-prefixed slice of `f32`.
-    pub fn f32s(&mut self, what: &str) -> Result<Vec<f32>> {
-        let n = self.len(4, what)?;
-        let b = self.take(n * 4, what)?;
-        Ok(b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect())
+    /// Read the `CONF` section written by [`MapConfig::encode`]: every float must be finite, then the whole config
+    /// must pass [`MapConfig::validate`].
+    ///
+    /// ```
+    /// let mut e = o2v_core::codec::Encoder::default();
+    /// o2v_core::MapConfig { depth_max: f32::NAN, ..Default::default() }.encode(&mut e);
+    /// let err = o2v_core::MapConfig::decode(&mut o2v_core::codec::Decoder::new(&e.buf)).unwrap_err();
+    /// assert!(err.to_string().contains("section CONF, depth_max: NaN is not finite"), "{err}");
+    /// ```
+    pub fn decode(d: &mut Decoder) -> Result<Self> {
+        d.tag(b"CONF")?;
+        let c = MapConfig {
+            voxel_size: d.finite_f32("voxel_size")?,
+            max_depth: d.u8("max_depth")?,
+            feature_dim: d.usize("feature_dim")?,
+            num_scales: d.usize("num_scales")?,
+            queue_capacity: d.usize("queue_capacity")?,
+            merge_threshold: d.finite_f32("merge_threshold")?,
+            split_threshold: d.finite_f32("split_threshold")?,
+            split_min_pixels: d.u32("split_min_pixels")?,
+            feature_precision: match d.u8("feature_precision")? {
+                0 => FeaturePrecision::F16,
+                1 => FeaturePrecision::F32,
+                v => return Err(d.error("feature_precision", format!("unknown code {v} (expected 0 or 1)"))),
+            },
+            depth_min: d.finite_f32("depth_min")?,
+            depth_max: d.finite_f32("depth_max")?,
+            retrieval: RetrievalConfig {
+                alpha: d.finite_f32("retrieval.alpha")?,
+                distance_eps: d.finite_f32("retrieval.distance_eps")?,
+                min_points: d.u32("retrieval.min_points")?,
+            },
+        };
+        c.validate()
+            .map_err(|e| d.error("config", format!("the stored config is invalid: {e}")))?;
+        Ok(c)
     }
 }
 
-fn encode_config(e: &mut Encoder, c: &MapConfig) {
-    e.tag(b"CONF");
-    e.f32(c.voxel_size);
-    e.u8(c.max_depth);
-    e.u64(c.feature_dim as u64);
-    e.u64(c.num_scales as u64);
-    e.u64(c.queue_capacity as u64);
-    e.f32(c.merge_threshold);
-    e.f32(c.split_threshold);
-    e.u32(c.split_min_pixels);
-    e.u8(match c.feature_precision {
-        FeaturePrecision::F16 => 0,
-        FeaturePrecision::F32 => 1,
-    });
-    e.f32(c.depth_min);
-    e.f32(c.depth_max);
-    e.f32(c.retrieval.alpha);
-    e.f32(c.retrieval.distance_eps);
-    e.u32(c.retrieval.min_points);
-}
-
-fn decode_config(d: &mut Decoder) -> Result<MapConfig> {
-    d.tag(b"CONF")?;
-    let c = MapConfig {
-        voxel_size: d.f32("voxel_size")?,
-        max_depth: d.u8("max_depth")?,
-        feature_dim: d.u64("feature_dim")? as usize,
-        num_scales: d.u64("num_scales")? as usize,
-        queue_capacity: d.u64("queue_capacity")? as usize,
-        merge_threshold: d.f32("merge_threshold")?,
-        split_threshold: d.f32("split_threshold")?,
-        split_min_pixels: d.u32("split_min_pixels")?,
-        feature_precision: match d.u8("feature_precision")? {
-            0 => FeaturePrecision::F16,
-            1 => FeaturePrecision::F32,
-            v => return Err(O2vError::Format(format!("unknown feature precision code {v}"))),
-        },
-        depth_min: d.f32("depth_min")?,
-        depth_max: d.f32("depth_max")?,
-        retrieval: RetrievalConfig {
-            alpha: d.f32("retrieval.alpha")?,
-            distance_eps: d.f32("retrieval.distance_eps")?,
-            min_points: d.u32("retrieval.min_points")?,
-        },
-    };
-    c.validate()
-        .map_err(|e| O2vError::Format(format!("stored config is invalid: {e}")))?;
-    Ok(c)
-}
-
-fn encode_octree(e: &mut Encoder, t: &Octree) {
-    e.tag(b"OCTR");
-    let keys: Vec<u32> = t
-        .bases()
-        .iter()
-        .flat_map(|b| b.key.to_array().map(|x| x as u32))
-        .collect();
-    let corners: Vec<u32> = t.bases().iter().flat_map(|b| b.corners).collect();
-    let roots: Vec<u32> = t.bases().iter().map(|b| b.root).collect();
-    e.u32s(&keys);
-    e.u32s(&corners);
-    e.u32s(&roots);
-    let ck: Vec<u32> = t
-        .corner_keys()
-        .iter()
-        .flat_map(|k| k.to_array().map(|x| x as u32))
-        .collect();
-    e.u32s(&ck);
-    let n = t.nodes();
-    e.u32s(&n.iter().map(|x| x.base).collect::<Vec<_>>());
-    e.u32s(&n.iter().map(|x| x.depth as u32).collect::<Vec<_>>());
-    e.u32s(
-        &n.iter()
-            .flat_map(|x| x.coord.to_array().map(|c| c as u32))
-            .collect::<Vec<_>>(),
-    );
-    e.u32s(&n.iter().map(|x| x.parent).collect::<Vec<_>>());
-    e.u32s(&n.iter().map(|x| x.first_child).collect::<Vec<_>>());
+/// Integer coordinates as their `u32` bit patterns, 3 per key.
+fn flat_keys<'a>(keys: impl Iterator<Item = &'a IVec3>) -> Vec<u32> {
+    keys.flat_map(|k| k.to_array().map(|x| x as u32)).collect()
 }
 
 fn ivec3s(v: &[u32]) -> Vec<IVec3> {
@@ -312,50 +199,213 @@ fn ivec3s(v: &[u32]) -> Vec<IVec3> {
         .collect()
 }
 
-fn decode_octree(d: &mut Decoder, c: &MapConfig) -> Result<Octree> {
-    d.tag(b"OCTR")?;
-    let keys = d.u32s("base keys")?;
-    let corners = d.u32s("base corners")?;
-    let roots = d.u32s("base roots")?;
-    let nb = roots.len();
-    if keys.len() != nb * 3 || corners.len() != nb * 8 {
-        return Err(O2vError::Format("base voxel arrays have inconsistent lengths".into()));
+impl Octree {
+    /// Write the `OCTR` section: base keys, corners and roots; corner keys; node bases, depths, coordinates, parents
+    /// and first children (each a `u32` slice; coordinates as their bit patterns).
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, Octree, codec::{Decoder, Encoder}};
+    /// let mut t = Octree::new(0.16, 1).unwrap();
+    /// t.allocate_points(&[glam::Vec3::splat(0.1)]);
+    /// t.split(0).unwrap();
+    /// let mut e = Encoder::default();
+    /// t.encode(&mut e);
+    /// let back = Octree::decode(&mut Decoder::new(&e.buf), &MapConfig::default()).unwrap();
+    /// assert_eq!((back.nodes(), back.num_leaves()), (t.nodes(), 8));
+    /// ```
+    pub fn encode(&self, e: &mut Encoder) {
+        e.tag(b"OCTR");
+        let bases = self.bases();
+        e.u32s(&flat_keys(bases.iter().map(|b| &b.key)));
+        e.u32s(&bases.iter().flat_map(|b| b.corners).collect::<Vec<_>>());
+        e.u32s(&bases.iter().map(|b| b.root).collect::<Vec<_>>());
+        e.u32s(&flat_keys(self.corner_keys().iter()));
+        let n = self.nodes();
+        e.u32s(&n.iter().map(|x| x.base).collect::<Vec<_>>());
+        e.u32s(&n.iter().map(|x| x.depth as u32).collect::<Vec<_>>());
+        e.u32s(&flat_keys(n.iter().map(|x| &x.coord)));
+        e.u32s(&n.iter().map(|x| x.parent).collect::<Vec<_>>());
+        e.u32s(&n.iter().map(|x| x.first_child).collect::<Vec<_>>());
     }
-    let bases: Vec<BaseVoxel> = (0..nb)
-        .map(|i| BaseVoxel {
-            key: IVec3::new(keys[3 * i] as i32, keys[3 * i + 1] as i32, keys[3 * i + 2] as i32),
-            corners: corners[8 * i..8 * i + 8].try_into().expect("8 corners"),
-            root: roots[i],
+
+    /// Read the `OCTR` section written by [`Octree::encode`] for a map of settings `config`; checks the lengths and
+    /// that the tree is one the octree could have built (see the [module docs](self)).
+    ///
+    /// ```
+    /// use o2v_core::{MapConfig, Octree, codec::{Decoder, Encoder}};
+    /// let mut e = Encoder::default();
+    /// e.tag(b"OCTR");
+    /// e.u32s(&[0, 0, 0]); // one base voxel at key (0, 0, 0)
+    /// e.u32s(&[0; 8]); // whose 8 corners are all corner 0: wrong
+    /// for _ in 0..7 { e.u32s(&[]); }
+    /// let err = Octree::decode(&mut Decoder::new(&e.buf), &MapConfig::default()).unwrap_err();
+    /// assert!(err.to_string().starts_with("map file format error: section OCTR"), "{err}");
+    /// ```
+    pub fn decode(d: &mut Decoder, config: &MapConfig) -> Result<Self> {
+        d.tag(b"OCTR")?;
+        let keys = d.u32s("base keys")?;
+        let corners = d.u32s("base corners")?;
+        let roots = d.u32s("base roots")?;
+        let nb = roots.len();
+        if keys.len() != nb * 3 || corners.len() != nb * 8 {
+            return Err(d.error(
+                "base voxels",
+                format!(
+                    "{nb} roots but {} key and {} corner values (expected 3 and 8 per base voxel)",
+                    keys.len(),
+                    corners.len()
+                ),
+            ));
+        }
+        let bases: Vec<BaseVoxel> = (0..nb)
+            .map(|i| BaseVoxel {
+                key: IVec3::new(keys[3 * i] as i32, keys[3 * i + 1] as i32, keys[3 * i + 2] as i32),
+                corners: corners[8 * i..8 * i + 8].try_into().expect("8 corners"),
+                root: roots[i],
+            })
+            .collect();
+        let corner_keys = d.u32s("corner keys")?;
+        if corner_keys.len() % 3 != 0 {
+            return Err(d.error(
+                "corner keys",
+                format!("{} values, not a multiple of 3", corner_keys.len()),
+            ));
+        }
+        let corner_keys = ivec3s(&corner_keys);
+        let nbase = d.u32s("node bases")?;
+        let ndepth = d.u32s("node depths")?;
+        let ncoord = d.u32s("node coords")?;
+        let nparent = d.u32s("node parents")?;
+        let nchild = d.u32s("node children")?;
+        let nn = nbase.len();
+        if ndepth.len() != nn || ncoord.len() != nn * 3 || nparent.len() != nn || nchild.len() != nn {
+            return Err(d.error(
+                "nodes",
+                format!(
+                    "{nn} node bases but {} depths, {} coordinate values, {} parents, {} children",
+                    ndepth.len(),
+                    ncoord.len(),
+                    nparent.len(),
+                    nchild.len()
+                ),
+            ));
+        }
+        let mut nodes = Vec::with_capacity(nn);
+        for i in 0..nn {
+            let depth = u8::try_from(ndepth[i])
+                .map_err(|_| d.error("node depths", format!("node {i} has depth {}", ndepth[i])))?;
+            nodes.push(Node {
+                base: nbase[i],
+                depth,
+                coord: IVec3::new(ncoord[3 * i] as i32, ncoord[3 * i + 1] as i32, ncoord[3 * i + 2] as i32),
+                parent: nparent[i],
+                first_child: nchild[i],
+            });
+        }
+        check_tree(d, config.max_depth, &bases, &corner_keys, &nodes)?;
+        Octree::from_parts(config.voxel_size, config.max_depth, bases, corner_keys, nodes).map_err(|e| match e {
+            O2vError::Format(m) => d.error("octree", m),
+            other => other,
         })
-        .collect();
-    let corner_keys = d.u32s("corner keys")?;
-    if corner_keys.len() % 3 != 0 {
-        return Err(O2vError::Format(
-            "corner key array length is not a multiple of 3".into(),
-        ));
     }
-    let nbase = d.u32s("node bases")?;
-    let ndepth = d.u32s("node depths")?;
-    let ncoord = d.u32s("node coords")?;
-    let nparent = d.u32s("node parents")?;
-    let nchild = d.u32s("node children")?;
-    let nn = nbase.len();
-    if ndepth.len() != nn || ncoord.len() != nn * 3 || nparent.len() != nn || nchild.len() != nn {
-        return Err(O2vError::Format("node arrays have inconsistent lengths".into()));
+}
+
+/// The structure checks of [`Octree::decode`] (module docs): what `allocate_key` and `split` guarantee.
+fn check_tree(d: &Decoder, max_depth: u8, bases: &[BaseVoxel], corner_keys: &[IVec3], nodes: &[Node]) -> Result<()> {
+    let limit = MAX_GRID_COORD as i64;
+    let in_grid = |k: IVec3, extra: i64| k.to_array().iter().all(|&x| (x as i64).abs() < limit + extra);
+    let mut corner_used = vec![false; corner_keys.len()];
+    for (i, b) in bases.iter().enumerate() {
+        if !in_grid(b.key, 0) {
+            return Err(d.error(
+                "base keys",
+                format!("base voxel {i} has key {:?}, outside the grid range +-{limit}", b.key),
+            ));
+        }
+        for (c, &id) in b.corners.iter().enumerate() {
+            let want = b.key + corner_offset(c);
+            if corner_keys.get(id as usize) != Some(&want) {
+                return Err(d.error(
+                    "base corners",
+                    format!("corner {c} of base voxel {i} is corner id {id}, which is not the lattice point {want:?}"),
+                ));
+            }
+            corner_used[id as usize] = true;
+        }
+        let root_ok = nodes
+            .get(b.root as usize)
+            .is_some_and(|n| n.depth == 0 && n.parent == NO_NODE && n.base as usize == i && n.coord == b.key);
+        if !root_ok {
+            return Err(d.error(
+                "base roots",
+                format!(
+                    "base voxel {i} names node {} as its root, which is not a depth-0 node of this voxel",
+                    b.root
+                ),
+            ));
+        }
     }
-    let mut nodes = Vec::with_capacity(nn);
-    for i in 0..nn {
-        let depth =
-            u8::try_from(ndepth[i]).map_err(|_| O2vError::Format(format!("node {i} has depth {}", ndepth[i])))?;
-        nodes.push(Node {
-            base: nbase[i],
-            depth,
-            coord: IVec3::new(ncoord[3 * i] as i32, ncoord[3 * i + 1] as i32, ncoord[3 * i + 2] as i32),
-            parent: nparent[i],
-            first_child: nchild[i],
-        });
+    if let Some(c) = corner_used.iter().position(|&u| !u) {
+        return Err(d.error("corner keys", format!("corner {c} belongs to no base voxel")));
     }
-    Octree::from_parts(c.voxel_size, c.max_depth, bases, ivec3s(&corner_keys), nodes)
+    for (i, n) in nodes.iter().enumerate() {
+        let bad = |field: &str, why: String| Err(d.error(field, format!("node {i} {why}")));
+        let Some(base) = bases.get(n.base as usize) else {
+            return bad(
+                "node bases",
+                format!("lies in base voxel {}, which does not exist", n.base),
+            );
+        };
+        if n.depth > max_depth {
+            return bad("node depths", format!("has depth {} > max_depth {max_depth}", n.depth));
+        }
+        if n.parent == NO_NODE {
+            if base.root as usize != i {
+                return bad(
+                    "node parents",
+                    "has no parent but is not the root of its base voxel".into(),
+                );
+            }
+        } else {
+            let p = n.parent as usize;
+            let Some(parent) = nodes.get(p).filter(|_| p < i) else {
+                return bad("node parents", format!("names parent {p}, not an earlier node"));
+            };
+            let first = parent.first_child as usize;
+            let coord = parent.coord.as_i64vec3() * 2 + corner_offset(i.wrapping_sub(first) & 7).as_i64vec3();
+            let linked = parent.first_child != NO_NODE && (first..first + 8).contains(&i);
+            if !(linked && n.depth == parent.depth + 1 && n.base == parent.base && n.coord.as_i64vec3() == coord) {
+                return bad(
+                    "node parents",
+                    format!(
+                        "is not child {} of its parent {p} (depth, base or coordinates differ)",
+                        i.wrapping_sub(first)
+                    ),
+                );
+            }
+        }
+        if n.first_child != NO_NODE {
+            let first = n.first_child as usize;
+            if first <= i || first + 8 > nodes.len() || n.depth >= max_depth {
+                return bad(
+                    "node children",
+                    format!(
+                        "has children {first}..{} (of {} nodes, at depth {})",
+                        first + 8,
+                        nodes.len(),
+                        n.depth
+                    ),
+                );
+            }
+            if let Some(c) = (first..first + 8).find(|&c| nodes[c].parent as usize != i) {
+                return bad(
+                    "node children",
+                    format!("lists node {c} as a child, whose parent is another node"),
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 fn with_path(e: std::io::Error, path: &Path) -> std::io::Error {
@@ -363,6 +413,51 @@ fn with_path(e: std::io::Error, path: &Path) -> std::io::Error {
 }
 
 impl VoxelMap {
+    /// Write the payload of a map file: the sections `CONF`, `OCTR`, `QUEU`, `INST` in order.
+    ///
+    /// ```
+    /// let m = o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).unwrap();
+    /// let mut e = o2v_core::codec::Encoder::default();
+    /// m.encode_payload(&mut e);
+    /// assert_eq!(o2v_core::persist::frame(&e.buf), m.to_bytes());
+    /// ```
+    pub fn encode_payload(&self, e: &mut Encoder) {
+        self.config.encode(e);
+        self.octree.encode(e);
+        self.queues.encode(e);
+        self.instances.encode(e);
+    }
+
+    /// Read a payload written by [`VoxelMap::encode_payload`] (no frame); every byte must belong to a section.
+    ///
+    /// ```
+    /// let m = o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).unwrap();
+    /// let mut e = o2v_core::codec::Encoder::default();
+    /// m.encode_payload(&mut e);
+    /// assert_eq!(o2v_core::VoxelMap::decode_payload(&e.buf).unwrap().config, m.config);
+    /// e.buf.push(0);
+    /// assert!(o2v_core::VoxelMap::decode_payload(&e.buf).is_err());
+    /// ```
+    pub fn decode_payload(payload: &[u8]) -> Result<Self> {
+        let mut d = Decoder::new(payload);
+        let config = MapConfig::decode(&mut d)?;
+        let octree = Octree::decode(&mut d, &config)?;
+        let queues = crate::features::FeatureQueues::decode(&mut d, &config, octree.num_nodes())?;
+        let instances = crate::retrieval::RetrievalMap::decode(&mut d, &config)?;
+        if !d.is_done() {
+            return Err(O2vError::Format(format!(
+                "{} unexpected bytes after the last section",
+                payload.len() - d.position()
+            )));
+        }
+        Ok(VoxelMap {
+            config,
+            octree,
+            queues,
+            instances,
+        })
+    }
+
     /// The whole map as bytes in the versioned, checksummed format described in [this module](self).
     ///
     /// ```
@@ -375,72 +470,31 @@ impl VoxelMap {
     /// ```
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut e = Encoder::default();
-        encode_config(&mut e, &self.config);
-        encode_octree(&mut e, &self.octree);
-        self.queues.encode(&mut e);
-        self.instances.encode(&mut e);
-        let payload = e.buf;
-        let mut out = Vec::with_capacity(payload.len() + 24);
-        out.extend_from_slice(&MAGIC);
-        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        out.extend_from_slice(&payload);
-        out.extend_from_slice(&crc32(&payload).to_le_bytes());
-        out
+        self.encode_payload(&mut e);
+        frame(&e.buf)
     }
 
-    /// Decode a map written by [`VoxelMap::to_bytes`]; rejects other versions, truncation and corruption.
+    /// Decode a map written by [`VoxelMap::to_bytes`]; rejects other versions, truncation, corruption and content
+    /// the format does not allow (see the [module docs](self)).
+    ///
+    /// ```
+    /// let err = o2v_core::VoxelMap::from_bytes(b"O2VMAP").unwrap_err();
+    /// assert!(matches!(err, o2v_core::O2vError::Format(_)));
+    /// ```
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        if bytes.len() < 24 {
-            return Err(O2vError::Format(format!(
-                "file is {} bytes, too short for a map header",
-                bytes.len()
-            )));
-        }
-        if bytes[..8] != MAGIC {
-            return Err(O2vError::Format("not an o2vmap map file (bad magic)".into()));
-        }
-        let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-        if version != FORMAT_VERSION {
-            return Err(O2vError::Format(format!(
-                "map format version {version} is not supported (this build reads version {FORMAT_VERSION})"
-            )));
-        }
-        let n = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes"));
-        let expected = 20u64.checked_add(n).and_then(|x| x.checked_add(4));
-        if expected != Some(bytes.len() as u64) {
-            return Err(O2vError::Format(format!(
-                "file is {} bytes but its header announces {} (truncated or trailing data)",
-                bytes.len(),
-                expected.map_or("an impossible size".to_string(), |x| x.to_string())
-            )));
-        }
-        let payload = &bytes[20..20 + n as usize];
-        let stored = u32::from_le_bytes(bytes[20 + n as usize..].try_into().expect("4 bytes"));
-        let actual = crc32(payload);
-        if stored != actual {
-            return Err(O2vError::Format(format!(
-                "checksum mismatch (stored {stored:08x}, computed {actual:08x}): the file is corrupt"
-            )));
-        }
-        let mut d = Decoder::new(payload);
-        let config = decode_config(&mut d)?;
-        let octree = decode_octree(&mut d, &config)?;
-        let queues = crate::features::FeatureQueues::decode(&mut d, &config, octree.num_nodes())?;
-        let instances = crate::retrieval::RetrievalMap::decode(&mut d, &config)?;
-        if !d.is_done() {
-            return Err(O2vError::Format("unexpected bytes after the last section".into()));
-        }
-        Ok(VoxelMap {
-            config,
-            octree,
-            queues,
-            instances,
-        })
+        VoxelMap::decode_payload(payload(bytes)?)
     }
 
     /// Save atomically to `path`: write a temporary file next to it, sync, then rename over `path`.
     /// On any error the previous file at `path` (if any) is untouched and the temporary file is removed.
+    ///
+    /// ```
+    /// let path = std::env::temp_dir().join(format!("o2v_doc_save_{}.o2vmap", std::process::id()));
+    /// let m = o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).unwrap();
+    /// m.save(&path).unwrap();
+    /// assert_eq!(std::fs::read(&path).unwrap(), m.to_bytes());
+    /// std::fs::remove_file(&path).unwrap();
+    /// ```
     pub fn save(&self, path: &Path) -> Result<()> {
         let bytes = self.to_bytes();
         let dir = path
@@ -476,7 +530,16 @@ impl VoxelMap {
         result.map_err(|e| O2vError::Io(with_path(e, path)))
     }
 
-    /// Load a map saved by [`VoxelMap::save`].
+    /// Load a map saved by [`VoxelMap::save`]; format errors are prefixed with the path.
+    ///
+    /// ```
+    /// let path = std::env::temp_dir().join(format!("o2v_doc_load_{}.o2vmap", std::process::id()));
+    /// std::fs::write(&path, b"not a map").unwrap();
+    /// let err = o2v_core::VoxelMap::load(&path).unwrap_err().to_string();
+    /// assert!(err.contains("o2v_doc_load") && err.contains("too short"), "{err}");
+    /// std::fs::remove_file(&path).unwrap();
+    /// assert!(matches!(o2v_core::VoxelMap::load(&path), Err(o2v_core::O2vError::Io(_))));
+    /// ```
     pub fn load(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| with_path(e, path))?;
         VoxelMap::from_bytes(&bytes).map_err(|e| match e {

@@ -602,7 +602,7 @@ impl RetrievalMap {
         let id = self.len() as u32;
         let t = &mut self.table;
         t.features.extend_from_slice(f);
-        t.weights.push(w as f32);
+        t.weights.push(w.min(f32::MAX as f64) as f32); // saturates: a saved weight is finite
         t.centroids.push(b.centroid);
         t.extent_min.push(b.extent_min);
         t.extent_max.push(b.extent_max);
@@ -624,7 +624,7 @@ impl RetrievalMap {
         if norm > 0.0 {
             row.iter_mut().zip(&mixed).for_each(|(r, v)| *r = (v / norm) as f32);
         }
-        t.weights[i] = (wi + w) as f32;
+        t.weights[i] = (wi + w).min(f32::MAX as f64) as f32;
         let ni = t.point_counts[i] as f64;
         let nj = b.point_count as f64;
         let ci = t.centroids[i].as_dvec3();
@@ -720,24 +720,86 @@ impl VoxelMap {
     }
 }
 
+use crate::codec::{Decoder, Encoder};
+
+/// Largest deviation from 1 of the norm of a saved instance feature (instance features are renormalised in f64 on
+/// every merge, so a map's rows are unit within f32 rounding, far below this).
+///
+/// ```
+/// assert!(o2v_core::retrieval::UNIT_NORM_TOLERANCE < 1e-2);
+/// ```
+pub const UNIT_NORM_TOLERANCE: f64 = 1e-3;
+
 fn flat(v: &[Vec3]) -> Vec<f32> {
     v.iter().flat_map(|p| p.to_array()).collect()
 }
 
-fn unflat(v: Vec<f32>, what: &str) -> Result<Vec<Vec3>> {
+fn unflat(d: &Decoder, v: Vec<f32>, what: &str) -> Result<Vec<Vec3>> {
     if v.len() % 3 != 0 {
-        return Err(O2vError::Format(format!(
-            "instances: {what} has {} values, not a multiple of 3",
-            v.len()
-        )));
+        return Err(d.error(what, format!("{} values, not a multiple of 3", v.len())));
     }
     Ok(v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect())
 }
 
+/// The value checks of [`RetrievalMap::decode`] on a table whose lengths already agree.
+fn check_instance_values(d: &Decoder, t: &InstanceTable, dim: usize) -> Result<()> {
+    for (i, row) in t.features.chunks_exact(dim.max(1)).enumerate() {
+        let norm = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+        if (norm - 1.0).abs() > UNIT_NORM_TOLERANCE {
+            return Err(d.error(
+                "features",
+                format!("instance {i} has a feature of norm {norm} (expected 1 within {UNIT_NORM_TOLERANCE})"),
+            ));
+        }
+    }
+    for i in 0..t.len() {
+        if t.extent_min[i].cmpgt(t.extent_max[i]).any() {
+            return Err(d.error(
+                "extent",
+                format!(
+                    "instance {i} has extent_min {:?} > extent_max {:?}",
+                    t.extent_min[i], t.extent_max[i]
+                ),
+            ));
+        }
+        if t.point_counts[i] == 0 || t.observations[i] == 0 {
+            return Err(d.error(
+                "point_counts/observations",
+                format!(
+                    "instance {i} has {} points and {} observations (expected >= 1 each)",
+                    t.point_counts[i], t.observations[i]
+                ),
+            ));
+        }
+        if t.first_frame[i] > t.last_frame[i] {
+            return Err(d.error(
+                "first_frame/last_frame",
+                format!(
+                    "instance {i} was first seen in frame {} after its last frame {}",
+                    t.first_frame[i], t.last_frame[i]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl RetrievalMap {
-    /// Write the instances section of a saved map (tag `INST`, then every column of the [`InstanceTable`];
-    /// floats keep their bit patterns, so save -> load is bit for bit).
-    pub fn encode(&self, e: &mut crate::persist::Encoder) {
+    /// Write the instances section of a saved map (tag `INST`, the count, then every column of the
+    /// [`InstanceTable`]; floats keep their bit patterns, so save -> load is bit for bit; `u64` point counts as
+    /// (low, high) `u32` pairs).
+    ///
+    /// ```
+    /// use o2v_core::{RetrievalMap, codec::{Decoder, Encoder}};
+    /// let mut r = RetrievalMap::new(o2v_core::RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+    /// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ONE]);
+    /// r.observe_instance_boxes(&[3.0, 4.0], &[1.0], &[b], 0).unwrap();
+    /// let mut e = Encoder::default();
+    /// r.encode(&mut e);
+    /// let config = o2v_core::MapConfig { feature_dim: 2, retrieval: r.config.clone(), ..Default::default() };
+    /// assert_eq!(RetrievalMap::decode(&mut Decoder::new(&e.buf), &config).unwrap().table(), r.table());
+    /// ```
+    pub fn encode(&self, e: &mut Encoder) {
         let t = &self.table;
         e.tag(b"INST");
         e.u64(t.len() as u64);
@@ -746,7 +808,6 @@ impl RetrievalMap {
         e.f32s(&flat(&t.centroids));
         e.f32s(&flat(&t.extent_min));
         e.f32s(&flat(&t.extent_max));
-        // u64 counts as (lo, hi) u32 pairs
         let counts: Vec<u32> = t
             .point_counts
             .iter()
@@ -758,8 +819,10 @@ impl RetrievalMap {
         e.u32s(&t.observations);
     }
 
-    /// Read the instances section written by [`RetrievalMap::encode`]; inconsistent lengths are a
-    /// [`O2vError::Format`] error.
+    /// Read the instances section written by [`RetrievalMap::encode`] for a map of settings `config`. Inconsistent
+    /// lengths and values the format does not allow (a non-finite float, a feature that is not unit, a negative
+    /// weight, `extent_min > extent_max`, zero points or observations, `first_frame > last_frame`) are an
+    /// [`O2vError::Format`] naming the field.
     ///
     /// ```
     /// use o2v_core::{MapConfig, VoxelMap};
@@ -769,19 +832,21 @@ impl RetrievalMap {
     /// let back = VoxelMap::from_bytes(&m.to_bytes()).unwrap();
     /// assert_eq!(back.instances.table(), m.instances.table());
     /// ```
-    pub fn decode(d: &mut crate::persist::Decoder, config: &crate::MapConfig) -> Result<Self> {
+    pub fn decode(d: &mut Decoder, config: &crate::MapConfig) -> Result<Self> {
         d.tag(b"INST")?;
-        let n = d.u64("instances: count")?;
-        let features = d.f32s("instances: features")?;
-        let weights = d.f32s("instances: weights")?;
-        let centroids = unflat(d.f32s("instances: centroids")?, "centroids")?;
-        let extent_min = unflat(d.f32s("instances: extent_min")?, "extent_min")?;
-        let extent_max = unflat(d.f32s("instances: extent_max")?, "extent_max")?;
-        let counts = d.u32s("instances: point_counts")?;
+        let n = d.u64("count")?;
+        let finite_non_negative = |w: f32| w.is_finite() && w >= 0.0;
+        let features = d.finite_f32s("features")?;
+        let weights = d.f32s_where("weights", "finite and >= 0", finite_non_negative)?;
+        let centroids = d.finite_f32s("centroids")?;
+        let centroids = unflat(d, centroids, "centroids")?;
+        let extent_min = d.finite_f32s("extent_min")?;
+        let extent_min = unflat(d, extent_min, "extent_min")?;
+        let extent_max = d.finite_f32s("extent_max")?;
+        let extent_max = unflat(d, extent_max, "extent_max")?;
+        let counts = d.u32s("point_counts")?;
         if counts.len() % 2 != 0 {
-            return Err(O2vError::Format(
-                "instances: point_counts has an odd number of words".into(),
-            ));
+            return Err(d.error("point_counts", "an odd number of words (expected (low, high) pairs)"));
         }
         let point_counts = counts
             .chunks_exact(2)
@@ -794,17 +859,19 @@ impl RetrievalMap {
             extent_min,
             extent_max,
             point_counts,
-            first_frame: d.u32s("instances: first_frame")?,
-            last_frame: d.u32s("instances: last_frame")?,
-            observations: d.u32s("instances: observations")?,
+            first_frame: d.u32s("first_frame")?,
+            last_frame: d.u32s("last_frame")?,
+            observations: d.u32s("observations")?,
         };
         if table.len() as u64 != n {
-            return Err(O2vError::Format(format!(
-                "instances: header says {n} instances, found {}",
-                table.len()
-            )));
+            return Err(d.error(
+                "count",
+                format!("the header says {n} instances, the columns hold {}", table.len()),
+            ));
         }
-        RetrievalMap::from_table(config.retrieval.clone(), config.feature_dim, table)
-            .map_err(|e| O2vError::Format(format!("instances: inconsistent section ({e})")))
+        let map = RetrievalMap::from_table(config.retrieval.clone(), config.feature_dim, table)
+            .map_err(|e| d.error("columns", format!("inconsistent lengths ({e})")))?;
+        check_instance_values(d, &map.table, map.dim)?;
+        Ok(map)
     }
 }

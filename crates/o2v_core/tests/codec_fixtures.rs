@@ -39,3 +39,43 @@ fn describe_seed_maps() {
         );
     }
 }
+
+#[test]
+fn saved_maps_decode_and_reencode_to_the_same_bytes() {
+    let mut n = 0;
+    for entry in std::fs::read_dir(maps_dir()).unwrap() {
+        let path = entry.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        let map = VoxelMap::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(map.to_bytes(), bytes, "{} re-encodes differently", path.display());
+        n += 1;
+    }
+    assert!(n >= 5, "expected the five seed maps, found {n}");
+}
+
+#[test]
+fn saved_maps_hold_what_their_builders_made() {
+    // the shapes the fuzz seeds are meant to cover (the builders use only long-standing API)
+    let load = |name: &str| VoxelMap::load(&maps_dir().join(format!("{name}.o2vmap"))).unwrap();
+    let empty = load("empty_default");
+    assert_eq!((empty.octree.num_base_voxels(), empty.instances.len()), (0, 0));
+    assert_eq!(empty.config, o2v_core::MapConfig::default());
+    let split = load("split_voxels_f16");
+    assert!(split.octree.num_nodes() > split.octree.num_base_voxels() + 8);
+    assert!(split.octree.nodes().iter().any(|n| n.depth == 2));
+    assert_eq!(split.config.feature_precision, o2v_core::FeaturePrecision::F16);
+    let f32q = load("queues_f32");
+    assert_eq!(f32q.config.feature_precision, o2v_core::FeaturePrecision::F32);
+    assert!(f32q.queues.num_blocks() > 20);
+    let fused = load("fused_with_instances");
+    assert!(fused.instances.len() >= 2 && fused.queues.num_blocks() > 0);
+    assert!(fused.instances.table().observations.iter().any(|&o| o > 1));
+    let inst = load("instances_only_f32");
+    assert_eq!(inst.octree.num_base_voxels(), 0);
+    assert!(inst.instances.len() >= 10);
+    // the builders still make maps the format round-trips
+    for (name, map) in support::seed_maps::seed_maps() {
+        let bytes = map.to_bytes();
+        assert_eq!(VoxelMap::from_bytes(&bytes).unwrap().to_bytes(), bytes, "{name}");
+    }
+}

@@ -102,3 +102,221 @@ fn save_is_atomic_and_load_round_trips() {
     assert_eq!(std::fs::read(&path).unwrap(), first);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Re-frame `payload` with a correct length and checksum, so only the section decoders can refuse it.
+fn framed(payload: &[u8]) -> Vec<u8> {
+    o2v_core::persist::frame(payload)
+}
+
+/// The payload of `m` with the `index`-th f32 written by the encoder inside `section` replaced by `value`.
+fn with_float(m: &VoxelMap, section: &[u8; 4], field: usize, element: usize, value: f32) -> Vec<u8> {
+    use o2v_core::codec::{Encoder, FieldKind};
+    let mut e = Encoder::recording();
+    m.encode_payload(&mut e);
+    let spans = e.layout().unwrap().to_vec();
+    let tag = spans
+        .iter()
+        .position(|s| s.kind == FieldKind::Tag && &e.buf[s.start..s.end] == section)
+        .unwrap();
+    let s = spans[tag + 1 + field];
+    let at = match s.kind {
+        FieldKind::F32 => s.start,
+        FieldKind::F32s => s.start + 8 + 4 * element,
+        k => panic!("field {field} of {section:?} is {k:?}, not f32"),
+    };
+    let mut payload = e.buf.clone();
+    payload[at..at + 4].copy_from_slice(&value.to_le_bytes());
+    framed(&payload)
+}
+
+fn format_message(bytes: &[u8]) -> String {
+    match VoxelMap::from_bytes(bytes) {
+        Err(O2vError::Format(m)) => m,
+        Err(e) => panic!("not a format error: {e}"),
+        Ok(_) => panic!("the map loaded"),
+    }
+}
+
+fn map_with_instances() -> VoxelMap {
+    let mut m = VoxelMap::new(MapConfig {
+        feature_dim: 2,
+        ..MapConfig::default()
+    })
+    .unwrap();
+    let pts = vec![Vec3::ONE; 30];
+    m.observe_instances(&[0.6, 0.8], &[0.5], &[0, 30], &pts, 4).unwrap();
+    m
+}
+
+#[test]
+fn nan_in_an_instance_record_with_a_valid_checksum_is_refused() {
+    // issue 17: such files loaded and queries returned NaN scores
+    let m = map_with_instances();
+    // INST fields after the tag: 0 count, 1 features, 2 weights, 3 centroids, 4 extent_min, 5 extent_max
+    for (field, name) in [
+        (1, "features"),
+        (2, "weights"),
+        (3, "centroids"),
+        (4, "extent_min"),
+        (5, "extent_max"),
+    ] {
+        for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let msg = format_message(&with_float(&m, b"INST", field, 0, v));
+            assert!(msg.contains(&format!("section INST, {name}: {name}[0] = ")), "{msg}");
+            assert!(msg.contains("expected finite"), "{msg}");
+        }
+    }
+}
+
+#[test]
+fn out_of_range_floats_are_refused_naming_the_field() {
+    let m = map_with_instances();
+    let cases: [(&[u8; 4], usize, usize, f32, &str); 6] = [
+        (b"INST", 1, 0, 0.1, "features: instance 0 has a feature of norm"),
+        (
+            b"INST",
+            2,
+            0,
+            -1.0,
+            "weights: weights[0] = -1 (expected finite and >= 0)",
+        ),
+        (b"INST", 4, 0, 5.0, "extent: instance 0 has extent_min"),
+        (b"CONF", 0, 0, -0.16, "voxel_size"),
+        (b"CONF", 0, 0, f32::NAN, "section CONF, voxel_size: NaN is not finite"),
+        (
+            b"CONF",
+            10,
+            0,
+            f32::INFINITY,
+            "section CONF, depth_max: inf is not finite",
+        ),
+    ];
+    for (section, field, element, v, needle) in cases {
+        let msg = format_message(&with_float(&m, section, field, element, v));
+        assert!(msg.contains(needle), "{needle:?} not in {msg:?}");
+    }
+    // queue weights and rows
+    let mut q = VoxelMap::new(MapConfig {
+        feature_dim: 2,
+        feature_precision: o2v_core::FeaturePrecision::F32,
+        ..MapConfig::default()
+    })
+    .unwrap();
+    q.octree.allocate_points(&[Vec3::splat(0.1)]);
+    q.queues.observe(0, 0, &[1.0, 0.0], 2.0, 0).unwrap();
+    // QUEU fields after the tag: 0 precision, 1 rows, 2 slots, 3 lengths, 4 weights, 5 last-seen
+    let msg = format_message(&with_float(&q, b"QUEU", 4, 0, -2.0));
+    assert!(msg.contains("section QUEU, weights: weights[0] = -2"), "{msg}");
+    let msg = format_message(&with_float(&q, b"QUEU", 1, 0, 3.0));
+    assert!(
+        msg.contains("section QUEU, rows: entry 0 of block 0 has norm 3"),
+        "{msg}"
+    );
+    let msg = format_message(&with_float(&q, b"QUEU", 1, 1, f32::NAN));
+    assert!(msg.contains("section QUEU, rows: rows[1] = NaN"), "{msg}");
+    // an unused row of a block may hold any finite value, not a NaN
+    assert!(VoxelMap::from_bytes(&with_float(&q, b"QUEU", 1, 2, 7.0)).is_ok());
+    assert!(VoxelMap::from_bytes(&with_float(&q, b"QUEU", 1, 2, f32::NAN)).is_err());
+}
+
+#[test]
+fn overflowing_weights_saturate_so_the_map_still_loads() {
+    use o2v_core::fusion::MaskObservations;
+    use o2v_core::retrieval::CandidateBox;
+    let mut m = VoxelMap::new(MapConfig {
+        feature_dim: 2,
+        num_scales: 1,
+        ..MapConfig::default()
+    })
+    .unwrap();
+    let pts = vec![Vec3::splat(0.05); 50];
+    let labels = vec![0; 50];
+    for frame in 0..2 {
+        let masks = MaskObservations {
+            label_maps: &labels,
+            features: &[0.6, 0.8],
+            confidence: &[3e38], // 50 pixels x 3e38 overflows f32
+        };
+        m.integrate_points(&pts, &masks, frame).unwrap();
+        let b = CandidateBox {
+            centroid: Vec3::ZERO,
+            extent_min: Vec3::splat(-1.0),
+            extent_max: Vec3::ONE,
+            point_count: 1 << 40,
+        };
+        m.observe_instance_boxes(&[0.6, 0.8], &[3e38], &[b], frame).unwrap();
+    }
+    let back = VoxelMap::from_bytes(&m.to_bytes()).expect("a map the code built must load");
+    let entries = back.queues.entries(0, 0);
+    assert_eq!(entries.weights, vec![f32::MAX]);
+    assert!(entries.features.iter().all(|v| v.is_finite()));
+    assert!((entries.features[0] - 0.6).abs() < 1e-3 && (entries.features[1] - 0.8).abs() < 1e-3);
+    assert_eq!(back.instances.table().weights, vec![f32::MAX]);
+    assert_eq!(back.instances.len(), 1);
+}
+
+#[test]
+fn an_infinite_depth_max_is_refused_when_the_map_is_made() {
+    // a map that could be made but not loaded back would lose its data at the first save
+    let config = MapConfig {
+        depth_max: f32::INFINITY,
+        ..MapConfig::default()
+    };
+    let err = VoxelMap::new(config).unwrap_err().to_string();
+    assert!(err.contains("depth_min/depth_max") && err.contains("inf"), "{err}");
+}
+
+/// Node links that the octree could never have built, each with a correct checksum.
+#[test]
+fn an_inconsistent_octree_is_refused_without_hanging() {
+    use o2v_core::codec::{Encoder, FieldKind};
+    let m = sample_map(&[Vec3::splat(0.1), Vec3::new(1.0, 0.5, 0.2)]);
+    let mut e = Encoder::recording();
+    m.encode_payload(&mut e);
+    let spans = e.layout().unwrap().to_vec();
+    let octr = spans
+        .iter()
+        .position(|s| s.kind == FieldKind::Tag && &e.buf[s.start..s.end] == b"OCTR")
+        .unwrap();
+    // OCTR fields: 0 base keys, 1 base corners, 2 base roots, 3 corner keys, 4 node bases, 5 node depths,
+    // 6 node coords, 7 node parents, 8 node children
+    let set = |field: usize, element: usize, value: u32| {
+        let s = spans[octr + 1 + field];
+        let at = s.start + 8 + 4 * element;
+        let mut payload = e.buf.clone();
+        payload[at..at + 4].copy_from_slice(&value.to_le_bytes());
+        framed(&payload)
+    };
+    let root = m.octree.bases()[0].root as usize;
+    let first = m.octree.nodes()[root].first_child;
+    assert_ne!(first, o2v_core::NO_NODE, "the sample map splits base voxel 0");
+    let cases = [
+        (set(8, root, root as u32), "node children"), // a node that is its own first child
+        (set(7, first as usize, first + 1), "node children"), // a child naming a sibling as parent
+        (set(6, first as usize * 3, 12345), "node parents"), // a child at the wrong coordinates
+        (set(5, first as usize, 0), "node parents"),  // a child at depth 0
+        (set(2, 0, first), "base roots"),             // a base whose root is a child node
+        (set(1, 3, 0), "base corners"),               // a corner at the wrong lattice point
+        (set(0, 0, 20_000_000), "base"),              // a key beyond the grid range
+        (set(8, first as usize, 0), "node children"), // a leaf pointing back at node 0
+    ];
+    for (bytes, needle) in cases {
+        let msg = format_message(&bytes);
+        assert!(
+            msg.contains("section OCTR") && msg.contains(needle),
+            "{needle:?} not in {msg:?}"
+        );
+    }
+}
+
+#[test]
+fn the_old_encoder_names_still_work() {
+    // `persist::{Encoder, Decoder, crc32}` are the codec's, re-exported for existing callers
+    let mut e = o2v_core::persist::Encoder::default();
+    e.u32(5);
+    assert_eq!(o2v_core::persist::Decoder::new(&e.buf).u32("x").unwrap(), 5);
+    assert_eq!(
+        o2v_core::persist::crc32(b"123456789"),
+        o2v_core::codec::crc32(b"123456789")
+    );
+}

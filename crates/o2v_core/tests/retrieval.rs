@@ -526,7 +526,7 @@ fn save_load_round_trips_instances_bit_for_bit() {
         let mut e = o2v_core::persist::Encoder::default();
         e.tag(b"INST");
         e.u64(1);
-        e.f32s(&[0.0; 8]);
+        e.f32s(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]); // a unit feature (the decoder checks)
         e.f32s(&[1.0]);
         for _ in 0..3 {
             e.f32s(&[0.0; 3]);

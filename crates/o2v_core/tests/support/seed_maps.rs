@@ -59,7 +59,9 @@ fn split_voxels_f16() -> VoxelMap {
     for (i, &leaf) in leaves.iter().enumerate().step_by(4) {
         for t in 0..(1 + i % 5) {
             let f = rng.vector(8);
-            m.queues.observe(leaf, i % 2, &f, rng.uniform(0.5, 4.0), t as u32).unwrap();
+            m.queues
+                .observe(leaf, i % 2, &f, rng.uniform(0.5, 4.0), t as u32)
+                .unwrap();
         }
     }
     m
@@ -132,7 +134,11 @@ fn fused_with_instances() -> VoxelMap {
         m.integrate_points(&pts, &obs, frame).unwrap();
         let boxes: Vec<CandidateBox> = (0..masks)
             .map(|j| {
-                let c = Vec3::new(if j % 2 == 0 { -0.3 } else { 0.3 }, 0.0, if j >= 2 { 1.0 } else { 0.45 });
+                let c = Vec3::new(
+                    if j % 2 == 0 { -0.3 } else { 0.3 },
+                    0.0,
+                    if j >= 2 { 1.0 } else { 0.45 },
+                );
                 CandidateBox {
                     centroid: c + Vec3::splat(0.01 * frame as f32),
                     extent_min: c - Vec3::splat(0.25),
@@ -171,7 +177,8 @@ fn instances_only_f32() -> VoxelMap {
             })
             .collect();
         let confidence: Vec<f32> = (0..n).map(|_| rng.uniform(0.0, 1.0)).collect();
-        m.observe_instance_boxes(&features, &confidence, &boxes, 10 * frame).unwrap();
+        m.observe_instance_boxes(&features, &confidence, &boxes, 10 * frame)
+            .unwrap();
     }
     m
 }
