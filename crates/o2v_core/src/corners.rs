@@ -9,6 +9,15 @@ use rayon::prelude::*;
 ///
 /// Corner `i` of a row is at offset [`crate::key::corner_offset`]`(i)` of the voxel. Points outside allocated voxels
 /// (or non-finite) have `valid = false`, ids `-1` and weights `0`.
+///
+/// ```
+/// let mut t = o2v_core::Octree::new(1.0, 0).unwrap();
+/// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+/// let r: o2v_core::TrilinearLookup = t.trilinear(&[glam::Vec3::new(0.0, 0.0, 0.0)]);
+/// assert_eq!(r.corner_ids[..8], [0, 1, 2, 3, 4, 5, 6, 7]);
+/// assert_eq!(r.weights[0], 1.0); // at corner 0
+/// assert_eq!(r.valid, vec![true]);
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct TrilinearLookup {
     /// `(N, 8)` corner ids, `-1` for invalid points.

@@ -4,6 +4,14 @@ use thiserror::Error;
 
 /// Everything that can go wrong in `o2v_core`. The Python binding maps each variant to an exception
 /// (`InvalidArgument` -> `ValueError`, `NotFound` -> `KeyError`, `Format`/`Io` -> `O2vFormatError`/`OSError`).
+///
+/// ```
+/// use o2v_core::O2vError;
+/// let e = O2vError::NotFound { kind: "instance", id: 9, len: 3 };
+/// assert_eq!(e.to_string(), "instance id 9 not found (the map holds 3)");
+/// let e = o2v_core::VoxelMap::from_bytes(b"nope").unwrap_err();
+/// assert!(matches!(e, O2vError::Format(_)));
+/// ```
 #[derive(Debug, Error)]
 pub enum O2vError {
     /// An argument has the wrong shape, range or value; the message names the argument and what was expected.
@@ -48,4 +56,15 @@ impl O2vError {
 }
 
 /// Result alias used across the core.
+///
+/// ```
+/// fn half(x: u32) -> o2v_core::Result<u32> {
+///     if x % 2 == 1 {
+///         return Err(o2v_core::O2vError::invalid("x", format!("expected an even number, got {x}")));
+///     }
+///     Ok(x / 2)
+/// }
+/// assert_eq!(half(4).unwrap(), 2);
+/// assert!(half(3).is_err());
+/// ```
 pub type Result<T> = std::result::Result<T, O2vError>;

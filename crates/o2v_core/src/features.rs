@@ -45,9 +45,9 @@ use rayon::prelude::*;
 pub const NO_BLOCK: u32 = u32::MAX;
 
 /// Largest norm a queue row in use may have in a saved map. A row is a weighted mean of unit vectors (norm `<= 1`
-/// in exact arithmetic); rounding of the f32 merges and of f16 storage can lift it a little above 1 (at most a few
-/// times `1e-3` in long runs, see `tests/features.rs`), so the decoder allows this margin and refuses anything
-/// larger as corrupt.
+/// in exact arithmetic); rounding of the f32 merges and of f16 storage lifts it a little above 1 (under `1e-4` over
+/// 4000 merges, `long_runs_keep_rows_unit_ish` in `tests/features.rs`), so the decoder allows a wide margin and
+/// refuses anything larger as corrupt.
 ///
 /// ```
 /// assert!(o2v_core::features::MAX_ROW_NORM > 1.0 && o2v_core::features::MAX_ROW_NORM < 1.1);
@@ -55,6 +55,12 @@ pub const NO_BLOCK: u32 = u32::MAX;
 pub const MAX_ROW_NORM: f64 = 1.05;
 
 /// The contiguous arena of queue feature rows, in the storage precision of the map.
+///
+/// ```
+/// use o2v_core::features::{FeatureQueues, FeatureRows};
+/// let q = FeatureQueues::new(&Default::default()); // f16 by default
+/// assert!(matches!(q.to_parts().rows, FeatureRows::F16(ref v) if v.is_empty()));
+/// ```
 #[derive(Clone, Debug, PartialEq)]
 pub enum FeatureRows {
     /// Half-precision rows.
@@ -65,6 +71,11 @@ pub enum FeatureRows {
 
 impl FeatureRows {
     /// Number of stored values.
+    ///
+    /// ```
+    /// let rows = o2v_core::features::FeatureRows::F32(vec![0.5; 6]);
+    /// assert_eq!(rows.len(), 6);
+    /// ```
     pub fn len(&self) -> usize {
         match self {
             FeatureRows::F16(v) => v.len(),
@@ -73,6 +84,10 @@ impl FeatureRows {
     }
 
     /// Whether no values are stored.
+    ///
+    /// ```
+    /// assert!(o2v_core::features::FeatureRows::F16(Vec::new()).is_empty());
+    /// ```
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -147,6 +162,15 @@ impl Elem for f16 {
 
 /// One vote of a batch: observation `feature` (an index into the batch's unit feature table) with weight `k` for the
 /// queue of (`node`, `scale`).
+///
+/// ```
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+/// use o2v_core::features::{FeatureQueues, Vote};
+/// let mut q = FeatureQueues::new(&config);
+/// let vote = Vote { node: 4, scale: 1, feature: 0, k: 2.0 };
+/// q.apply_votes(&[vote], &[1.0, 0.0], 9);
+/// assert_eq!(q.entries(4, 1).weights, vec![2.0]);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Vote {
     /// Node id (a leaf).
@@ -160,6 +184,14 @@ pub struct Vote {
 }
 
 /// The entries of one queue, as returned by [`FeatureQueues::entries`].
+///
+/// ```
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+/// let mut q = o2v_core::features::FeatureQueues::new(&config);
+/// q.observe(0, 0, &[0.0, 2.0], 1.5, 3).unwrap();
+/// let e = q.entries(0, 0);
+/// assert_eq!((e.features, e.weights, e.last_seen), (vec![0.0, 1.0], vec![1.5], vec![3]));
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct QueueEntries {
     /// `(q, D)` row-major stored rows `M_q` (weighted means of unit observations, norm <= 1).
@@ -199,6 +231,15 @@ pub struct FeatureQueues {
 }
 
 /// The raw parts of [`FeatureQueues`] (for persistence), see the module documentation for their layout.
+///
+/// ```
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+/// let mut q = o2v_core::features::FeatureQueues::new(&config);
+/// q.observe(1, 1, &[1.0, 0.0], 1.0, 0).unwrap();
+/// let parts = q.to_parts();
+/// assert_eq!((parts.slots.len(), parts.lens.clone(), parts.weights.len()), (4, vec![1], 3));
+/// assert_eq!(parts.slots[3], 0); // node 1, scale 1 -> block 0
+/// ```
 #[derive(Clone, Debug, PartialEq)]
 pub struct QueueParts {
     /// `node * S + scale -> block id` or [`NO_BLOCK`].
@@ -215,6 +256,11 @@ pub struct QueueParts {
 
 impl FeatureQueues {
     /// Empty queues for the given map settings.
+    ///
+    /// ```
+    /// let q = o2v_core::features::FeatureQueues::new(&o2v_core::MapConfig::default());
+    /// assert_eq!((q.dim(), q.num_scales(), q.capacity(), q.num_blocks()), (512, 3, 4, 0));
+    /// ```
     pub fn new(config: &MapConfig) -> Self {
         FeatureQueues {
             dim: config.feature_dim,
@@ -233,6 +279,18 @@ impl FeatureQueues {
     }
 
     /// Rebuild queues from their parts (persistence); checks that the parts fit `config` and each other.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// use o2v_core::features::FeatureQueues;
+    /// let mut q = FeatureQueues::new(&config);
+    /// q.observe(0, 1, &[1.0, 1.0], 1.0, 0).unwrap();
+    /// let back = FeatureQueues::from_parts(&config, q.to_parts()).unwrap();
+    /// assert_eq!(back.entries(0, 1), q.entries(0, 1));
+    /// let mut bad = q.to_parts();
+    /// bad.lens[0] = 9; // more entries than queue_capacity
+    /// assert!(FeatureQueues::from_parts(&config, bad).is_err());
+    /// ```
     pub fn from_parts(config: &MapConfig, parts: QueueParts) -> Result<Self> {
         let mut q = FeatureQueues::new(config);
         let blocks = parts.lens.len();
@@ -272,6 +330,13 @@ impl FeatureQueues {
     }
 
     /// The raw parts (for persistence).
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// assert_eq!(q.to_parts().rows.len(), 3 * 2); // one block of Q x D values
+    /// ```
     pub fn to_parts(&self) -> QueueParts {
         QueueParts {
             slots: self.slots.clone(),
@@ -283,30 +348,61 @@ impl FeatureQueues {
     }
 
     /// Feature dimension D.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 8, ..Default::default() };
+    /// assert_eq!(o2v_core::features::FeatureQueues::new(&config).dim(), 8);
+    /// ```
     #[inline]
     pub fn dim(&self) -> usize {
         self.dim
     }
 
     /// Number of scales S.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { num_scales: 2, ..Default::default() };
+    /// assert_eq!(o2v_core::features::FeatureQueues::new(&config).num_scales(), 2);
+    /// ```
     #[inline]
     pub fn num_scales(&self) -> usize {
         self.num_scales
     }
 
     /// Entries per queue Q.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { queue_capacity: 6, ..Default::default() };
+    /// assert_eq!(o2v_core::features::FeatureQueues::new(&config).capacity(), 6);
+    /// ```
     #[inline]
     pub fn capacity(&self) -> usize {
         self.capacity
     }
 
     /// Number of allocated blocks (observed (node, scale) pairs).
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// q.observe(0, 1, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// assert_eq!(q.num_blocks(), 2);
+    /// ```
     #[inline]
     pub fn num_blocks(&self) -> usize {
         self.lens.len()
     }
 
     /// Bytes held by the arena, weights, frames, lengths and slot table.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// // 3 x 2 f16 values, 3 weights, 3 frames, 1 length, 2 slots
+    /// assert_eq!(q.memory_bytes(), 3 * 2 * 2 + 3 * 4 + 3 * 4 + 1 + 2 * 4);
+    /// ```
     pub fn memory_bytes(&self) -> usize {
         let row_bytes = match &self.rows {
             FeatureRows::F16(_) => self.rows_in_use() * 2,
@@ -322,6 +418,13 @@ impl FeatureQueues {
     }
 
     /// The block id of (`node`, `scale`), if it was ever observed.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(5, 1, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// assert_eq!((q.block_of(5, 1), q.block_of(5, 0), q.block_of(5, 7)), (Some(0), None, None));
+    /// ```
     #[inline]
     pub fn block_of(&self, node: u32, scale: usize) -> Option<u32> {
         if scale >= self.num_scales {
@@ -332,6 +435,14 @@ impl FeatureQueues {
     }
 
     /// Number of entries in use in the queue of (`node`, `scale`) (0 if never observed).
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// q.observe(0, 0, &[0.0, 1.0], 1.0, 1).unwrap();
+    /// assert_eq!((q.len_of(0, 0), q.len_of(1, 0)), (2, 0));
+    /// ```
     pub fn len_of(&self, node: u32, scale: usize) -> usize {
         self.block_of(node, scale).map_or(0, |b| self.lens[b as usize] as usize)
     }
@@ -367,6 +478,16 @@ impl FeatureQueues {
 
     /// Vote one observation `f` (normalised here; must be finite and non-zero, length D) with weight `k >= 0` into the
     /// queue of (`node`, `scale`) in frame `frame` (rule in the module documentation). `k == 0` changes nothing.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[2.0, 0.0], 1.0, 0).unwrap(); // normalised to (1, 0)
+    /// q.observe(0, 0, &[1.0, 0.1], 3.0, 1).unwrap(); // cosine 0.995: merges
+    /// assert_eq!(q.entries(0, 0).weights, vec![4.0]);
+    /// assert!(q.observe(0, 0, &[f32::NAN, 0.0], 1.0, 2).is_err());
+    /// assert!(q.observe(0, 0, &[1.0, 0.0], -1.0, 2).is_err());
+    /// ```
     pub fn observe(&mut self, node: u32, scale: usize, f: &[f32], k: f32, frame: u32) -> Result<()> {
         self.check_scale(scale)?;
         if f.len() != self.dim {
@@ -398,6 +519,21 @@ impl FeatureQueues {
     /// Apply a batch of votes whose features are rows of `unit_features` (`(F, D)`, unit length). Votes of the same
     /// (node, scale) must be contiguous in `votes`; they are applied in order. Different queues are updated in
     /// parallel; rows are converted to f32 once per queue and rounded back to the storage precision once.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// use o2v_core::features::{FeatureQueues, Vote};
+    /// let mut q = FeatureQueues::new(&config);
+    /// let unit = [1.0, 0.0, 0.0, 1.0]; // two unit features
+    /// let votes = [
+    ///     Vote { node: 0, scale: 0, feature: 0, k: 1.0 },
+    ///     Vote { node: 0, scale: 0, feature: 1, k: 2.0 }, // same queue, contiguous
+    ///     Vote { node: 3, scale: 1, feature: 1, k: 1.0 },
+    /// ];
+    /// q.apply_votes(&votes, &unit, 7);
+    /// assert_eq!(q.entries(0, 0).weights, vec![1.0, 2.0]);
+    /// assert_eq!(q.entries(3, 1).last_seen, vec![7]);
+    /// ```
     pub fn apply_votes(&mut self, votes: &[Vote], unit_features: &[f32], frame: u32) {
         // size the arena once for the blocks this batch opens (no repeated geometric growth and copies)
         let mut opening = 0usize;
@@ -458,6 +594,12 @@ impl FeatureQueues {
     }
 
     /// The entries of the queue of (`node`, `scale`), empty if it was never observed.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let q = o2v_core::features::FeatureQueues::new(&config);
+    /// assert_eq!(q.entries(0, 0), Default::default()); // never observed
+    /// ```
     pub fn entries(&self, node: u32, scale: usize) -> QueueEntries {
         let Some(b) = self.block_of(node, scale) else {
             return QueueEntries::default();
@@ -475,6 +617,17 @@ impl FeatureQueues {
 
     /// Write the fused feature `normalise(sum_q K_q M_q)` of (`node`, `scale`) into `out` (length D) and return true,
     /// or write zeros and return false when the queue is empty (or its sum vanishes). `tmp` is scratch space.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// q.observe(0, 0, &[0.0, 1.0], 1.0, 0).unwrap();
+    /// let (mut out, mut tmp) = (vec![0.0; 2], Vec::new());
+    /// assert!(q.fused_into(0, 0, &mut out, &mut tmp));
+    /// assert!((out[0] - 0.5f32.sqrt()).abs() < 1e-3 && (out[1] - 0.5f32.sqrt()).abs() < 1e-3);
+    /// assert!(!q.fused_into(1, 0, &mut out, &mut tmp) && out == [0.0, 0.0]);
+    /// ```
     pub fn fused_into(&self, node: u32, scale: usize, out: &mut [f32], tmp: &mut Vec<f32>) -> bool {
         out.fill(0.0);
         let Some(b) = self.block_of(node, scale) else {
@@ -494,6 +647,14 @@ impl FeatureQueues {
     }
 
     /// The fused feature of (`node`, `scale`) (unit length), or `None` if never observed.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 1, &[0.0, 3.0], 1.0, 0).unwrap();
+    /// assert_eq!(q.fused(0, 1), Some(vec![0.0, 1.0]));
+    /// assert_eq!(q.fused(0, 0), None);
+    /// ```
     pub fn fused(&self, node: u32, scale: usize) -> Option<Vec<f32>> {
         let mut out = vec![0.0; self.dim];
         let mut tmp = Vec::new();
@@ -501,6 +662,14 @@ impl FeatureQueues {
     }
 
     /// The strongest entry (largest `K`, ties: lowest index) of (`node`, `scale`): its unit direction and weight.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap();
+    /// q.observe(0, 0, &[0.0, 1.0], 5.0, 1).unwrap();
+    /// assert_eq!(q.strongest(0, 0), Some((vec![0.0, 1.0], 5.0)));
+    /// ```
     pub fn strongest(&self, node: u32, scale: usize) -> Option<(Vec<f32>, f32)> {
         let e = self.entries(node, scale);
         let mut best: Option<usize> = None;
@@ -516,6 +685,16 @@ impl FeatureQueues {
 
     /// Copy the queues of `parent` (every scale it has one) into each of `children`, so the children start from the
     /// parent's multi-view history after a split. The parent keeps its own copy.
+    ///
+    /// ```
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
+    /// let mut q = o2v_core::features::FeatureQueues::new(&config);
+    /// q.observe(0, 1, &[1.0, 0.0], 2.0, 0).unwrap();
+    /// let children = [1, 2, 3, 4, 5, 6, 7, 8];
+    /// q.inherit(0, &children);
+    /// assert!(children.iter().all(|&c| q.entries(c, 1) == q.entries(0, 1)));
+    /// assert_eq!(q.num_blocks(), 9);
+    /// ```
     pub fn inherit(&mut self, parent: u32, children: &[u32; 8]) {
         let (q, d) = (self.capacity, self.dim);
         for s in 0..self.num_scales {
@@ -642,12 +821,24 @@ impl FeatureQueues {
 }
 
 /// `f / |f|`, or `None` for a zero or non-finite vector.
+///
+/// ```
+/// assert_eq!(o2v_core::features::normalized(&[3.0, 4.0]), Some(vec![0.6, 0.8]));
+/// assert_eq!(o2v_core::features::normalized(&[0.0, 0.0]), None);
+/// ```
 pub fn normalized(f: &[f32]) -> Option<Vec<f32>> {
     let mut v = f.to_vec();
     normalize_in_place(&mut v).then_some(v)
 }
 
 /// Scale `v` to unit length; returns false (and zeroes `v`) when its norm is zero or not finite.
+///
+/// ```
+/// let mut v = [0.0, 2.0];
+/// assert!(o2v_core::features::normalize_in_place(&mut v) && v == [0.0, 1.0]);
+/// let mut bad = [f32::INFINITY, 1.0];
+/// assert!(!o2v_core::features::normalize_in_place(&mut bad) && bad == [0.0, 0.0]);
+/// ```
 pub fn normalize_in_place(v: &mut [f32]) -> bool {
     let n = dot(v, v).sqrt();
     if n.is_finite() && n > 0.0 {
@@ -661,6 +852,11 @@ pub fn normalize_in_place(v: &mut [f32]) -> bool {
 }
 
 /// Dot product (8 independent accumulators, so it vectorises).
+///
+/// ```
+/// let a: Vec<f32> = (0..10).map(|i| i as f32).collect();
+/// assert_eq!(o2v_core::features::dot(&a, &a), 285.0);
+/// ```
 #[inline]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];

@@ -15,9 +15,24 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 /// Per-axis multipliers of the spatial hash (Instant-NGP's primes).
+///
+/// ```
+/// use o2v_core::hashgrid::{HASH_PRIMES, hash_grid_corners};
+/// // the origin cell's corner 0 hashes to row 0 of level 0; corner 1 (offset z + 1) to HASH_PRIMES[2] mod the size
+/// let c = hash_grid_corners(&[glam::Vec3::splat(0.5)], &[1.0], 1 << 20).unwrap();
+/// assert_eq!(c.rows[c.local[0] as usize], 0);
+/// assert_eq!(c.rows[c.local[1] as usize] as i64, HASH_PRIMES[2] % (1 << 20));
+/// ```
 pub const HASH_PRIMES: [i64; 3] = [1, 2_654_435_761, 805_459_861];
 
 /// Corners of a batch of points on every level of a hash grid.
+///
+/// ```
+/// let c = o2v_core::hashgrid::hash_grid_corners(&[glam::Vec3::splat(0.5); 2], &[1.0], 64).unwrap();
+/// assert_eq!(c.local.len(), 2 * 8);
+/// assert!(c.rows.windows(2).all(|w| w[0] < w[1])); // distinct, ascending
+/// assert!(c.weights.iter().all(|&w| w == 0.125));
+/// ```
 #[derive(Debug, Clone, PartialEq)]
 pub struct HashGridCorners {
     /// The distinct table rows touched, ascending.

@@ -6,6 +6,12 @@ use std::hash::{BuildHasherDefault, Hasher};
 
 /// Largest absolute grid coordinate accepted; points farther out are rejected as invalid
 /// (keeps every child and corner coordinate inside `i32`).
+///
+/// ```
+/// use o2v_core::key::{MAX_GRID_COORD, voxel_key};
+/// assert!(voxel_key(glam::Vec3::new(0.5 * MAX_GRID_COORD, 0.0, 0.0), 1.0).is_some());
+/// assert!(voxel_key(glam::Vec3::new(MAX_GRID_COORD, 0.0, 0.0), 1.0).is_none());
+/// ```
 pub const MAX_GRID_COORD: f32 = 1.0e7;
 
 /// The base-grid key of the voxel that holds `point`: `floor(point / voxel_size)` per axis.
@@ -92,6 +98,14 @@ pub const fn corner_offset(i: usize) -> IVec3 {
 }
 
 /// A small multiplicative hasher for integer keys (much faster than SipHash; keys are not adversarial).
+///
+/// ```
+/// use std::hash::{BuildHasher, BuildHasherDefault};
+/// let build = BuildHasherDefault::<o2v_core::key::KeyHasher>::default();
+/// let key = glam::IVec3::new(1, 2, 3);
+/// assert_eq!(build.hash_one(key), build.hash_one(key));
+/// assert_ne!(build.hash_one(key), build.hash_one(glam::IVec3::new(3, 2, 1)));
+/// ```
 #[derive(Default, Clone, Copy)]
 pub struct KeyHasher(u64);
 
@@ -121,6 +135,12 @@ impl Hasher for KeyHasher {
 }
 
 /// Hash map from integer keys to ids using [`KeyHasher`].
+///
+/// ```
+/// let mut ids = o2v_core::key::KeyMap::default();
+/// ids.insert(glam::IVec3::new(-1, 0, 4), 7u32);
+/// assert_eq!(ids.get(&glam::IVec3::new(-1, 0, 4)), Some(&7));
+/// ```
 pub type KeyMap<V> = HashMap<IVec3, V, BuildHasherDefault<KeyHasher>>;
 
 #[cfg(test)]

@@ -51,8 +51,18 @@ use std::path::Path;
 pub use crate::codec::{Decoder, Encoder, crc32};
 
 /// File magic: "O2VMAP", a zero byte and the major layout number.
+///
+/// ```
+/// let file = o2v_core::VoxelMap::new(Default::default()).unwrap().to_bytes();
+/// assert_eq!(file[..8], o2v_core::persist::MAGIC);
+/// ```
 pub const MAGIC: [u8; 8] = *b"O2VMAP\x00\x01";
 /// Current format version; files of other versions are rejected.
+///
+/// ```
+/// let file = o2v_core::VoxelMap::new(Default::default()).unwrap().to_bytes();
+/// assert_eq!(file[8..12], o2v_core::persist::FORMAT_VERSION.to_le_bytes());
+/// ```
 pub const FORMAT_VERSION: u32 = 1;
 
 /// Bytes of the frame around the payload: magic, version, length (20) and the checksum (4).

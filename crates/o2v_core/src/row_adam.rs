@@ -8,6 +8,11 @@ use crate::error::{O2vError, Result};
 use rayon::prelude::*;
 
 /// Adam's hyper-parameters.
+///
+/// ```
+/// let p = o2v_core::row_adam::AdamParams { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-15 };
+/// assert!(p.beta1 < p.beta2);
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdamParams {
     /// Learning rate.
@@ -21,6 +26,16 @@ pub struct AdamParams {
 }
 
 /// A row-major `(N, width)` table with its Adam moments and per-row step counts, all borrowed mutably.
+///
+/// ```
+/// use o2v_core::row_adam::{AdamParams, RowAdamTable, row_adam_step};
+/// let (mut x, mut m, mut v) = (vec![1.0f32; 2], vec![0.0f32; 2], vec![0.0f32; 2]);
+/// let table = RowAdamTable { values: &mut x, exp_avg: &mut m, exp_avg_sq: &mut v, width: 1 };
+/// let mut steps = vec![0i64; 2];
+/// let p = AdamParams { lr: 0.5, beta1: 0.9, beta2: 0.999, eps: 1e-8 };
+/// row_adam_step(table, &mut steps, &[0], &[2.0], p, true).unwrap();
+/// assert!((x[0] - 0.5).abs() < 1e-6 && x[1] == 1.0); // only row 0 moved, by lr
+/// ```
 #[derive(Debug)]
 pub struct RowAdamTable<'a> {
     /// The values, `N * width`.

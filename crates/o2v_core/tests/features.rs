@@ -229,3 +229,42 @@ fn slot_table_stays_whole_nodes_and_round_trips() {
         assert_eq!(back.to_parts(), parts);
     }
 }
+
+/// Rounding lifts a merged row's norm above 1 only a little, far below the decoder's bound `MAX_ROW_NORM`.
+#[test]
+fn long_runs_keep_rows_unit_ish() {
+    use o2v_core::features::MAX_ROW_NORM;
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut uniform = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    for precision in [FeaturePrecision::F16, FeaturePrecision::F32] {
+        for dim in [8usize, 512] {
+            let mut q = FeatureQueues::new(&config(dim, 4, 0.85, precision));
+            let centers: Vec<Vec<f32>> = (0..3).map(|_| (0..dim).map(|_| uniform() - 0.5).collect()).collect();
+            let mut worst = 0f64;
+            for t in 0..4000u32 {
+                let c = &centers[t as usize % 3];
+                let noise = 0.02 + 0.3 * uniform();
+                let f: Vec<f32> = c.iter().map(|&x| x + noise * (uniform() - 0.5)).collect();
+                // weights spanning pixel counts x confidences, some tiny against a heavy entry
+                let k = if t % 7 == 0 { 1e-3 } else { 1.0 + 5000.0 * uniform() };
+                q.observe(0, 0, &f, k, t).unwrap();
+                if t % 50 == 0 || t == 3999 {
+                    let e = q.entries(0, 0);
+                    for row in e.features.chunks_exact(dim) {
+                        worst = worst.max(row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt());
+                    }
+                }
+            }
+            println!("{precision:?} D={dim}: largest row norm {worst}");
+            assert!(
+                worst < 1.0 + 0.2 * (MAX_ROW_NORM - 1.0),
+                "{precision:?} D={dim}: norm {worst}"
+            );
+        }
+    }
+}
