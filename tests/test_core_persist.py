@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -61,3 +63,51 @@ def test_failed_save_keeps_the_previous_file(tmp_path: Path) -> None:
         m.save(tmp_path / "dir_target")
     assert path.read_bytes() == before
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+
+
+FIXTURES = Path(__file__).resolve().parents[1] / "crates" / "o2v_core" / "tests" / "data" / "maps"
+
+
+def _frame(payload: bytes) -> bytes:
+    """A map file around ``payload`` with a correct length and CRC-32 (the format's frame)."""
+    header = b"O2VMAP\x00\x01" + (1).to_bytes(4, "little") + len(payload).to_bytes(8, "little")
+    return header + payload + zlib.crc32(payload).to_bytes(4, "little")
+
+
+def _instance_weights_offset(payload: bytes, n: int, dim: int) -> int:
+    """Byte offset of the first instance weight in ``payload`` (INST is the last section, its size is fixed by n, D)."""
+    start = len(payload) - (84 + 4 * n * dim + 60 * n)
+    assert payload[start : start + 4] == b"INST"
+    return start + 4 + 8 + 8 + 4 * n * dim + 8
+
+
+def test_saved_maps_of_the_current_format_load_and_reencode_identically() -> None:
+    paths = sorted(FIXTURES.glob("*.o2vmap"))
+    assert len(paths) >= 5
+    for path in paths:
+        m = _core.VoxelMap.load(path)
+        assert m.to_bytes() == path.read_bytes(), path.name
+
+
+@pytest.mark.parametrize(("value", "shown"), [(float("nan"), "NaN"), (float("inf"), "inf"), (-1.0, "-1")])
+def test_a_bad_instance_weight_with_a_valid_checksum_is_refused(tmp_path: Path, value: float, shown: str) -> None:
+    # issue 17: such files loaded and queries then returned NaN scores
+    data = (FIXTURES / "instances_only_f32.o2vmap").read_bytes()
+    m = _core.VoxelMap.from_bytes(data)
+    n, dim = m.num_instances, int(m.config["feature_dim"])
+    assert n > 0
+    payload = bytearray(data[20:-4])
+    at = _instance_weights_offset(bytes(payload), n, dim)
+    assert struct.unpack_from("<f", payload, at)[0] == pytest.approx(float(m.instances()["weights"][0]))
+    struct.pack_into("<f", payload, at, value)
+    path = tmp_path / "bad.o2vmap"
+    path.write_bytes(_frame(bytes(payload)))
+    with pytest.raises(_core.O2vFormatError, match=rf"section INST, weights: weights\[0\] = {shown}"):
+        _core.VoxelMap.load(path)
+    # the unchanged payload, re-framed the same way, loads: only the weight was wrong
+    assert _core.VoxelMap.from_bytes(_frame(data[20:-4])).to_bytes() == data
+
+
+def test_a_map_that_could_not_be_loaded_back_cannot_be_made() -> None:
+    with pytest.raises(ValueError, match="depth_max"):
+        _core.VoxelMap(depth_max=float("inf"))

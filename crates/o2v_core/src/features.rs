@@ -807,7 +807,8 @@ impl FeatureQueues {
         for (b, &len) in q.lens.iter().enumerate() {
             for e in 0..len as usize {
                 q.rows.load((b * cap + e) * dim, &mut row);
-                let norm = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+                // f32 is enough: the values are finite, and a square that overflows is refused as it should be
+                let norm = dot(&row, &row).sqrt() as f64;
                 if norm > MAX_ROW_NORM {
                     return Err(d.error(
                         "rows",

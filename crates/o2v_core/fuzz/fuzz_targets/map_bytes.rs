@@ -14,7 +14,11 @@ fuzz_target!(|data: &[u8]| {
     if let Err(why) = map_mutator::check_map_bytes(data) {
         panic!("as given: {why}");
     }
-    let payload = if data.len() >= 24 { &data[20..data.len() - 4] } else { data };
+    let payload = if data.len() >= 24 {
+        &data[20..data.len() - 4]
+    } else {
+        data
+    };
     let framed = o2v_core::persist::frame(payload);
     if let Err(why) = map_mutator::check_map_bytes(&framed) {
         panic!("re-framed: {why}");

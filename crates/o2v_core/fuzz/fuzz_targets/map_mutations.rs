@@ -15,7 +15,9 @@ static SEEDS: OnceLock<Vec<(&'static str, map_mutator::Model)>> = OnceLock::new(
 
 fuzz_target!(|data: &[u8]| {
     let seeds = SEEDS.get_or_init(map_mutator::seed_models);
-    let Some((&first, rest)) = data.split_first() else { return };
+    let Some((&first, rest)) = data.split_first() else {
+        return;
+    };
     let (name, model) = &seeds[first as usize % seeds.len()];
     let ops = map_mutator::Op::parse(rest);
     let bytes = map_mutator::apply(model, &ops);
