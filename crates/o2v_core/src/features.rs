@@ -164,8 +164,8 @@ impl Elem for f16 {
 /// queue of (`node`, `scale`).
 ///
 /// ```
-/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
 /// use o2v_core::features::{FeatureQueues, Vote};
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
 /// let mut q = FeatureQueues::new(&config);
 /// let vote = Vote { node: 4, scale: 1, feature: 0, k: 2.0 };
 /// q.apply_votes(&[vote], &[1.0, 0.0], 9);
@@ -281,8 +281,8 @@ impl FeatureQueues {
     /// Rebuild queues from their parts (persistence); checks that the parts fit `config` and each other.
     ///
     /// ```
-    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
     /// use o2v_core::features::FeatureQueues;
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
     /// let mut q = FeatureQueues::new(&config);
     /// q.observe(0, 1, &[1.0, 1.0], 1.0, 0).unwrap();
     /// let back = FeatureQueues::from_parts(&config, q.to_parts()).unwrap();
@@ -521,8 +521,8 @@ impl FeatureQueues {
     /// parallel; rows are converted to f32 once per queue and rounded back to the storage precision once.
     ///
     /// ```
-    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
     /// use o2v_core::features::{FeatureQueues, Vote};
+    /// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, queue_capacity: 3, ..Default::default() };
     /// let mut q = FeatureQueues::new(&config);
     /// let unit = [1.0, 0.0, 0.0, 1.0]; // two unit features
     /// let votes = [

@@ -631,10 +631,10 @@ impl RetrievalMap {
         t.centroids[i] = ((ci * ni + b.centroid.as_dvec3() * nj) / (ni + nj)).as_vec3();
         t.extent_min[i] = t.extent_min[i].min(b.extent_min);
         t.extent_max[i] = t.extent_max[i].max(b.extent_max);
-        t.point_counts[i] += b.point_count;
+        t.point_counts[i] = t.point_counts[i].saturating_add(b.point_count);
         t.last_frame[i] = t.last_frame[i].max(frame);
         t.first_frame[i] = t.first_frame[i].min(frame);
-        t.observations[i] += 1;
+        t.observations[i] = t.observations[i].saturating_add(1);
     }
 
     /// Top-`top_k` instances for each of `T` text features (`text_features` is `T x D`, each row normalised here):

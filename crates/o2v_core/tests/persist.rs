@@ -320,3 +320,39 @@ fn the_old_encoder_names_still_work() {
         o2v_core::codec::crc32(b"123456789")
     );
 }
+
+#[test]
+fn counters_loaded_at_their_limits_saturate_when_merged() {
+    use o2v_core::codec::{Encoder, FieldKind};
+    use o2v_core::retrieval::CandidateBox;
+    let m = map_with_instances();
+    let mut e = Encoder::recording();
+    m.encode_payload(&mut e);
+    let spans = e.layout().unwrap().to_vec();
+    let inst = spans
+        .iter()
+        .position(|s| s.kind == FieldKind::Tag && &e.buf[s.start..s.end] == b"INST")
+        .unwrap();
+    // INST fields after the tag: 6 point counts as (low, high) u32 pairs, 9 observations
+    let mut payload = e.buf.clone();
+    for (field, words) in [(6, vec![u32::MAX, u32::MAX]), (9, vec![u32::MAX])] {
+        let start = spans[inst + 1 + field].start + 8;
+        for (k, w) in words.iter().enumerate() {
+            payload[start + 4 * k..start + 4 * k + 4].copy_from_slice(&w.to_le_bytes());
+        }
+    }
+    let mut loaded = VoxelMap::from_bytes(&framed(&payload)).unwrap();
+    let first = loaded.instances.instance(0).unwrap();
+    let again = CandidateBox {
+        centroid: first.centroid,
+        extent_min: first.extent_min,
+        extent_max: first.extent_max,
+        point_count: 30,
+    };
+    let feature = first.feature.to_vec();
+    let out = loaded.observe_instance_boxes(&feature, &[1.0], &[again], 5).unwrap();
+    assert!(out[0].merged());
+    let t = loaded.instances.table();
+    assert_eq!((t.point_counts[0], t.observations[0]), (u64::MAX, u32::MAX));
+    assert!(VoxelMap::from_bytes(&loaded.to_bytes()).is_ok());
+}
