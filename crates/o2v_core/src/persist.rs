@@ -323,10 +323,10 @@ impl Octree {
 /// The structure checks of [`Octree::decode`] (module docs): what `allocate_key` and `split` guarantee.
 fn check_tree(d: &Decoder, max_depth: u8, bases: &[BaseVoxel], corner_keys: &[IVec3], nodes: &[Node]) -> Result<()> {
     let limit = MAX_GRID_COORD as i64;
-    let in_grid = |k: IVec3, extra: i64| k.to_array().iter().all(|&x| (x as i64).abs() < limit + extra);
+    let in_grid = |k: IVec3| k.to_array().iter().all(|&x| (x as i64).abs() < limit);
     let mut corner_used = vec![false; corner_keys.len()];
     for (i, b) in bases.iter().enumerate() {
-        if !in_grid(b.key, 0) {
+        if !in_grid(b.key) {
             return Err(d.error(
                 "base keys",
                 format!("base voxel {i} has key {:?}, outside the grid range +-{limit}", b.key),
@@ -382,14 +382,19 @@ fn check_tree(d: &Decoder, max_depth: u8, bases: &[BaseVoxel], corner_keys: &[IV
                 return bad("node parents", format!("names parent {p}, not an earlier node"));
             };
             let first = parent.first_child as usize;
-            let coord = parent.coord.as_i64vec3() * 2 + corner_offset(i.wrapping_sub(first) & 7).as_i64vec3();
-            let linked = parent.first_child != NO_NODE && (first..first + 8).contains(&i);
-            if !(linked && n.depth == parent.depth + 1 && n.base == parent.base && n.coord.as_i64vec3() == coord) {
+            if parent.first_child == NO_NODE || !(first..first + 8).contains(&i) {
+                return bad(
+                    "node parents",
+                    format!("names parent {p}, which does not list it as a child"),
+                );
+            }
+            let k = i - first;
+            let coord = parent.coord.as_i64vec3() * 2 + corner_offset(k).as_i64vec3();
+            if !(n.depth == parent.depth + 1 && n.base == parent.base && n.coord.as_i64vec3() == coord) {
                 return bad(
                     "node parents",
                     format!(
-                        "is not child {} of its parent {p} (depth, base or coordinates differ)",
-                        i.wrapping_sub(first)
+                        "is child {k} of node {p} but its depth, base voxel or coordinates are not those of that child"
                     ),
                 );
             }
