@@ -11,6 +11,7 @@
 #![warn(missing_docs)]
 
 pub mod budget;
+pub mod codec;
 pub mod config;
 pub mod corners;
 pub mod error;
