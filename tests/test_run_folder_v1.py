@@ -10,6 +10,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -55,8 +56,15 @@ def test_an_old_run_folder_answers_the_recorded_queries() -> None:
     assert mapper.trainer.frames_seen == saved["frames_seen"] == EXPECTED["frames_added"]
     assert [len(mapper.trainer.keyframes)] == [len(saved["keyframes"])] == [1]
     keyframe, stored = mapper.trainer.keyframes[0], saved["keyframes"][0]
-    for name in ("pose", "K", "u", "v", "depth", "rgb"):
-        assert torch.equal(torch.from_numpy(getattr(keyframe, name)), stored[name]), name
+    for name in ("pose", "K"):
+        assert torch.equal(torch.from_numpy(keyframe.pose if name == "pose" else keyframe.K), stored[name]), name
+    # the float keyframe of the old folder is held compactly now: every pixel is kept and decodes to the saved
+    # floats (coordinates and uint8 colors exactly, depth to half a quantisation step)
+    assert keyframe.count == stored["depth"].shape[0]
+    u, v, depth, _, rgb = keyframe.pixels(np.arange(keyframe.count))
+    assert np.array_equal(u, stored["u"].numpy()) and np.array_equal(v, stored["v"].numpy())
+    assert np.array_equal(rgb, stored["rgb"].numpy())
+    assert np.abs(depth - stored["depth"].numpy()).max() <= keyframe.depth_step / 2 + 1e-6
     assert keyframe.measured == (None if stored["measured"] < 0 else stored["measured"])
 
 

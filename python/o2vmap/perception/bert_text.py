@@ -72,9 +72,7 @@ def erf(x: npt.ArrayLike) -> npt.NDArray[np.float64]:
     scale = 2.0 / math.sqrt(math.pi) * _ERF_STEP
     d0, d1 = scale * np.exp(-x0 * x0), scale * np.exp(-x1 * x1)
     t2, t3 = t * t, t * t * t
-    out = (
-        (2 * t3 - 3 * t2 + 1) * table[i] + (t3 - 2 * t2 + t) * d0 + (-2 * t3 + 3 * t2) * table[i + 1] + (t3 - t2) * d1
-    )
+    out = (2 * t3 - 3 * t2 + 1) * table[i] + (t3 - 2 * t2 + t) * d0 + (-2 * t3 + 3 * t2) * table[i + 1] + (t3 - t2) * d1
     return np.where(np.abs(v) >= _ERF_LIMIT, np.sign(v), out)
 
 
@@ -148,7 +146,9 @@ class BertTextEncoder:
             if not (self.model_dir / name).is_file():
                 raise FileNotFoundError(f"sentence model: {self.model_dir / name} not found")
         if not supports(self.model_dir):
-            raise ValueError(f"sentence model: {self.model_dir} is not a BERT checkpoint with gelu and absolute positions")
+            raise ValueError(
+                f"sentence model: {self.model_dir} is not a BERT checkpoint with gelu and absolute positions"
+            )
         config = json.loads((self.model_dir / "config.json").read_text(encoding="utf-8"))
         self.dim = int(config["hidden_size"])
         self.heads = int(config["num_attention_heads"])
