@@ -227,18 +227,20 @@ class BertTextEncoder:
         # masked keys get the most negative float: their softmax weight is exactly 0, as in transformers
         bias = np.where(mask[:, None, None, :] > 0, np.float32(0), np.finfo(np.float32).min).astype(np.float32)
         scale = np.float32(1.0 / math.sqrt(width))
+        x = x.reshape(t * length, self.dim)  # dense layers on (T L, D) rows: one BLAS call each
         for block in self._blocks:
-            qkv = x @ block["qkv_w"] + block["qkv_b"]  # (T, L, 3D)
+            qkv = x @ block["qkv_w"] + block["qkv_b"]  # (T L, 3D)
             qkv = qkv.reshape(t, length, 3, heads, width).transpose(2, 0, 3, 1, 4)  # (3, T, H, L, w)
             q, k, v = qkv[0], qkv[1], qkv[2]
             scores = (q @ k.transpose(0, 1, 3, 2)) * scale + bias  # (T, H, L, L)
             scores = scores - scores.max(-1, keepdims=True)
             weights = np.exp(scores)
             weights /= weights.sum(-1, keepdims=True)
-            context = (weights @ v).transpose(0, 2, 1, 3).reshape(t, length, self.dim)
+            context = (weights @ v).transpose(0, 2, 1, 3).reshape(t * length, self.dim)
             x = _layer_norm(context @ block["out_w"] + block["out_b"] + x, *block["norm1"], self.eps)
             h = gelu((x @ block["up_w"] + block["up_b"]).astype(np.float32))
             x = _layer_norm(h @ block["down_w"] + block["down_b"] + x, *block["norm2"], self.eps)
+        x = x.reshape(t, length, self.dim)
         return x
 
     def encode(self, texts: Sequence[str], batch_size: int = 64) -> npt.NDArray[np.float32]:

@@ -1,18 +1,24 @@
-"""The embedder interface, mask-crop preparation and device helpers shared by the language backends."""
+"""The embedder interface, mask-crop preparation and device helpers shared by the language backends.
+
+Importing it loads no torch (a loaded run answers text queries without it); :func:`resolve_device` imports it.
+"""
 
 from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
 from o2vmap.perception.config import CropConfig, DeviceConfig
 from o2vmap.perception.masks import MaskSet
 from o2vmap.perception.relevancy import DEFAULT_NEGATIVES, relevancy
 from o2vmap.perception.segmenter import check_rgb
+
+if TYPE_CHECKING:
+    import torch
 
 
 class Embedder(abc.ABC):
@@ -152,6 +158,8 @@ def resolve_device(config: DeviceConfig) -> tuple[torch.device, torch.dtype]:
     Raises:
         RuntimeError: If CUDA is asked for and not available.
     """
+    import torch
+
     device = torch.device(config.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(f"device {config.device!r} asked for but CUDA is not available")
