@@ -32,6 +32,16 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "o2vmap.commands.bench_field",
         "Benchmark the neural field on 7-Scenes against a TSDF peer.",
     ),
+    (
+        ("bench", "memory"),
+        "o2vmap.commands.bench_memory",
+        "Measure peak memory and run-folder size of a long o2vmap map run.",
+    ),
+    (
+        ("bench", "latency"),
+        "o2vmap.commands.bench_latency",
+        "Measure cold and warm query latency and the viewer's time to serve.",
+    ),
     (("sim", "make"), "o2vmap.commands.sim_make", "Render a built-in simulated scene into an o2v scene folder."),
     (("eval",), "o2vmap.commands.eval", "Evaluate full/2d/no-voting/no-split on a scene with ground truth."),
     (("eval-3d",), "o2vmap.commands.eval3d", "Score a run with the public 3D protocol (Replica, ScanNet, custom)."),

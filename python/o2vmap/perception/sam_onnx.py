@@ -130,9 +130,18 @@ class OnnxSharedDecoder:
             "sparse": _np(sparse),
             "dense": _np(dense[:1]),
         }
-        masks, iou = self.session.run(None, feed)
+        masks, iou = self.session.run(None, feed, _shrink_arena())
         sl = slice(1, None) if multimask_output else slice(0, 1)
         return torch.from_numpy(masks[:, sl]), torch.from_numpy(iou[:, sl])
+
+
+def _shrink_arena() -> object:
+    """Run options that give the CPU arena's growth back after the run (else a decode's peak stays resident)."""
+    import onnxruntime as ort
+
+    options = ort.RunOptions()
+    options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+    return options
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
