@@ -14,6 +14,7 @@ Call :meth:`flush` (or :meth:`close`) at the end of a stream before the last que
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Mapping
@@ -103,10 +104,12 @@ class Mapper:
         config.validate()  # every value's type and range, named by its dotted key, before anything is built
         self.config = config
         if config.num_threads:
-            import torch
-
-            torch.set_num_threads(int(config.num_threads))
             _core.set_num_threads(int(config.num_threads))
+        deferred_field = state is not None and callable(state.get("trainer")) if isinstance(state, Mapping) else False
+        if segmenter is None or embedder is None or (config.field.enabled and not deferred_field):
+            _torch_threads(config)  # torch models are built here (a deferred field sets them when it is built)
+        elif "torch" in sys.modules:
+            _torch_threads(config)  # injected models may be torch's
         pc = config.perception
         if segmenter is None:
             from o2vmap.perception.registry import build_segmenter
@@ -122,13 +125,13 @@ class Mapper:
         if getattr(embedder, "name", "") == "oracle" and not self.classes:
             raise ValueError("classes: the oracle embedder needs the class name of each ground-truth instance id")
         restored = None if state is None else _State(state)
+        self._lock = threading.RLock()
         self.map, self.trainer = _map_and_trainer(config, int(embedder.dim), restored)
         self.text = TextEncoder(embedder, config.query.negatives)
         self.frames_added = 0
         self.semantic_frames = 0
         self.totals: dict[str, float] = {}
         self.last_frame: Frame | None = None
-        self._lock = threading.RLock()
         self._view_cache: tuple[tuple[Any, ...], RelevanceSamples] | None = None
         self._pending: list[tuple[Frame, Future[Any]]] = []
         self._executor: ThreadPoolExecutor | None = None
@@ -136,6 +139,34 @@ class Mapper:
             self._set_counters(restored)
 
     # ------------------------------------------------------------------ mapping
+
+    @property
+    def trainer(self) -> Any:
+        """The field trainer (:class:`o2vmap.field.trainer.FieldTrainer`), None without a field.
+
+        A field whose state was given as a loader (``state["trainer"]`` a callable, see :meth:`from_state`) is
+        built here, on first use (rendering, field colors, the mesh, mapping, saving): a mapper loaded to answer
+        text queries never imports torch for it.
+
+        Raises:
+            MapperStateError: The deferred field state is malformed or does not fit ``config.field``.
+        """
+        trainer = self._trainer
+        if isinstance(trainer, _DeferredTrainer):
+            with self._lock:
+                if isinstance(self._trainer, _DeferredTrainer):
+                    self._trainer = self._trainer.build()
+                trainer = self._trainer
+        return trainer
+
+    @trainer.setter
+    def trainer(self, value: Any) -> None:
+        self._trainer = value
+
+    @property
+    def field_loaded(self) -> bool:
+        """False while a deferred field has not been built yet (True without a field or once it is built)."""
+        return not isinstance(self._trainer, _DeferredTrainer)
 
     @property
     def voxel_map(self) -> Any:
@@ -586,7 +617,8 @@ class Mapper:
         Args:
             config: The settings the state was made with (its ``field`` part must match the saved field).
             state: What :meth:`state_dict` returned; ``map`` may also be a ``VoxelMap``, which the mapper takes
-                over (not copied).
+                over (not copied), and ``trainer`` a function of no argument returning the field's state, called
+                when the field is first used (:attr:`trainer`).
             segmenter: A segmenter to use instead of building ``config.perception.segmenter``.
             embedder: An embedder to use instead of building ``config.perception.embedder`` (its ``dim`` must be
                 the map's ``feature_dim``).
@@ -660,8 +692,10 @@ class _State:
         if not isinstance(self.map, (bytes, bytearray, memoryview, _core.VoxelMap)):
             raise MapperStateError("map", f"expected the core map's bytes or a VoxelMap, got {type(self.map).__name__}")
         self.trainer = state.get("trainer")
-        if self.trainer is not None and not isinstance(self.trainer, Mapping):
-            raise MapperStateError("trainer", f"expected a dict or None, got {type(self.trainer).__name__}")
+        if self.trainer is not None and not isinstance(self.trainer, Mapping) and not callable(self.trainer):
+            raise MapperStateError(
+                "trainer", f"expected a dict, a loader returning one, or None, got {type(self.trainer).__name__}"
+            )
         self.frames_added = _count(state, "frames_added")
         self.semantic_frames = _count(state, "semantic_frames") if "semantic_frames" in state else 0
         if self.semantic_frames > self.frames_added:
@@ -708,17 +742,47 @@ def _map_and_trainer(config: MapperConfig, feature_dim: int, state: _State | Non
         if state is not None and state.trainer is not None:
             raise MapperStateError("trainer", "the state has a field but config.field.enabled is False")
         return voxel_map, None
+    if state is not None and state.trainer is None:
+        raise MapperStateError("trainer", "config.field.enabled is True but the state has no field")
+    if state is not None and callable(state.trainer):
+        return voxel_map, _DeferredTrainer(voxel_map, config, state.trainer)
+    return voxel_map, _build_trainer(voxel_map, config, None if state is None else state.trainer)
+
+
+def _torch_threads(config: MapperConfig) -> None:
+    """Give torch ``config.num_threads`` threads (imports torch; nothing when it is 0)."""
+    if config.num_threads:
+        import torch
+
+        torch.set_num_threads(int(config.num_threads))
+
+
+def _build_trainer(voxel_map: Any, config: MapperConfig, saved: Mapping[str, Any] | None) -> Any:
+    """A field trainer on ``voxel_map``: new, or loaded from a saved state."""
     from o2vmap.field.trainer import FieldTrainer
 
+    _torch_threads(config)
+
     trainer = FieldTrainer(voxel_map, config.field)
-    if state is not None:
-        if state.trainer is None:
-            raise MapperStateError("trainer", "config.field.enabled is True but the state has no field")
+    if saved is not None:
         try:
-            trainer.load_state_dict(state.trainer)
+            trainer.load_state_dict(saved)
         except ValueError as exc:
             raise MapperStateError("trainer", str(exc)) from exc
-    return voxel_map, trainer
+    return trainer
+
+
+class _DeferredTrainer:
+    """A field not built yet: its state comes from ``loader()`` when :attr:`Mapper.trainer` is first used."""
+
+    def __init__(self, voxel_map: Any, config: MapperConfig, loader: Any) -> None:
+        self.voxel_map, self.config, self.loader = voxel_map, config, loader
+
+    def build(self) -> Any:
+        saved = self.loader()
+        if not isinstance(saved, Mapping):
+            raise MapperStateError("trainer", f"the field loader gave a {type(saved).__name__}, expected a dict")
+        return _build_trainer(self.voxel_map, self.config, saved)
 
 
 def _done(value: Any) -> Future[Any]:

@@ -1,4 +1,4 @@
-"""Reading a saved run: its mapper for queries (no segmentation model), its dataset, its mapped camera poses."""
+"""Reading a saved run: its mapper for queries (no segmentation or image model), its dataset, its mapped camera poses."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from o2vmap.io.frame_selection import parse_frames
-from o2vmap.io.run_folder import RunInfo, load_mapper
+from o2vmap.io.run_folder import MANIFEST, RunFolderError, RunInfo, load_mapper, read_run_info
 
 if TYPE_CHECKING:
     import os
@@ -31,18 +31,36 @@ class NoSegmenter:
 
 
 def load_run_for_queries(run_dir: str | os.PathLike[str]) -> tuple[Mapper, RunInfo]:
-    """Load a run's mapper without building a segmentation model.
+    """Load a run's mapper for queries: no segmentation model, no image encoder, the field only when used.
+
+    The embedder is the text side of the run's embedder
+    (:func:`o2vmap.perception.registry.build_text_embedder`: the sentence model alone for ConSE and the oracle,
+    with the encoded-query cache), and the field file is checked but built only when the mapper first uses it
+    (rendering, field colors, the mesh: ``load_mapper(..., lazy_field=True)``). A text query of a loaded run so
+    imports neither torch nor transformers.
 
     Args:
         run_dir: The run folder.
 
     Returns:
-        ``(mapper, info)``; the mapper answers queries and renders views, and refuses to segment new frames.
+        ``(mapper, info)``; the mapper answers queries and renders views, and refuses to segment new frames or
+        encode masks.
 
     Raises:
-        o2vmap.io.run_folder.RunFolderError: A missing, corrupt or other-version run folder.
+        o2vmap.io.run_folder.RunFolderError: A missing, corrupt or other-version run folder (a field that does not
+            load raises when it is first used).
     """
-    return load_mapper(Path(run_dir), segmenter=NoSegmenter())
+    from o2vmap.config import MapperConfig
+    from o2vmap.perception.registry import build_text_embedder
+
+    info = read_run_info(run_dir)
+    try:
+        config = MapperConfig.from_dict(info.manifest["config"])
+        used = (info.manifest.get("summary") or {}).get("embedder")
+        embedder = build_text_embedder(config.perception.embedder, config.perception.embedders, used)
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:
+        raise RunFolderError(f"{info.path / MANIFEST}: config: {exc}") from exc
+    return load_mapper(Path(run_dir), segmenter=NoSegmenter(), embedder=embedder, lazy_field=True)
 
 
 def open_run_dataset(info: RunInfo) -> Dataset:

@@ -232,6 +232,7 @@ def load_mapper(
     segmenter: Any = None,
     embedder: Any = None,
     classes: dict[int, str] | None = None,
+    lazy_field: bool = False,
 ) -> tuple[Mapper, RunInfo]:
     """Load a mapper saved by :func:`save_mapper` (:meth:`~o2vmap.mapper.Mapper.from_state` of its files).
 
@@ -240,6 +241,9 @@ def load_mapper(
         segmenter: Segmenter to inject (default: built from the saved config).
         embedder: Embedder to inject (default: built from the saved config).
         classes: Class names per ground-truth id (default: the run info's ``classes``, if any).
+        lazy_field: Read and check the field file (its SHA-256) now, but unpickle it and build the field only
+            when the mapper first uses it (:attr:`~o2vmap.mapper.Mapper.trainer`): text queries then never import
+            torch. A field that does not load then raises at that first use instead of here.
 
     Returns:
         ``(mapper, info)``.
@@ -248,10 +252,6 @@ def load_mapper(
         RunFolderError: A malformed manifest, or a missing, truncated, corrupt or other-version file (the message
             names it).
     """
-    import io
-
-    import torch
-
     from o2vmap.config import MapperConfig
     from o2vmap.mapper import Mapper, MapperStateError
 
@@ -266,15 +266,18 @@ def load_mapper(
         has = "names a field file" if "field" in files else "names no field file"
         raise RunFolderError(f"{root / MANIFEST}: files: config.field.enabled is {config.field.enabled} but it {has}")
     data = {key: _read_checked(root, key, name, digests.get(key)) for key, name in files.items()}
-    trainer_state = None
+    trainer_state: Any = None
     if "field" in data:
-        try:
-            trainer_state = torch.load(io.BytesIO(data["field"]), map_location=config.field.device, weights_only=True)
-        except Exception as exc:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
-            reason = _first_line(exc)
-            if isinstance(exc, pickle.UnpicklingError):
-                reason = "corrupt, or not a saved field state (the weights-only unpickler refused it)"
-            raise RunFolderError(f"{root / files['field']}: cannot load the field: {reason}") from exc
+        field_bytes, field_path, device = data.pop("field"), root / files["field"], config.field.device
+
+        def load_field() -> Any:
+            return _load_field(field_bytes, field_path, device)
+
+        if lazy_field:
+            _check_field_archive(field_bytes, field_path)  # a broken file is still an error now, without torch
+            trainer_state = load_field
+        else:
+            trainer_state = load_field()
     if classes is None:
         classes = {int(k): str(v) for k, v in info.run.get("classes", {}).items()}
     state = {"map": data["map"], "trainer": trainer_state, **manifest["state"]}
@@ -288,6 +291,37 @@ def load_mapper(
     except (TypeError, ValueError) as exc:  # the saved config does not build a mapper (e.g. an unknown backend)
         raise RunFolderError(f"{root / MANIFEST}: config: {_first_line(exc)}") from exc
     return mapper, info
+
+
+def _load_field(data: bytes, path: Path, device: str) -> Any:
+    """The field trainer's state from the bytes of its file (``torch.load``, weights only)."""
+    import io
+
+    import torch
+
+    try:
+        return torch.load(io.BytesIO(data), map_location=device, weights_only=True)
+    except Exception as exc:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError, ...)
+        reason = _first_line(exc)
+        if isinstance(exc, pickle.UnpicklingError):
+            reason = "corrupt, or not a saved field state (the weights-only unpickler refused it)"
+        raise RunFolderError(f"{path}: cannot load the field: {reason}") from exc
+
+
+def _check_field_archive(data: bytes, path: Path) -> None:
+    """The field file is a whole ``torch.save`` archive (a zip whose members' CRCs hold, with a ``data.pkl``)."""
+    import io
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            bad = archive.testzip()
+            names = archive.namelist()
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        raise RunFolderError(f"{path}: cannot load the field: corrupt, or not a saved field state ({exc})") from exc
+    if bad is not None or not any(name.endswith("/data.pkl") or name == "data.pkl" for name in names):
+        what = f"member {bad} fails its CRC" if bad is not None else "no data.pkl"
+        raise RunFolderError(f"{path}: cannot load the field: corrupt, or not a saved field state ({what})")
 
 
 def _file_name(key: str, generation: int) -> str:

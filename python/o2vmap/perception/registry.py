@@ -1,6 +1,7 @@
 """Backends by config name: ``make_segmenter(name, **fields)``, ``make_embedder(name, **fields)``.
 
-The same from typed settings: ``build_segmenter(name, settings)``, ``build_embedder(name, settings)``.
+The same from typed settings: ``build_segmenter(name, settings)``, ``build_embedder(name, settings)``; the text
+side of an embedder alone (a saved map answering text queries): ``build_text_embedder(name, settings)``.
 
 Segmenters: ``mobilesam``, ``sam``, ``felzenszwalb``, ``gt``. Embedders: ``clip``, ``conse``, ``oracle`` and
 ``auto`` (the default: ``clip`` when open_clip weights are found locally, else ``conse``; the choice is logged
@@ -132,6 +133,49 @@ def build_embedder(name: str, settings: EmbedderSettings | None = None) -> Embed
     if name == "auto":
         return _make_auto(chosen["clip"], chosen["conse"])
     return _embedder(name, chosen)
+
+
+def build_text_embedder(name: str, settings: EmbedderSettings | None = None, used: str | None = None) -> Embedder:
+    """The text side of the embedder ``name``, for a saved map that only answers text queries.
+
+    ``conse`` and ``oracle`` give a :class:`~o2vmap.perception.text_only.TextOnlyEmbedder`: the sentence model
+    alone (no image classifier, no class-name table), on the CPU, built on the first phrase missing from the
+    encoded-query cache; ``clip`` the whole CLIP embedder (open_clip builds the text and image towers together).
+
+    Args:
+        name: One of :data:`EMBEDDERS`.
+        settings: The settings of every embedder (defaults when None).
+        used: The embedder the map was made with, when known (a run's summary): what ``auto`` stands for.
+
+    Returns:
+        The embedder (its ``name`` and ``dim`` are the full embedder's).
+
+    Raises:
+        ValueError: On an unknown name.
+    """
+    settings = settings if settings is not None else EmbedderSettings()
+    if name not in EMBEDDERS:
+        raise ValueError(f"unknown embedder {name!r}; choose one of {', '.join(EMBEDDERS)}")
+    if name == "auto":
+        if used not in ("conse", "clip"):
+            return build_embedder(name, settings)  # which one auto stands for is decided as when mapping
+        name = used
+    if name == "clip":
+        return build_embedder(name, settings)
+    from o2vmap.perception.sentence import DIM, choose_backend, get_sentence_encoder, packaged_model_dir
+    from o2vmap.perception.text_only import QueryCache, TextOnlyEmbedder, sentence_identity
+
+    config = settings.conse if name == "conse" else settings.oracle
+    folder = config.sentence_model if config.sentence_model is not None else str(packaged_model_dir())
+    template = "{}" if name == "conse" else settings.oracle.class_template  # the oracle's queries are templated
+    backend = choose_backend(folder, "cpu")
+
+    def build() -> Any:
+        encoder = get_sentence_encoder(folder, "cpu", backend)
+        return lambda texts: encoder.encode([template.format(t) for t in texts])
+
+    cache = QueryCache(sentence_identity(name, folder, backend, template))
+    return TextOnlyEmbedder(name, DIM, build, simulated=name == "oracle", cache=cache)
 
 
 def _segmenter(name: str, config: Any) -> Segmenter:
