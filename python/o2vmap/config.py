@@ -356,10 +356,7 @@ def _cpu_preset() -> MapperConfig:
         field=fc,
         perception=PerceptionConfig(
             segmenter="mobilesam",
-            # 16 prompts a decoder batch: the peak memory of 64 (+2 GB) at the same speed (o2vmap bench memory)
-            segmenters=SegmenterSettings(
-                mobilesam=MobileSamConfig(points_per_side=8, points_per_batch=16, device="cpu")
-            ),
+            segmenters=SegmenterSettings(mobilesam=MobileSamConfig(points_per_side=8, device="cpu")),
             embedder="conse",
             embedders=EmbedderSettings(conse=ConseConfig(device="cpu")),
             max_side=320,

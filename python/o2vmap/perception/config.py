@@ -72,8 +72,7 @@ class MaskGeneratorConfig(DeviceConfig):
     points_per_side: PositiveInt | None = None
     """Point-grid size per side; None means 8 on CPU and 32 on CUDA."""
     points_per_batch: PositiveInt = 64
-    """Point prompts decoded per batch. The decoder's working memory grows with it: on the CPU (onnxruntime) 64
-    prompts take about 2 GB at their peak, 16 about 0.5 GB at the same speed (the ``cpu`` preset's 16)."""
+    """Point prompts decoded per batch."""
     pred_iou_thresh: Share = 0.86
     """Keep masks whose predicted IoU is at least this."""
     stability_score_thresh: Share = 0.92

@@ -28,6 +28,10 @@ _SESSIONS: dict[tuple[str, int], object] = {}
 _LOCK = threading.Lock()
 
 
+PROMPTS_PER_RUN = 16
+"""Prompts decoded per onnxruntime run: 16 need about 0.5 GB at their peak, 64 about 2 GB, at the same speed."""
+
+
 def onnxruntime_available() -> bool:
     """True when onnxruntime can be imported."""
     try:
@@ -124,13 +128,14 @@ class OnnxSharedDecoder:
         multimask_output: bool,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Same contract as :func:`decode_shared`."""
-        feed = {
-            "image_embeddings": _np(image_embeddings),
-            "image_pe": _np(image_pe),
-            "sparse": _np(sparse),
-            "dense": _np(dense[:1]),
-        }
-        masks, iou = self.session.run(None, feed, _shrink_arena())
+        shared = {"image_embeddings": _np(image_embeddings), "image_pe": _np(image_pe), "dense": _np(dense[:1])}
+        prompts = _np(sparse)
+        parts = [  # a few prompts a run: the decoder's working memory grows with them (64 at once: +2 GB)
+            self.session.run(None, {**shared, "sparse": prompts[start : start + PROMPTS_PER_RUN]}, _shrink_arena())
+            for start in range(0, max(len(prompts), 1), PROMPTS_PER_RUN)
+        ]
+        masks = np.concatenate([m for m, _ in parts]) if len(parts) > 1 else parts[0][0]
+        iou = np.concatenate([i for _, i in parts]) if len(parts) > 1 else parts[0][1]
         sl = slice(1, None) if multimask_output else slice(0, 1)
         return torch.from_numpy(masks[:, sl]), torch.from_numpy(iou[:, sl])
 

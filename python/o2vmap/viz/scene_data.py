@@ -204,13 +204,15 @@ def map_colors(mapper: Any, points: npt.ArrayLike, up: npt.ArrayLike) -> tuple[n
     return height_colors(points, up), "height"
 
 
-def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -> SceneData:
+def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True, with_field: bool = True) -> SceneData:
     """Gather what the viewer draws from a loaded run.
 
     Args:
         mapper: A :class:`o2vmap.mapper.Mapper` (e.g. from :func:`o2vmap.io.run_access.load_run_for_queries`).
         info: Its :class:`~o2vmap.io.run_folder.RunInfo` (camera trajectory and intrinsics); None for none.
         with_mesh: Extract the field's mesh (marching cubes) when the run has a field.
+        with_field: Color the points by the field (building it: seconds for torch); False: gray by height and no
+            mesh, for a viewer that serves at once and adds the field's part later (:func:`field_part`).
 
     Returns:
         The scene's arrays.
@@ -219,7 +221,10 @@ def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -
     leaf_ids, centers, sizes = leaf_points(vmap)
     poses = run_poses(info)[0] if info is not None else np.zeros((0, 4, 4))
     up = estimate_up(poses)
-    colors, source = map_colors(mapper, centers, up)
+    if with_field:
+        colors, source = map_colors(mapper, centers, up)
+    else:
+        colors, source = height_colors(centers, up), "height"
     table = vmap.instances()
     scene = SceneData(
         leaf_ids=leaf_ids,
@@ -235,12 +240,26 @@ def build_scene_data(mapper: Any, info: Any = None, *, with_mesh: bool = True) -
         intrinsics=dict((info.run.get("intrinsics") or {}) if info is not None else {}),
         up=up,
     )
-    if with_mesh and mapper.trainer is not None:
-        mesh = mapper.mesh()
-        if len(mesh.vertices):
-            scene.mesh_vertices, scene.mesh_faces, scene.mesh_colors = mesh.vertices, mesh.faces, mesh.colors
-            scene.mesh_leaves = np.asarray(vmap.leaf_of_points(np.ascontiguousarray(mesh.vertices, np.float32)))
+    if with_field and with_mesh:
+        add_mesh(mapper, scene)
     return scene
+
+
+def add_mesh(mapper: Any, scene: SceneData) -> bool:
+    """Extract the field's mesh into ``scene`` (vertices, faces, colors, the leaf of each vertex).
+
+    Returns:
+        Whether a mesh was added (False without a field, or when no surface crosses the level).
+    """
+    if mapper.trainer is None:
+        return False
+    mesh = mapper.mesh()
+    if not len(mesh.vertices):
+        return False
+    leaves = np.asarray(mapper.map.leaf_of_points(np.ascontiguousarray(mesh.vertices, np.float32)))
+    scene.mesh_vertices, scene.mesh_faces, scene.mesh_colors = mesh.vertices, mesh.faces, mesh.colors
+    scene.mesh_leaves = leaves
+    return True
 
 
 def query_view(mapper: Any, scene: SceneData, text: str, top_k: int = 5) -> QueryView:

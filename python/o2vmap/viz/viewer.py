@@ -181,16 +181,15 @@ class MapViewer:
     # ------------------------------------------------------------------ GUI
 
     def _add_gui(self, title: str) -> None:
-        g, scene = self.server.gui, self.scene
-        g.add_markdown(
-            f"**{title}**: {scene.points.shape[0]} leaf voxels ({scene.color_source} colors), "
-            f"{scene.instance_ids.size} instances, {scene.poses.shape[0]} cameras"
-        )
+        g = self.server.gui
+        self._title = title
         self.query_box = g.add_text("Query", "", hint="Type a text query; the map is recolored by relevance.")
         self.results = g.add_markdown(hits_markdown(None))
+        self._summary = g.add_markdown(self._summary_text(title))
         with g.add_folder("Layers"):
             show_points = g.add_checkbox("Points", True)
             show_mesh = g.add_checkbox("Mesh", self._mesh is not None, disabled=self._mesh is None)
+            self._show_mesh = show_mesh
             show_boxes = g.add_checkbox("Boxes", True)
             show_cameras = g.add_checkbox("Cameras", True)
         reset = g.add_button("Clear query")
@@ -222,6 +221,51 @@ class MapViewer:
         def _(_: Any) -> None:
             self.query_box.value = ""
             self.clear_query()
+
+    def _summary_text(self, title: str) -> str:
+        scene = self.scene
+        return (
+            f"**{title}**: {scene.points.shape[0]} leaf voxels ({scene.color_source} colors), "
+            f"{scene.instance_ids.size} instances, {scene.poses.shape[0]} cameras"
+        )
+
+    def add_field(self, colors: np.ndarray | None, with_mesh: bool = True) -> bool:
+        """Show the field's part once it is ready: its colors on the points, and its mesh (from the mapper).
+
+        For a viewer started on a scene without them (``build_scene_data(..., with_field=False)``), so that it
+        serves at once; a query shown meanwhile is shown again on the new layers.
+
+        Args:
+            colors: ``(N, 3)`` uint8 field colors of the scene's points (None: keep the points' colors).
+            with_mesh: Also extract and add the field's mesh (:func:`o2vmap.viz.scene_data.add_mesh`).
+
+        Returns:
+            Whether a mesh was added.
+        """
+        from o2vmap.viz.scene_data import add_mesh
+
+        scene = self.scene
+        added = False
+        if with_mesh and scene.mesh_vertices is None:
+            staged = SceneData(**{**scene.__dict__})  # the mesh is extracted outside the lock
+            added = add_mesh(self.mapper, staged)
+        with self._lock:
+            if colors is not None:
+                scene.colors, scene.color_source = np.asarray(colors, np.uint8), "field"
+                if not self._shown:
+                    self._points.colors = scene.colors
+                self._summary.content = self._summary_text(self._title)
+            if added:
+                scene.mesh_vertices, scene.mesh_faces = staged.mesh_vertices, staged.mesh_faces
+                scene.mesh_colors, scene.mesh_leaves = staged.mesh_colors, staged.mesh_leaves
+                self._mesh_colors = scene.mesh_colors
+                self._mesh = self._add_mesh(scene.mesh_colors)  # shown
+            if self._shown:
+                self._show_locked(self._shown)
+        if added:  # outside the lock: setting a checkbox may run its callback, which takes the lock
+            self._show_mesh.disabled = False
+            self._show_mesh.value = True
+        return added
 
     def _schedule_query(self) -> None:
         """(Re)start the delay after a keystroke: only the text standing :attr:`query_delay` seconds is queried."""
