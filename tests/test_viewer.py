@@ -128,6 +128,32 @@ def test_viewer_in_process(run_dir: Path, scene: Path) -> None:
         viewer.stop()
 
 
+def test_a_viewer_started_without_the_field_adds_its_colors_and_mesh(run_dir: Path, scene: Path) -> None:
+    from o2vmap.viz.scene_data import build_scene_data, height_colors
+    from o2vmap.viz.viewer import MapViewer
+
+    mapper, info = load_run_for_queries(run_dir)
+    scene_data = build_scene_data(mapper, info, with_field=False)
+    assert not mapper.field_loaded  # serving needs no field
+    assert scene_data.color_source == "height" and scene_data.mesh_vertices is None
+    assert np.array_equal(scene_data.colors, height_colors(scene_data.points, scene_data.up))
+    viewer = MapViewer(mapper, scene_data, port=0, top_k=2)
+    try:
+        name = _visible_class(scene)
+        before = viewer.show_query(name)
+        colors = mapper.field_colors(scene_data.points)
+        assert viewer.add_field(colors, with_mesh=True)
+        assert scene_data.color_source == "field" and np.array_equal(scene_data.colors, colors)
+        assert scene_data.mesh_vertices is not None and viewer._mesh is not None and not viewer._show_mesh.disabled
+        assert viewer.view is not None and viewer.view.top.id == before.top.id  # the query is shown on the mesh too
+        assert viewer.view.mesh_colors is not None and len(viewer.view.mesh_colors) == len(scene_data.mesh_vertices)
+        viewer.clear_query()
+        assert np.array_equal(np.asarray(viewer._points.colors), colors)  # the field's colors, not gray any more
+        assert "field colors" in viewer._summary.content
+    finally:
+        viewer.stop()
+
+
 class _CountingMapper:
     """Forwards to a mapper and counts the queries (the viewer's text box should not query on every keystroke)."""
 
