@@ -11,8 +11,8 @@ preset into a temporary folder first), reported:
   ``cold_query_speedup`` = reference / cold;
 - ``warm_query_ms``: :meth:`~o2vmap.mapper.Mapper.query` of a phrase asked before, in a process that loaded the
   run once (median of 50); ``warm_new_query_ms``: a phrase not asked before (text encoding included; median of 10
-  phrases); ``reference_new_query_ms``: the same phrases through transformers' model, in the same process, and the
-  ratio;
+  phrases); ``reference_new_query_ms``: the same phrases through transformers' model on one torch thread, in the
+  same process, and the ratio;
 - ``viewer_serve_s``: ``o2vmap view RUN --port 0`` as a fresh process, wall time until its page answers an HTTP
   request (the field's colors and mesh are added behind it: ``viewer_mesh_s`` is when they were, read from its
   output), median of ``--viewer-repeats`` (1) runs;
@@ -117,6 +117,9 @@ def warm_queries(run: Path, text: str, work: Path) -> dict[str, float]:
         start = time.perf_counter()
         mapper.query(phrase)
         fresh.append((time.perf_counter() - start) * 1000)
+    import torch
+
+    torch.set_num_threads(1)  # as the numpy path's one BLAS thread (and the cpu preset's num_threads)
     reference = get_sentence_encoder(backend="transformers")
     reference.encode(["warm up"])
     ref = []
