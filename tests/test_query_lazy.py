@@ -68,15 +68,17 @@ def test_the_query_cache_serves_phrases_without_the_model(tmp_path: Path) -> Non
 def test_a_broken_or_unwritable_cache_is_not_an_error(tmp_path: Path) -> None:
     folder = tmp_path / "queries"
     cache = QueryCache("x", folder)
-    cache.put({"a": np.ones(3, np.float32)})
-    assert len(QueryCache("x", folder)) == 1
-    cache.path.write_bytes(b"not an npz")
-    assert len(QueryCache("x", folder)) == 0  # unreadable: starts empty
+    cache.put({"a": np.ones(3, np.float32), "b": np.zeros(3, np.float32)})
+    again = QueryCache("x", folder)
+    assert len(again) == 2 and np.array_equal(again.get(["a", "c"])["a"], np.ones(3)) and "c" not in again.get(["c"])
+    assert len(QueryCache("y", folder)) == 0  # another encoder identity
+    next(cache.path.glob("*.npz")).write_bytes(b"not an npz")
+    assert len(QueryCache("x", folder).get(["a", "b"])) == 1  # the broken phrase counts as not cached
     blocked = tmp_path / "file"
     blocked.write_text("")
-    stuck = QueryCache("y", blocked)  # its folder is a file: writes fail, the phrases stay in memory
+    stuck = QueryCache("y", blocked)  # its folder is under a file: writes fail, the phrase stays in memory
     stuck.put({"b": np.zeros(3, np.float32)})
-    assert len(stuck) == 1 and not stuck.path.exists()
+    assert len(stuck) == 1 and not stuck.path.exists() and "b" in stuck.get(["b"])
 
 
 def test_o2vmap_query_imports_neither_torch_nor_transformers(tmp_path: Path) -> None:

@@ -6,12 +6,11 @@ first text it has not encoded before, so a query whose phrases (and the canonica
 :class:`QueryCache` loads no model at all. :func:`o2vmap.perception.registry.build_text_embedder` makes one from
 the settings.
 
-The cache is a file per encoder identity (the backend name, the weights file's path, size and modification time,
-the sentence template, the numeric backend) in ``$O2VMAP_CACHE/queries`` (see
-:func:`o2vmap.perception.cache.cache_dir`): ``texts`` and their float32 ``features`` as computed by that encoder,
-so a hit gives exactly the features a fresh encoding would. It keeps the :data:`QueryCache.LIMIT` newest phrases;
-it is rewritten atomically on each new phrase; a cache folder that cannot be read or written is not an error
-(logged).
+The cache is a folder per encoder identity (the backend name, the weights file's path, size and modification
+time, the sentence template, the numeric backend) in ``$O2VMAP_CACHE/queries`` (see
+:func:`o2vmap.perception.cache.cache_dir`), with a small file per phrase: its text and its float32 feature as
+computed by that encoder, so a hit gives exactly the feature a fresh encoding would. Files are written atomically;
+a cache that cannot be read or written is not an error (logged). Nothing is evicted: a phrase takes 1.7 KB.
 """
 
 from __future__ import annotations
@@ -34,66 +33,70 @@ logger = logging.getLogger(__name__)
 
 
 class QueryCache:
-    """Encoded phrases of one text encoder, kept in one ``.npz`` file (thread-safe).
+    """Encoded phrases of one text encoder: one small ``.npz`` file a phrase in the encoder's folder (thread-safe).
+
+    A phrase is looked up by the digest of its text (the file holds the text too, checked on reading), so a lookup
+    or an addition costs one small file whatever the number of phrases kept.
 
     Attributes:
-        path: The cache file.
+        path: The encoder's cache folder.
     """
 
-    LIMIT = 20000
-    """Phrases kept (the oldest are dropped past it)."""
-
     def __init__(self, identity: str, folder: str | os.PathLike[str] | None = None) -> None:
-        """Open (read) the cache of an encoder.
+        """The cache of an encoder.
 
         Args:
             identity: What makes two encoders give the same features (see the module docstring).
-            folder: The cache folder (default ``cache_dir("queries")``).
+            folder: The cache folder (default ``cache_dir("queries")``); the encoder's phrases go to a folder in it.
         """
         digest = hashlib.blake2b(identity.encode("utf-8"), digest_size=12).hexdigest()
-        self.path = Path(folder) if folder is not None else cache_dir("queries")
-        self.path = self.path / f"text_{digest}.npz"
+        root = Path(folder) if folder is not None else cache_dir("queries")
+        self.path = root / f"text_{digest}"
         self._lock = threading.Lock()
-        self._features: dict[str, np.ndarray] = {}
-        try:
-            if self.path.is_file():
-                with np.load(self.path, allow_pickle=False) as saved:
-                    texts, features = saved["texts"], saved["features"]
-                if texts.ndim == 1 and features.ndim == 2 and len(texts) == len(features):
-                    self._features = {
-                        str(t): f for t, f in zip(texts.tolist(), features.astype(np.float32), strict=True)
-                    }
-        except (OSError, ValueError, KeyError) as exc:  # a broken cache file is rewritten on the next phrase
-            logger.info("query cache %s not read: %s", self.path, exc)
+        self._memory: dict[str, np.ndarray] = {}
+
+    def _file(self, text: str) -> Path:
+        return self.path / (hashlib.blake2b(text.encode("utf-8"), digest_size=16).hexdigest() + ".npz")
 
     def __len__(self) -> int:
+        """Phrases kept (on disk, and in memory when the disk could not be written)."""
         with self._lock:
-            return len(self._features)
+            on_disk = {p.stem for p in self.path.glob("*.npz")} if self.path.is_dir() else set()
+            return len(on_disk | {self._file(t).stem for t in self._memory})
 
     def get(self, texts: Sequence[str]) -> dict[str, np.ndarray]:
-        """The cached features of those ``texts`` that are cached."""
+        """The cached features of those ``texts`` that are cached (a broken file counts as not cached)."""
+        found: dict[str, np.ndarray] = {}
         with self._lock:
-            return {t: self._features[t] for t in texts if t in self._features}
+            for text in dict.fromkeys(texts):
+                if text in self._memory:
+                    found[text] = self._memory[text]
+                    continue
+                path = self._file(text)
+                try:
+                    with np.load(path, allow_pickle=False) as saved:
+                        if str(saved["text"]) == text and saved["feature"].ndim == 1:
+                            found[text] = saved["feature"].astype(np.float32)
+                except FileNotFoundError:
+                    continue
+                except (OSError, ValueError, KeyError) as exc:  # rewritten on the next encoding
+                    logger.info("query cache %s not read: %s", path, exc)
+        return found
 
     def put(self, features: dict[str, np.ndarray]) -> None:
-        """Add phrases and write the file (atomically; a failed write is logged, the phrases stay in memory)."""
-        if not features:
-            return
+        """Keep phrases: a file each, written atomically (a failed write is logged; the phrase stays in memory)."""
         with self._lock:
             for text, feature in features.items():
-                self._features.pop(text, None)
-                self._features[text] = np.asarray(feature, np.float32)
-            while len(self._features) > self.LIMIT:
-                self._features.pop(next(iter(self._features)))
-            texts = np.array(list(self._features), dtype=str)
-            stacked = np.stack(list(self._features.values())).astype(np.float32)
-            try:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
-                np.savez(tmp, texts=texts, features=stacked)
-                os.replace(tmp, self.path)
-            except OSError as exc:
-                logger.info("query cache %s not written: %s", self.path, exc)
+                vector = np.asarray(feature, np.float32)
+                path = self._file(text)
+                try:
+                    self.path.mkdir(parents=True, exist_ok=True)
+                    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
+                    np.savez(tmp, text=np.array(text), feature=vector)
+                    os.replace(tmp, path)
+                except OSError as exc:
+                    logger.info("query cache %s not written: %s", path, exc)
+                    self._memory[text] = vector
 
 
 class TextOnlyEmbedder(Embedder):
