@@ -14,10 +14,12 @@ import logging
 import os
 import threading
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
+from o2vmap.perception import efficientnet_lite
 from o2vmap.perception.cache import cache_dir
 from o2vmap.perception.config import ConseConfig
 from o2vmap.perception.efficientnet_lite import (
@@ -36,7 +38,9 @@ from o2vmap.perception.embedder import (
     resolve_device,
 )
 from o2vmap.perception.masks import MaskSet
+from o2vmap.perception.onnx_model import OnnxModel, onnxruntime_available
 from o2vmap.perception.sentence import DIM, get_sentence_encoder
+from o2vmap.perception.threads import resolve_threads, torch_threads
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +66,46 @@ def _classifier(path: str | None, device: torch.device, dtype: torch.dtype) -> E
         return _CLASSIFIERS[key]
 
 
+def _onnx_classifier(
+    config: ConseConfig, classifier: EfficientNetLite0, device: torch.device, dtype: torch.dtype
+) -> OnnxModel | None:
+    """The classifier as an onnxruntime session when ``config.backend`` asks for it (or ``auto`` allows it).
+
+    Raises:
+        ValueError: On an unknown backend, or ``onnxruntime`` off the CPU / in fp16.
+    """
+    backend = config.backend
+    if backend not in ("auto", "torch", "onnxruntime"):
+        raise ValueError(f"backend must be auto, torch or onnxruntime, got {backend!r}")
+    on_cpu_fp32 = device.type == "cpu" and dtype == torch.float32
+    if backend == "onnxruntime" and not on_cpu_fp32:
+        raise ValueError("backend='onnxruntime' runs on the CPU in fp32 only")
+    if backend == "torch" or not on_cpu_fp32 or (backend == "auto" and not onnxruntime_available()):
+        return None
+    threads = resolve_threads(config.threads, "threads")
+
+    def build() -> OnnxModel:
+        return OnnxModel(
+            classifier,
+            "efficientnet_lite0",
+            (torch.zeros(2, 3, INPUT_SIZE, INPUT_SIZE),),
+            ("image",),
+            ("logits",),
+            {"image": {0: "batch"}, "logits": {0: "batch"}},
+            sources=(efficientnet_lite.__file__,),
+            cache_dir=config.onnx_cache_dir,
+            threads=threads,
+        )
+
+    if backend == "onnxruntime":
+        return build()
+    try:
+        return build()
+    except (OSError, RuntimeError) as exc:  # e.g. a read-only cache folder
+        logger.warning("onnxruntime classifier unavailable (%s); classifying with torch", exc)
+        return None
+
+
 class ConseEmbedder(Embedder):
     """EfficientNet-Lite0 + all-MiniLM-L6-v2 ConSE features (384-d)."""
 
@@ -81,6 +125,8 @@ class ConseEmbedder(Embedder):
             raise ValueError(f"top_t must be in [1, 1000], got {self.config.top_t}")
         self.device, self.dtype = resolve_device(self.config)
         self.classifier = _classifier(self.config.classifier_weights, self.device, self.dtype)
+        self._onnx = _onnx_classifier(self.config, self.classifier, self.device, self.dtype)
+        self.backend = "onnxruntime" if self._onnx is not None else "torch"
         self.sentences = get_sentence_encoder(self.config.sentence_model, str(self.device))
         self.class_names = imagenet_class_names()
         self.class_embeddings = torch.from_numpy(self._class_embeddings())  # (1000, 384) on CPU
@@ -113,6 +159,10 @@ class ConseEmbedder(Embedder):
         out = []
         for start in range(0, len(crops), self.config.batch_size):
             x = preprocess(torch.from_numpy(crops[start : start + self.config.batch_size]))
+            if self._onnx is not None:
+                (logits,) = self._onnx(x.numpy())
+                out.append(torch.from_numpy(logits).softmax(-1))
+                continue
             x = x.to(device=self.device, dtype=self.dtype)
             if self.device.type == "cpu":
                 x = x.contiguous(memory_format=torch.channels_last)
@@ -120,6 +170,13 @@ class ConseEmbedder(Embedder):
         if not out:
             return np.zeros((0, 1000), dtype=np.float32)
         return torch.cat(out).numpy()
+
+    def threads(self) -> dict[str, Any]:
+        """Effective thread settings of the classifier: its onnxruntime session's, or torch's shared pool."""
+        if self._onnx is not None:
+            return {"torch": torch_threads(), "classifier": {"backend": "onnxruntime", **self._onnx.threads()}}
+        part = {"backend": "torch", "intra_op": int(torch.get_num_threads()), "shared_with_field": True}
+        return {"torch": torch_threads(), "classifier": part}
 
     def embed_probabilities(self, probs: np.ndarray) -> np.ndarray:
         """ConSE combination of the top-T classes, unit-norm float32 ``(B, 384)``."""

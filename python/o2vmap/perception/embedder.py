@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -65,6 +66,15 @@ class Embedder(abc.ABC):
             float32 ``(N, T)``.
         """
         return relevancy(features, self.encode_text(queries), self.encode_text(negatives))
+
+    def threads(self) -> dict[str, Any]:
+        """Effective thread settings of the pools this backend runs on (for run summaries).
+
+        The default: the backend's models run in torch's process-wide pool (shared with the field).
+        """
+        from o2vmap.perception.threads import torch_threads
+
+        return {"torch": torch_threads()}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, dim={self.dim})"

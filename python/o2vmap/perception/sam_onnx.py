@@ -1,45 +1,26 @@
 """The shared-image SAM mask decoder exported to ONNX and run with onnxruntime (faster than torch on CPU).
 
-The export (of :func:`o2vmap.perception.sam_decoder.decode_shared`, all 4 mask outputs, dynamic prompt count)
-is done once per machine and kept in a cache folder (``$O2VMAP_CACHE`` or ``~/.cache/o2vmap``), keyed by a
-digest of the decoder's weights and the torch version; sessions are cached per process.
+One graph (of :func:`o2vmap.perception.sam_decoder.decode_shared`, all 4 mask outputs) serves every prompt
+count, embedding grid and valid region: those axes are dynamic. It is exported once per machine into the
+cache folder (see :mod:`o2vmap.perception.onnx_model`), optionally quantised to int8.
 """
 
 from __future__ import annotations
 
-import hashlib
-import logging
-import os
-import tempfile
-import threading
-import warnings
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from o2vmap.perception.cache import cache_dir
+from o2vmap.perception import sam_decoder
+from o2vmap.perception.onnx_model import OnnxModel, as_numpy, default_cache_dir, onnxruntime_available
 from o2vmap.perception.sam_decoder import decode_shared
 
-logger = logging.getLogger(__name__)
+__all__ = ["OnnxSharedDecoder", "default_cache_dir", "onnxruntime_available"]
 
-_SESSIONS: dict[tuple[str, int], object] = {}
-_LOCK = threading.Lock()
-
-
-def onnxruntime_available() -> bool:
-    """True when onnxruntime can be imported."""
-    try:
-        import onnxruntime  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def default_cache_dir() -> Path:
-    """``$O2VMAP_CACHE`` or ``~/.cache/o2vmap``, with an ``onnx`` subfolder."""
-    return cache_dir("onnx")
+EXPORT_GRID = (64, 48)
+"""Embedding grid traced for the export (any grid runs; a non-square one keeps height and width distinct)."""
 
 
 class _SharedDecoder(nn.Module):
@@ -47,93 +28,69 @@ class _SharedDecoder(nn.Module):
         super().__init__()
         self.decoder = decoder
 
-    def forward(self, emb: torch.Tensor, pe: torch.Tensor, sparse: torch.Tensor, dense: torch.Tensor):
-        return decode_shared(self.decoder, emb, pe, sparse, dense, None)
-
-
-def _digest(decoder: nn.Module) -> str:
-    h = hashlib.blake2b(digest_size=12)
-    h.update(torch.__version__.encode())
-    for name, tensor in decoder.state_dict().items():
-        h.update(name.encode())
-        h.update(tensor.detach().float().cpu().numpy().tobytes())
-    return h.hexdigest()
-
-
-def export_decoder(decoder: nn.Module, path: Path, tokens: int = 2) -> None:
-    """Export the shared-image decoder to ``path`` (atomic: written to a temporary file, then renamed)."""
-    c = decoder.transformer_dim
-    emb = torch.zeros(1, c, 64, 64)
-    sparse = torch.zeros(4, tokens, c)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=path.parent)
-    os.close(fd)
-    try:
-        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # tracer warnings about shape constants (fixed here: 64x64, C)
-            torch.onnx.export(
-                _SharedDecoder(decoder).eval(),
-                (emb, emb.clone(), sparse, emb.clone()),
-                tmp,
-                dynamo=False,
-                opset_version=17,
-                input_names=["image_embeddings", "image_pe", "sparse", "dense"],
-                output_names=["masks", "iou"],
-                dynamic_axes={"sparse": {0: "prompts"}, "masks": {0: "prompts"}, "iou": {0: "prompts"}},
-            )
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    def forward(
+        self, emb: torch.Tensor, pe: torch.Tensor, sparse: torch.Tensor, dense: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        # ``valid`` carries the valid token region in its shape only (a dynamic axis pair of the graph)
+        return decode_shared(self.decoder, emb, pe, sparse, dense, None, valid=(valid.shape[0], valid.shape[1]))
 
 
 class OnnxSharedDecoder:
-    """onnxruntime session of the shared-image decoder of one SAM model (CPU, fp32)."""
+    """onnxruntime session of the shared-image decoder of one SAM model (CPU, fp32 or int8)."""
 
-    def __init__(self, decoder: nn.Module, cache_dir: str | Path | None = None, threads: int | None = None) -> None:
+    def __init__(self, decoder: nn.Module, cache_dir: str | None = None, threads: int = 1, int8: bool = False) -> None:
         """Export (once per machine) and open the session.
 
         Args:
             decoder: The model's ``MaskDecoder`` (fp32).
             cache_dir: Where exported graphs are kept; None means :func:`default_cache_dir`.
-            threads: onnxruntime intra-op threads; None means ``torch.get_num_threads()``.
+            threads: onnxruntime intra-op threads.
+            int8: Run the dynamically int8-quantised graph.
         """
-        import onnxruntime as ort
-
-        folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        self.path = folder / f"sam_shared_decoder_{_digest(decoder)}.onnx"
-        threads = threads or torch.get_num_threads()
-        key = (str(self.path), threads)
-        with _LOCK:
-            if key not in _SESSIONS:
-                if not self.path.is_file():
-                    logger.info("exporting the SAM decoder to %s (once per machine)", self.path)
-                    export_decoder(decoder, self.path)
-                options = ort.SessionOptions()
-                options.intra_op_num_threads = threads
-                options.inter_op_num_threads = 1
-                _SESSIONS[key] = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
-        self.session = _SESSIONS[key]
+        c = decoder.transformer_dim
+        gh, gw = EXPORT_GRID
+        emb = torch.zeros(1, c, gh, gw)
+        grid = {2: "grid_h", 3: "grid_w"}
+        self.model = OnnxModel(
+            _SharedDecoder(decoder),
+            "sam_shared_decoder",
+            (emb, emb.clone(), torch.zeros(4, 2, c), emb.clone(), torch.zeros(gh - 1, gw - 1)),
+            ("image_embeddings", "image_pe", "sparse", "dense", "valid"),
+            ("masks", "iou"),
+            {
+                "image_embeddings": grid,
+                "image_pe": grid,
+                "dense": grid,
+                "sparse": {0: "prompts", 1: "prompt_tokens"},
+                "valid": {0: "valid_h", 1: "valid_w"},
+                "masks": {0: "prompts", 2: "mask_h", 3: "mask_w"},
+                "iou": {0: "prompts"},
+            },
+            sources=(sam_decoder.__file__, __file__),
+            cache_dir=cache_dir,
+            threads=threads,
+            int8=int8,
+        )
+        self.path = self.model.path
 
     def __call__(
         self,
-        image_embeddings: torch.Tensor,
-        image_pe: torch.Tensor,
-        sparse: torch.Tensor,
-        dense: torch.Tensor,
+        image_embeddings: torch.Tensor | np.ndarray,
+        image_pe: torch.Tensor | np.ndarray,
+        sparse: torch.Tensor | np.ndarray,
+        dense: torch.Tensor | np.ndarray,
         multimask_output: bool,
+        valid: tuple[int, int] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Same contract as :func:`decode_shared`."""
-        feed = {
-            "image_embeddings": _np(image_embeddings),
-            "image_pe": _np(image_pe),
-            "sparse": _np(sparse),
-            "dense": _np(dense[:1]),
-        }
-        masks, iou = self.session.run(None, feed)
+        """Same contract as :func:`decode_shared` (``dense``: the ``(1, C, h, w)`` no-mask embedding)."""
+        emb = as_numpy(image_embeddings)
+        vh, vw = emb.shape[2:] if valid is None else valid
+        masks, iou = self.model(
+            emb, as_numpy(image_pe), as_numpy(sparse), as_numpy(dense[:1]), np.empty((vh, vw), np.float32)
+        )
         sl = slice(1, None) if multimask_output else slice(0, 1)
-        return torch.from_numpy(masks[:, sl]), torch.from_numpy(iou[:, sl])
+        return torch.from_numpy(masks)[:, sl], torch.from_numpy(iou)[:, sl]
 
-
-def _np(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().float().cpu().numpy())
+    def threads(self) -> dict[str, Any]:
+        """The session's effective thread settings."""
+        return self.model.threads()

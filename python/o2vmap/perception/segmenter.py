@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from typing import Any
 
 import numpy as np
 
@@ -53,6 +54,14 @@ class Segmenter(abc.ABC):
         Returns:
             The masks, scores and boxes, at the image's resolution.
         """
+
+    def threads(self) -> dict[str, Any]:
+        """Effective thread settings of the pools this backend runs on (for run summaries).
+
+        Backends with their own pools (onnxruntime sessions) or torch models say so; the default, for
+        backends that compute in the caller's thread only (numpy, scikit-image, ground truth), is ``{}``.
+        """
+        return {}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"

@@ -5,6 +5,12 @@ Apache-2.0), inference only: no drop-path, no gradient checkpointing, no layer-w
 Parameter names are unchanged (``patch_embed.seq.0.c``, ``layers.N.blocks.M.attn.attention_biases``, ``neck``
 ...), so the ``image_encoder.*`` tensors of ``mobile_sam.pt`` load strictly. Input: ``(B, 3, 1024, 1024)``
 normalised pixels; output: ``(B, 256, 64, 64)`` image embeddings.
+
+Nothing in the network is tied to the input size: the attention biases are relative positions *within* a
+window (7 x 7 or 14 x 14 tokens, windows padded at the bottom/right edges), and there is no absolute position
+embedding. The stage resolutions are therefore taken from the input at run time, so the encoder also runs on
+smaller or non-square inputs (``(B, 3, H, W)`` -> ``(B, 256, ceil(H / 16), ceil(W / 16))``); at 1024 x 1024
+it is the original network operation for operation.
 """
 
 from __future__ import annotations
@@ -61,39 +67,37 @@ class MBConv(nn.Module):
 class PatchMerging(nn.Module):
     """Downsampling between stages (stride 1 into the last, 320-wide stage, as in MobileSAM)."""
 
-    def __init__(self, input_resolution: tuple[int, int], dim: int, out_dim: int) -> None:
+    def __init__(self, dim: int, out_dim: int) -> None:
         super().__init__()
-        self.input_resolution = input_resolution
         self.act = nn.GELU()
         self.conv1 = Conv2dBN(dim, out_dim, 1, 1, 0)
         stride = 1 if out_dim in (320, 448, 576) else 2
         self.conv2 = Conv2dBN(out_dim, out_dim, 3, stride, 1, groups=out_dim)
         self.conv3 = Conv2dBN(out_dim, out_dim, 1, 1, 0)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Merge: ``(B, C, H, W)`` or ``(B, H*W, C)`` in, ``(B, H'*W', C')`` out."""
+    def forward(self, x: torch.Tensor, hw: tuple[int, int]) -> tuple[torch.Tensor, tuple[int, int]]:
+        """Merge: ``(B, C, H, W)`` or ``(B, H*W, C)`` tokens of an ``hw`` grid in, ``(B, H'*W', C')`` out."""
         if x.ndim == 3:
-            h, w = self.input_resolution
-            x = x.view(len(x), h, w, -1).permute(0, 3, 1, 2)
+            x = x.view(x.shape[0], hw[0], hw[1], -1).permute(0, 3, 1, 2)
         x = self.act(self.conv1(x))
         x = self.act(self.conv2(x))
         x = self.conv3(x)
-        return x.flatten(2).transpose(1, 2)
+        return x.flatten(2).transpose(1, 2), (x.shape[2], x.shape[3])
 
 
 class ConvLayer(nn.Module):
     """First stage: MBConv blocks then patch merging."""
 
-    def __init__(self, dim: int, input_resolution: tuple[int, int], depth: int, out_dim: int, expand: float) -> None:
+    def __init__(self, dim: int, depth: int, out_dim: int, expand: float) -> None:
         super().__init__()
         self.blocks = nn.ModuleList([MBConv(dim, dim, expand) for _ in range(depth)])
-        self.downsample = PatchMerging(input_resolution, dim=dim, out_dim=out_dim)
+        self.downsample = PatchMerging(dim=dim, out_dim=out_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Apply the stage."""
+    def forward(self, x: torch.Tensor, hw: tuple[int, int]) -> tuple[torch.Tensor, tuple[int, int]]:
+        """Apply the stage to ``(B, C, H, W)``; returns tokens ``(B, H'*W', C')`` and their grid."""
         for block in self.blocks:
             x = block(x)
-        return self.downsample(x)
+        return self.downsample(x, hw)
 
 
 class Mlp(nn.Module):
@@ -149,19 +153,16 @@ class Attention(nn.Module):
 class TinyViTBlock(nn.Module):
     """Window attention, depthwise local convolution, MLP."""
 
-    def __init__(
-        self, dim: int, input_resolution: tuple[int, int], num_heads: int, window_size: int, mlp_ratio: float
-    ) -> None:
+    def __init__(self, dim: int, num_heads: int, window_size: int, mlp_ratio: float) -> None:
         super().__init__()
-        self.input_resolution = input_resolution
         self.window_size = window_size
         self.attn = Attention(dim, dim // num_heads, num_heads, resolution=(window_size, window_size))
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.local_conv = Conv2dBN(dim, dim, ks=3, stride=1, pad=1, groups=dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Apply the block to ``(B, H*W, C)``."""
-        h, w = self.input_resolution
+    def forward(self, x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+        """Apply the block to ``(B, H*W, C)`` tokens of an ``hw`` grid."""
+        h, w = hw
         b, length, c = x.shape
         ws = self.window_size
         res = x
@@ -190,26 +191,17 @@ class BasicLayer(nn.Module):
     """A transformer stage, optionally followed by patch merging."""
 
     def __init__(
-        self,
-        dim: int,
-        input_resolution: tuple[int, int],
-        depth: int,
-        num_heads: int,
-        window_size: int,
-        mlp_ratio: float,
-        out_dim: int | None,
+        self, dim: int, depth: int, num_heads: int, window_size: int, mlp_ratio: float, out_dim: int | None
     ) -> None:
         super().__init__()
-        self.blocks = nn.ModuleList(
-            [TinyViTBlock(dim, input_resolution, num_heads, window_size, mlp_ratio) for _ in range(depth)]
-        )
-        self.downsample = PatchMerging(input_resolution, dim=dim, out_dim=out_dim) if out_dim is not None else None
+        self.blocks = nn.ModuleList([TinyViTBlock(dim, num_heads, window_size, mlp_ratio) for _ in range(depth)])
+        self.downsample = PatchMerging(dim=dim, out_dim=out_dim) if out_dim is not None else None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Apply the stage."""
+    def forward(self, x: torch.Tensor, hw: tuple[int, int]) -> tuple[torch.Tensor, tuple[int, int]]:
+        """Apply the stage to ``(B, H*W, C)`` tokens of an ``hw`` grid; returns the tokens and their grid."""
         for block in self.blocks:
-            x = block(x)
-        return self.downsample(x) if self.downsample is not None else x
+            x = block(x, hw)
+        return self.downsample(x, hw) if self.downsample is not None else (x, hw)
 
 
 class LayerNorm2d(nn.Module):
@@ -229,7 +221,7 @@ class LayerNorm2d(nn.Module):
 
 
 class TinyViT(nn.Module):
-    """MobileSAM's TinyViT-5M encoder (1024 input, 256 x 64 x 64 output)."""
+    """MobileSAM's TinyViT-5M encoder (1024 input, 256 x 64 x 64 output; any input size runs, see above)."""
 
     def __init__(
         self,
@@ -244,20 +236,17 @@ class TinyViT(nn.Module):
     ) -> None:
         super().__init__()
         self.img_size = img_size
+        """Side of the square (padded) input SAM's preprocessing resizes images to."""
         self.patch_embed = PatchEmbed(3, embed_dims[0])
-        res = img_size // 4
         self.layers = nn.ModuleList()
         for i, depth in enumerate(depths):
-            scale = 2 ** (i - 1 if i == 3 else i)
-            resolution = (res // scale, res // scale)
             out_dim = embed_dims[min(i + 1, len(embed_dims) - 1)]
             if i == 0:
-                self.layers.append(ConvLayer(embed_dims[0], resolution, depth, out_dim, mbconv_expand_ratio))
+                self.layers.append(ConvLayer(embed_dims[0], depth, out_dim, mbconv_expand_ratio))
             else:
                 self.layers.append(
                     BasicLayer(
                         embed_dims[i],
-                        resolution,
                         depth,
                         num_heads[i],
                         window_sizes[i],
@@ -276,11 +265,14 @@ class TinyViT(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Image embeddings ``(B, 256, 64, 64)`` of normalised, padded ``(B, 3, 1024, 1024)`` images."""
+        """Image embeddings ``(B, 256, H', W')`` of normalised ``(B, 3, H, W)`` images (``H' = ceil(H / 16)``).
+
+        SAM's input is the padded ``(B, 3, 1024, 1024)`` image, giving ``(B, 256, 64, 64)``.
+        """
         x = self.patch_embed(x)
+        hw = (x.shape[2], x.shape[3])
         for layer in self.layers:
-            x = layer(x)
+            x, hw = layer(x, hw)
         b, _, c = x.shape
-        side = self.img_size // 16
-        x = x.view(b, side, side, c).permute(0, 3, 1, 2)
+        x = x.view(b, hw[0], hw[1], c).permute(0, 3, 1, 2)
         return self.neck(x)
