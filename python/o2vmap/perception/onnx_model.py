@@ -171,6 +171,12 @@ def quantize_int8(source: Path, path: Path) -> None:
             root.removeFilter(quiet)
 
 
+def clear_sessions() -> None:
+    """Forget the process's sessions (the next model built re-checks and reloads its cached file)."""
+    with _LOCK:
+        _SESSIONS.clear()
+
+
 def _load_session(path: Path, threads: int) -> Any:
     import onnxruntime as ort
 
