@@ -13,10 +13,9 @@ from torch import nn
 pytest.importorskip("onnxruntime")
 
 from o2vmap.perception import make_embedder, make_segmenter  # noqa: E402
-from o2vmap.perception import onnx_model  # noqa: E402
 from o2vmap.perception.mobilesam import get_mobile_sam  # noqa: E402
 from o2vmap.perception.onnx_encoder import OnnxImageEncoder  # noqa: E402
-from o2vmap.perception.onnx_model import OnnxModel, clear_sessions, is_intact  # noqa: E402
+from o2vmap.perception.onnx_model import OnnxModel, clear_sessions, file_sha256, is_intact  # noqa: E402
 from o2vmap.perception.sam_decoder import decode_shared  # noqa: E402
 from o2vmap.perception.sam_onnx import OnnxSharedDecoder  # noqa: E402
 from o2vmap.perception.threads import resolve_threads, session_options  # noqa: E402
@@ -119,9 +118,7 @@ def test_export_is_deterministic(tmp_path: Path, sam: nn.Module) -> None:
 
 
 @pytest.mark.parametrize("damage", ["garbage", "truncated", "no_sidecar", "garbage_with_matching_sidecar"])
-def test_damaged_cache_file_is_exported_again(
-    tmp_path: Path, damage: str, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_damaged_cache_file_is_exported_again(tmp_path: Path, damage: str, caplog: pytest.LogCaptureFixture) -> None:
     model = _tiny(tmp_path)
     path, good = model.path, model.path.read_bytes()
     x = np.random.default_rng(0).standard_normal((5, 6)).astype(np.float32)
@@ -135,7 +132,7 @@ def test_damaged_cache_file_is_exported_again(
         side.unlink()
     else:
         path.write_bytes(b"not an onnx graph")
-        side.write_text(onnx_model.file_sha256(path) + "\n")
+        side.write_text(file_sha256(path) + "\n")
     clear_sessions()
     with caplog.at_level(logging.WARNING, logger="o2vmap.perception.onnx_model"):
         again = _tiny(tmp_path)
