@@ -120,3 +120,16 @@ def test_same_padding_conv_matches_plain_tensorflow_padding(kernel: int, stride:
     ref = F.conv2d(F.pad(x, [total // 2, total - total // 2] * 2), conv.weight, None, stride, 0, 1, 4)
     torch.testing.assert_close(conv(x), ref)
     assert conv(x).shape[-1] == math.ceil(size / stride)
+
+
+def test_onnxruntime_classifier_matches_torch(conse) -> None:
+    pytest.importorskip("onnxruntime")
+    assert conse.backend == "onnxruntime"  # the CPU default when onnxruntime is installed
+    plain = make_embedder("conse", backend="torch")
+    assert plain.backend == "torch"
+    crops = np.random.default_rng(0).integers(0, 256, (5, 224, 224, 3), dtype=np.uint8)
+    crops[0] = 127  # a blank crop
+    np.testing.assert_allclose(conse.class_probabilities(crops), plain.class_probabilities(crops), atol=2e-5)
+    rgb = data.coffee()
+    masks = MaskSet.from_masks(np.ones((1, *rgb.shape[:2]), dtype=bool))
+    np.testing.assert_allclose(conse.encode_masks(rgb, masks)[0], plain.encode_masks(rgb, masks)[0], atol=1e-5)
