@@ -98,7 +98,8 @@ class SamMaskGenerator(Segmenter):
         param = next(model.image_encoder.parameters())
         self.device, self.dtype = param.device, param.dtype
         self.points_per_side = config.points_per_side or (32 if self.device.type == "cuda" else 8)
-        if self.points_per_side < 1 or config.points_per_batch < 1:
+        self.points_per_batch = config.points_per_batch or (64 if self.device.type == "cuda" else 16)
+        if self.points_per_side < 1 or self.points_per_batch < 1:
             raise ValueError("points_per_side and points_per_batch must be >= 1")
         self.img_size = int(model.image_encoder.img_size)
         self.grid_size = tuple(int(v) for v in model.prompt_encoder.image_embedding_size)
@@ -260,8 +261,10 @@ class SamMaskGenerator(Segmenter):
         points = point_grid(self.points_per_side, height, width)
         logits_kept, iou_kept, stab_kept = [], [], []
         threshold = float(self.model.mask_threshold)
-        for start in range(0, len(points), cfg.points_per_batch):
-            logits, iou = self._decode(embeddings, points[start : start + cfg.points_per_batch], (height, width), valid)
+        for start in range(0, len(points), self.points_per_batch):
+            logits, iou = self._decode(
+                embeddings, points[start : start + self.points_per_batch], (height, width), valid
+            )
             keep = iou >= cfg.pred_iou_thresh  # (N, K): gather only the kept masks
             logits, iou = logits[keep][:, :low_h, :low_w], iou[keep]
             stab = stability_score(logits, threshold, cfg.stability_score_offset)
@@ -294,7 +297,7 @@ class SamMaskGenerator(Segmenter):
         generator = SamAutomaticMaskGenerator(
             self.model,
             points_per_side=self.points_per_side,
-            points_per_batch=cfg.points_per_batch,
+            points_per_batch=self.points_per_batch,
             pred_iou_thresh=cfg.pred_iou_thresh,
             stability_score_thresh=cfg.stability_score_thresh,
             stability_score_offset=cfg.stability_score_offset,

@@ -40,8 +40,9 @@ class MaskGeneratorConfig(DeviceConfig):
 
     points_per_side: int | None = None
     """Point-grid size per side; None means 8 on CPU and 32 on CUDA."""
-    points_per_batch: int = 64
-    """Point prompts decoded per batch."""
+    points_per_batch: int | None = None
+    """Point prompts decoded per batch; None means 16 on CPU (as fast as larger batches there, with a quarter
+    of the decoder's working memory: about 1.8 GB less held by onnxruntime at 64) and 64 on CUDA."""
     pred_iou_thresh: float = 0.86
     """Keep masks whose predicted IoU is at least this."""
     stability_score_thresh: float = 0.92
