@@ -11,6 +11,7 @@ from o2vmap.perception.amg import masks_to_boxes_torch, point_grid, stability_sc
 from o2vmap.perception.config import MobileSamConfig
 from o2vmap.perception.masks import masks_to_boxes
 from o2vmap.perception.mobilesam import MobileSamSegmenter, packaged_checkpoint
+from o2vmap.perception.threads import perception_threads
 from o2vmap.perception.tiny_vit import TinyViT
 
 # cup, saucer and spoon of skimage's coffee image resized to 640x480 (x0, y0, x1, y1)
@@ -132,14 +133,15 @@ def test_fast_decoders_match_segment_anything_decoder(
     if segmenter.decoder_backend == "onnxruntime":
         fast.append(segmenter)
     assert plain.decoder_backend == "torch" and shared_torch.decoder_backend == "torch"
-    for multimask in (True, False):
+    for multimask, valid in ((True, None), (False, None), (True, (48, 64))):
         for seg in (plain, *fast):
             seg.config.multimask = multimask
         try:
-            ref_logits, ref_iou = plain.decode_points(embeddings, points, (480, 640))
+            ref_logits, ref_iou = plain.decode_points(embeddings, points, (480, 640), valid)
+            side = (192, 256) if valid else (256, 256)  # the 1024 x 768 input's tokens only, or the whole grid
             for seg in fast:
-                logits, iou = seg.decode_points(embeddings, points, (480, 640))
-                assert logits.shape == ref_logits.shape == (3 * (3 if multimask else 1), 256, 256)
+                logits, iou = seg.decode_points(embeddings, points, (480, 640), valid)
+                assert logits.shape == ref_logits.shape == (3 * (3 if multimask else 1), *side)
                 torch.testing.assert_close(logits, ref_logits, atol=2e-3, rtol=1e-4)
                 torch.testing.assert_close(iou, ref_iou, atol=1e-4, rtol=1e-4)
         finally:
@@ -149,7 +151,8 @@ def test_fast_decoders_match_segment_anything_decoder(
 
 def test_onnxruntime_decoder_is_the_cpu_default(segmenter: MobileSamSegmenter) -> None:
     pytest.importorskip("onnxruntime")
-    assert segmenter.decoder_backend == "onnxruntime"
+    assert segmenter.decoder_backend == "onnxruntime" and segmenter.encoder_backend == "onnxruntime"
+    assert segmenter.points_per_batch == 16
     with pytest.raises(ValueError, match="decoder_backend"):
         make_segmenter("mobilesam", decoder_backend="tensorrt")
 
@@ -162,3 +165,14 @@ def test_embedding_memo_is_keyed_on_pixels(segmenter: MobileSamSegmenter, coffee
     changed[:40] = 0
     other, _ = segmenter.embed_image(changed)
     assert other is not first and not torch.equal(other, first)
+
+
+def test_unpadded_encoding_uses_the_image_tokens_only(coffee: np.ndarray) -> None:
+    seg = make_segmenter("mobilesam", pad_to_square=False)
+    embeddings, size = seg.embed_image(coffee)
+    assert size == (768, 1024) and embeddings.shape == (1, 256, 48, 64)
+    assert seg.valid_tokens(embeddings, size) == (48, 64)
+    masks = seg.segment(coffee)
+    assert masks.masks.shape[1:] == (480, 640) and len(masks) >= 5
+    report = perception_threads(seg, object())
+    assert report["segmenter"]["encoder"]["backend"] == seg.encoder_backend and report["embedder"] == {}

@@ -1,9 +1,11 @@
 """Automatic ("segment everything") masks for SAM-family models, batched and filtered at low resolution.
 
-The fast path encodes the image once, decodes the point-grid prompts in batches, filters on the decoder's 256
-x 256 low-resolution logits (predicted IoU, stability score, box NMS) and upsamples only the survivors to the
-image size. ``reference=True`` runs segment-anything's own ``SamAutomaticMaskGenerator`` (full-resolution
-filtering) on the same model instead; tests compare the two.
+The fast path encodes the image once (torch, or the encoder's onnxruntime graph), decodes the point-grid
+prompts in batches (:func:`~o2vmap.perception.sam_decoder.decode_shared` or its onnxruntime graph) over the
+tokens that cover the image only (the padding's logits are never computed), filters on the decoder's
+low-resolution logits (predicted IoU first, so only the kept masks are gathered; stability score; box NMS) and
+upsamples only the survivors to the image size. ``reference=True`` runs segment-anything's own
+``SamAutomaticMaskGenerator`` (full-resolution filtering) on the same model instead; tests compare the two.
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ Three pools can run perception and mapping work in one process:
   shared by the field's training steps and any perception model run in torch;
 - onnxruntime's pools: **one per session**, sized by the session options (``threads`` of the perception
   configs); with one intra-op thread the calling thread does all the work and no pool thread exists;
-- the core's rayon pool (``o2vmap._core.set_num_threads``), set by the mapper.
+- the core's rayon pool (``o2vmap._core.set_num_threads``), set by the mapper;
+- OpenCV's pool (``cv2.setNumThreads``, one thread per core by default), process-wide: perception's OpenCV
+  calls (mask crops, resizes) are small, but it is reported so a run summary shows it.
 
 onnxruntime's pool threads spin (busy-wait) between operators by default, which burns a core the field could
 use; sessions made here turn spinning off. The recommended split on 2 cores (the ``cpu`` preset) is one torch
@@ -72,3 +74,29 @@ def session_threads(session: Any) -> dict[str, Any]:
 def torch_threads() -> dict[str, int]:
     """The process-wide torch pools: intra-op threads (shared with the field) and inter-op threads."""
     return {"intra_op": int(torch.get_num_threads()), "inter_op": int(torch.get_num_interop_threads())}
+
+
+def perception_threads(segmenter: Any, embedder: Any) -> dict[str, Any]:
+    """The effective thread settings of a segmenter and an embedder, for a run summary.
+
+    Args:
+        segmenter: A :class:`~o2vmap.perception.segmenter.Segmenter`.
+        embedder: An :class:`~o2vmap.perception.embedder.Embedder`.
+
+    Returns:
+        ``{"torch": {...}, "opencv": n, "segmenter": segmenter.threads(), "embedder": embedder.threads()}``
+        (backends without a ``threads`` method report ``{}``).
+    """
+
+    def of(model: Any) -> dict[str, Any]:
+        report = getattr(model, "threads", None)
+        return dict(report()) if callable(report) else {}
+
+    import cv2
+
+    return {
+        "torch": torch_threads(),
+        "opencv": int(cv2.getNumThreads()),
+        "segmenter": of(segmenter),
+        "embedder": of(embedder),
+    }
