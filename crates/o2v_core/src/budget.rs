@@ -36,6 +36,17 @@ use crate::map::VoxelMap;
 use glam::{IVec3, Vec3};
 
 /// Where a map stands against its budget, as returned by [`VoxelMap::budget_status`].
+///
+/// ```
+/// let config = o2v_core::MapConfig { max_leaves: Some(2), ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// map.octree.allocate_points(&[glam::Vec3::splat(0.05)]);
+/// let s = map.budget_status();
+/// assert_eq!((s.leaves, s.max_leaves, s.max_feature_bytes), (1, Some(2), None));
+/// assert!(!s.is_full());
+/// map.octree.allocate_points(&[glam::Vec3::splat(1.0)]); // a second base voxel: the leaf budget is spent
+/// assert!(map.budget_status().is_full());
+/// ```
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct BudgetStatus {
     /// Current leaf count.
@@ -198,6 +209,15 @@ impl VoxelMap {
 }
 
 /// What [`VoxelMap::allocate_points`] did.
+///
+/// ```
+/// use glam::Vec3;
+/// let mut map = o2v_core::VoxelMap::new(o2v_core::MapConfig { voxel_size: 1.0, ..Default::default() }).unwrap();
+/// let points = [Vec3::splat(0.5), Vec3::splat(0.7), Vec3::splat(1.5)]; // two voxels
+/// let a = map.allocate_points(&points, None);
+/// assert_eq!(a, o2v_core::budget::Allocation { allocated: 2, refused_voxels: 0, refused_points: 0 });
+/// assert_eq!(map.allocate_points(&points, None).allocated, 0); // already allocated
+/// ```
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Allocation {
     /// Base voxels newly allocated.

@@ -3,6 +3,23 @@
 use crate::error::{O2vError, Result};
 
 /// How queue feature rows are stored in the arena.
+///
+/// ```
+/// use o2v_core::{FeaturePrecision, MapConfig, VoxelMap};
+/// assert_eq!(MapConfig::default().feature_precision, FeaturePrecision::F16);
+/// let stored = |precision| {
+///     let config = MapConfig { feature_dim: 2, num_scales: 1, feature_precision: precision, ..Default::default() };
+///     let mut map = VoxelMap::new(config.clone()).unwrap();
+///     map.octree.allocate_points(&[glam::Vec3::ZERO]);
+///     map.queues.observe(0, 0, &[0.6, 0.8], 1.0, 0).unwrap();
+///     (map.queues.entries(0, 0).features[0], o2v_core::budget::block_bytes(&config))
+/// };
+/// let (half, half_bytes) = stored(FeaturePrecision::F16);
+/// let (single, single_bytes) = stored(FeaturePrecision::F32);
+/// assert!((half - 0.6).abs() > 1e-5 && (half - 0.6).abs() < 1e-3); // rounded to f16
+/// assert!((single - 0.6).abs() < 1e-6);
+/// assert_eq!(single_bytes, 2 * half_bytes);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FeaturePrecision {
     /// IEEE half precision (2 bytes per value): half the memory, about 3 significant digits.
@@ -12,6 +29,18 @@ pub enum FeaturePrecision {
 }
 
 /// Settings of the retrieval map of object instances.
+///
+/// ```
+/// use o2v_core::RetrievalConfig;
+/// use o2v_core::retrieval::{ObservationResult, RetrievalMap, candidate_box};
+/// let c = RetrievalConfig::default();
+/// assert_eq!((c.alpha, c.distance_eps, c.min_points), (3.0, 0.1, 20));
+/// let small = candidate_box(&[glam::Vec3::ONE; 10]); // 10 points
+/// let mut r = RetrievalMap::new(c, 2);
+/// assert_eq!(r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[small], 0).unwrap(), vec![ObservationResult::Skipped]);
+/// let mut r = RetrievalMap::new(RetrievalConfig { min_points: 10, ..Default::default() }, 2);
+/// assert_eq!(r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[small], 0).unwrap()[0].id(), Some(0));
+/// ```
 #[derive(Clone, Debug, PartialEq)]
 pub struct RetrievalConfig {
     /// Merge threshold alpha, in 1/m: candidate j merges into instance i when

@@ -31,6 +31,20 @@ use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 
 /// Counters of one integration.
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::fusion::MaskObservations;
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 1, ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// let points = [Vec3::splat(0.05), Vec3::splat(f32::NAN), Vec3::new(1e9, 0.0, 0.0), Vec3::splat(0.06)];
+/// let masks = MaskObservations { label_maps: &[0, 0, 0, -1], features: &[1.0, 0.0], confidence: &[1.0] };
+/// let s = map.integrate_points(&points, &masks, 0).unwrap();
+/// assert_eq!((s.pixels_total, s.pixels_used), (4, 2));
+/// assert_eq!((s.rejected_invalid, s.rejected_out_of_range, s.rejected_unlabeled), (1, 1, 1));
+/// assert_eq!((s.voxels_allocated, s.pairs, s.votes, s.splits), (1, 1, 1, 0));
+/// assert!(!s.budget_reached());
+/// ```
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct IntegrationStats {
     /// Input pixels (`H * W`) or points.
@@ -79,6 +93,22 @@ impl IntegrationStats {
 }
 
 /// A depth image with its pinhole intrinsics and camera-to-world pose (both row-major).
+///
+/// ```
+/// use o2v_core::fusion::{DepthFrame, MaskObservations};
+/// let mut map = o2v_core::VoxelMap::new(o2v_core::MapConfig { num_scales: 1, ..Default::default() }).unwrap();
+/// // a 2 x 1 image at depth 2 m, fx = fy = 10, principal point (0, 0), the camera 1 m up the world z axis
+/// let frame = DepthFrame {
+///     depth: &[2.0, 2.0], width: 2, height: 1,
+///     intrinsics: [10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 1.0],
+///     pose: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+/// };
+/// let no_masks = MaskObservations { label_maps: &[-1, -1], features: &[], confidence: &[] };
+/// let stats = map.integrate_frame(&frame, &no_masks, 0).unwrap();
+/// assert_eq!(stats.voxels_allocated, 2);
+/// // pixel (1, 0) back-projects to ((1 - 0) / 10 * 2, 0, 2) + (0, 0, 1)
+/// assert_eq!(map.octree.base_of_point(glam::Vec3::new(0.2, 0.0, 3.0)), Some(1));
+/// ```
 #[derive(Clone, Copy, Debug)]
 pub struct DepthFrame<'a> {
     /// `(H, W)` depth in meters, row-major.
@@ -94,6 +124,20 @@ pub struct DepthFrame<'a> {
 }
 
 /// The masks of one frame: per-pixel (or per-point) labels at each scale, and per-mask features and confidences.
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::fusion::MaskObservations;
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// let points = [Vec3::splat(0.05), Vec3::splat(0.06)]; // one voxel
+/// // scale 0: both points in mask 0; scale 1: the first point in mask 0, the second in none
+/// let masks = MaskObservations { label_maps: &[0, 0, 0, -1], features: &[3.0, 4.0], confidence: &[0.5] };
+/// let stats = map.integrate_points(&points, &masks, 0).unwrap();
+/// assert_eq!(stats.votes, 2);
+/// assert_eq!(map.queues.entries(0, 0).weights, vec![1.0]); // 2 points x confidence 0.5
+/// assert_eq!(map.queues.entries(0, 1).weights, vec![0.5]); // 1 point x 0.5
+/// ```
 #[derive(Clone, Copy, Debug)]
 pub struct MaskObservations<'a> {
     /// `(S, N)` mask ids, scale-major (`N = H * W` for a frame); -1 = no mask.
@@ -121,6 +165,28 @@ pub struct MaskPixels<'a> {
 }
 
 /// What [`VoxelMap::integrate_semantic_frame`] did: the voxel counters and what became of each mask's candidate.
+///
+/// ```
+/// use o2v_core::ObservationResult;
+/// use o2v_core::fusion::{DepthFrame, MaskObservations, MaskPixels};
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 1, ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// let depth = [1.0f32; 64];
+/// let frame = DepthFrame {
+///     depth: &depth, width: 8, height: 8,
+///     intrinsics: [20.0, 0.0, 4.0, 0.0, 20.0, 4.0, 0.0, 0.0, 1.0],
+///     pose: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+/// };
+/// let masks = MaskObservations { label_maps: &[0; 64], features: &[1.0, 0.0, 0.0, 1.0], confidence: &[1.0, 1.0] };
+/// let all: Vec<u32> = (0..64).collect();
+/// // mask 0 owns all 64 pixels, mask 1 only 3 (fewer than min_points = 20)
+/// let pixels = MaskPixels { offsets: &[0, 64, 67], pixels: &[all.as_slice(), &[0, 1, 2]].concat() };
+/// let out = map.integrate_semantic_frame(&frame, &masks, &pixels, 1, 0).unwrap();
+/// assert_eq!(out.instances, vec![ObservationResult::Created(0), ObservationResult::Skipped]);
+/// assert_eq!(out.instance_counts(), (1, 0, 0));
+/// // x and y span -0.2..=0.15 m: 3 x 3 voxels of 0.16 m, each with one vote of mask 0
+/// assert_eq!((out.stats.pixels_used, out.stats.voxels_allocated, out.stats.votes), (64, 9, 9));
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SemanticFrameResult {
     /// Counters of the voxel integration.
@@ -151,6 +217,14 @@ impl SemanticFrameResult {
 }
 
 /// Validated pinhole intrinsics.
+///
+/// ```
+/// use o2v_core::fusion::Intrinsics;
+/// let k = Intrinsics::from_matrix(&[500.0, 0.0, 320.0, 0.0, 480.0, 240.0, 0.0, 0.0, 1.0]).unwrap();
+/// assert_eq!((k.fx, k.fy, k.cx, k.cy), (500.0, 480.0, 320.0, 240.0));
+/// // the camera-frame x of pixel column u = 400 at depth 2 m, as integration computes it
+/// assert_eq!((400.0 - k.cx) / k.fx * 2.0, 0.32);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Intrinsics {
     /// Focal length in pixels along x.
@@ -200,6 +274,15 @@ impl Intrinsics {
 }
 
 /// A validated rigid camera-to-world transform.
+///
+/// ```
+/// use o2v_core::fusion::RigidPose;
+/// let t = [1.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 1.0];
+/// let pose = RigidPose::from_matrix(&t).unwrap();
+/// assert_eq!(pose.translation, [0.5, -1.0, 2.0]);
+/// assert_eq!(pose.rotation, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+/// assert_eq!(pose.apply(glam::Vec3::ZERO), glam::Vec3::new(0.5, -1.0, 2.0)); // the camera center
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RigidPose {
     /// Rotation, row-major.
@@ -275,6 +358,12 @@ impl RigidPose {
 }
 
 /// Largest number of masks per frame (mask ids are packed in 28 bits).
+///
+/// ```
+/// use o2v_core::fusion::MAX_MASKS;
+/// assert_eq!(MAX_MASKS, 1 << 28);
+/// assert!(i32::try_from(MAX_MASKS - 1).is_ok()); // every mask id fits the i32 label maps
+/// ```
 pub const MAX_MASKS: usize = 1 << 28;
 
 /// Scale a finite feature `v` to unit length and return true; false (and zeros) when it is all zeros or holds a

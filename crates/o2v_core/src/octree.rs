@@ -14,9 +14,30 @@ use glam::{DVec3, IVec3, Vec3};
 use rayon::prelude::*;
 
 /// Marker for "no node" (no parent, no children).
+///
+/// ```
+/// use o2v_core::NO_NODE;
+/// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+/// t.allocate_points(&[glam::Vec3::splat(0.5)]);
+/// assert_eq!((t.nodes()[0].parent, t.nodes()[0].first_child), (NO_NODE, NO_NODE)); // a root that is a leaf
+/// let kids = t.split(0).unwrap();
+/// assert_eq!(t.nodes()[0].first_child, kids[0]);
+/// assert_eq!(t.nodes()[kids[0] as usize].first_child, NO_NODE);
+/// ```
 pub const NO_NODE: u32 = u32::MAX;
 
 /// A base voxel of the geometry grid.
+///
+/// ```
+/// use glam::{IVec3, Vec3};
+/// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+/// t.allocate_points(&[Vec3::new(2.5, 0.5, -0.5)]);
+/// let b = &t.bases()[0];
+/// assert_eq!(b.key, IVec3::new(2, 0, -1));
+/// assert_eq!(t.corner_position(b.corners[0]), Vec3::new(2.0, 0.0, -1.0)); // the minimum corner
+/// assert_eq!(t.corner_position(b.corners[7]), Vec3::new(3.0, 1.0, 0.0)); // the maximum corner
+/// assert_eq!(t.nodes()[b.root as usize].base, 0);
+/// ```
 #[derive(Clone, Debug, PartialEq)]
 pub struct BaseVoxel {
     /// Integer key in the base grid (`floor(p / voxel_size)`).
@@ -28,6 +49,17 @@ pub struct BaseVoxel {
 }
 
 /// A node of the semantic octree.
+///
+/// ```
+/// use glam::IVec3;
+/// let mut t = o2v_core::Octree::new(1.0, 1).unwrap();
+/// t.allocate_points(&[glam::Vec3::new(1.5, 0.5, 0.5)]);
+/// let kids = t.split(0).unwrap();
+/// let child = &t.nodes()[kids[7] as usize]; // child 7: x, y and z high
+/// assert_eq!((child.base, child.depth, child.parent), (0, 1, 0));
+/// assert_eq!(child.coord, IVec3::new(3, 1, 1)); // in the grid of 0.5 m cells
+/// assert!(child.is_leaf());
+/// ```
 #[derive(Clone, Debug, PartialEq)]
 pub struct Node {
     /// The base voxel this node lies in.

@@ -28,6 +28,16 @@ use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 
 /// Most grid cells visited per ray; a ray that would visit more is cut after this many (see the module docs).
+///
+/// ```
+/// use glam::{IVec3, Vec3};
+/// use o2v_core::raycast::MAX_STEPS_PER_RAY;
+/// let mut t = o2v_core::Octree::new(1.0, 0).unwrap();
+/// t.allocate_keys([IVec3::ZERO, IVec3::new(70_000, 0, 0)]); // 70,001 cells apart along x
+/// let hits = t.raycast(&[Vec3::new(0.5, 0.5, 0.5)], &[Vec3::X], &[80_000.0]).unwrap();
+/// assert_eq!((hits.steps, hits.truncated_rays), (MAX_STEPS_PER_RAY as u64, 1));
+/// assert_eq!(hits.voxel_ids, vec![0]); // the far voxel lies beyond the cut
+/// ```
 pub const MAX_STEPS_PER_RAY: usize = 1 << 16;
 
 /// Rays per parallel work item.
@@ -41,6 +51,20 @@ const MAX_BITMAP_CELLS: u64 = 1 << 27;
 ///
 /// Ray `r` crossed `voxel_ids[offsets[r]..offsets[r + 1]]`, ordered by `t`, with entry / exit parameters in
 /// `t_near` / `t_far` (clipped to `[0, t_max]`, `t_near < t_far`).
+///
+/// ```
+/// use glam::Vec3;
+/// let mut t = o2v_core::Octree::new(1.0, 0).unwrap();
+/// t.allocate_points(&[Vec3::splat(0.5), Vec3::new(1.5, 0.5, 0.5)]);
+/// // ray 0 crosses both voxels along +x, ray 1 passes above them
+/// let origins = [Vec3::new(-1.0, 0.5, 0.5), Vec3::new(-1.0, 5.0, 0.5)];
+/// let hits = t.raycast(&origins, &[Vec3::X, Vec3::X], &[10.0, 10.0]).unwrap();
+/// assert_eq!(hits.offsets, vec![0, 2, 2]);
+/// let r0 = hits.offsets[0] as usize..hits.offsets[1] as usize;
+/// assert_eq!(hits.voxel_ids[r0.clone()], [0, 1]);
+/// assert_eq!((&hits.t_near[r0.clone()], &hits.t_far[r0]), (&[1.0, 2.0][..], &[2.0, 3.0][..]));
+/// assert_eq!((hits.num_rays(), hits.len(), hits.truncated_rays), (2, 2, 0));
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RayHits {
     /// `R + 1` offsets into the flat arrays (`offsets[0] = 0`).
@@ -124,12 +148,36 @@ impl Default for RaySampling {
 }
 
 /// Most samples per ray (`n_stratified + n_surface`) accepted by [`Octree::sample_rays`].
+///
+/// ```
+/// use o2v_core::raycast::{MAX_SAMPLES_PER_RAY, RaySampling};
+/// let t = o2v_core::Octree::new(1.0, 0).unwrap();
+/// let cfg = |n_stratified| RaySampling { n_stratified, n_surface: 0, ..Default::default() };
+/// assert!(t.sample_rays(&[], &[], &[], &[], &cfg(MAX_SAMPLES_PER_RAY)).is_ok());
+/// let err = t.sample_rays(&[], &[], &[], &[], &cfg(MAX_SAMPLES_PER_RAY + 1)).unwrap_err();
+/// assert!(err.to_string().contains("samples per ray"));
+/// ```
 pub const MAX_SAMPLES_PER_RAY: usize = 1 << 16;
 
 /// Dense samples along rays: row `r` of the row-major `(R, k + j)` arrays belongs to ray `r`.
 ///
 /// Valid samples come first in each row, ascending in `t`; invalid ones follow with `t = t_max` of the ray (a renderer
 /// that composites front to back and ignores them gets the same weights for the valid ones).
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::raycast::RaySampling;
+/// let mut t = o2v_core::Octree::new(1.0, 0).unwrap();
+/// t.allocate_points(&[Vec3::splat(0.5)]);
+/// let cfg = RaySampling { n_stratified: 2, n_surface: 1, surface_band: 0.1, jitter: false, ..Default::default() };
+/// // ray 0 crosses the voxel (depth 1.5 m), ray 1 misses it (no depth)
+/// let origins = [Vec3::new(-1.0, 0.5, 0.5), Vec3::new(-1.0, 5.0, 0.5)];
+/// let s = t.sample_rays(&origins, &[Vec3::X, Vec3::X], &[4.0, 4.0], &[1.5, f32::NAN], &cfg).unwrap();
+/// assert_eq!(s.samples_per_ray, 3);
+/// let n = s.samples_per_ray;
+/// assert_eq!(s.t[..n], [1.25, 1.5, 1.75]); // row 0: bins of [1, 2] and the surface sample, ascending
+/// assert_eq!((&s.t[n..], &s.valid[n..]), (&[4.0; 3][..], &[false; 3][..])); // row 1: invalid, at t_max
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RaySamples {
     /// `(R, k + j)` ray parameters.

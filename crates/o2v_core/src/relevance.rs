@@ -18,6 +18,19 @@ use crate::map::VoxelMap;
 use rayon::prelude::*;
 
 /// Cosines of text features against the fused feature of every leaf and scale.
+///
+/// ```
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// map.octree.allocate_points(&[glam::Vec3::ZERO]);
+/// map.queues.observe(0, 1, &[1.0, 0.0], 1.0, 0).unwrap(); // only scale 1 is observed
+/// let s = map.leaf_scores(&[1.0, 0.0, 0.0, 1.0]).unwrap(); // T = 2 texts
+/// assert_eq!((s.leaf_ids.clone(), s.observed.clone()), (vec![0], vec![false, true]));
+/// let (l, sc) = (s.leaf_ids.len(), 2);
+/// let cos = |text: usize, leaf: usize, scale: usize| s.cosine[(text * l + leaf) * sc + scale];
+/// assert_eq!((cos(0, 0, 1), cos(1, 0, 1)), (1.0, 0.0));
+/// assert_eq!(cos(0, 0, 0), f32::NEG_INFINITY);
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct LeafScores {
     /// `(L,)` leaf node ids, ascending.
@@ -29,6 +42,17 @@ pub struct LeafScores {
 }
 
 /// LERF relevancy of text features for every leaf.
+///
+/// ```
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 1, ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// map.octree.allocate_points(&[glam::Vec3::ZERO, glam::Vec3::ONE]); // leaves 0 and 1
+/// map.queues.observe(0, 0, &[1.0, 0.0], 1.0, 0).unwrap(); // only leaf 0 is observed
+/// let r = map.leaf_relevance(&[1.0, 0.0], &[0.0, 1.0]).unwrap();
+/// assert_eq!(r.leaf_ids, vec![0, 1]);
+/// assert_eq!(r.relevancy[0], o2v_core::relevance::sigmoid(10.0)); // cos 1 against a negative at cos 0
+/// assert_eq!((r.relevancy[1], r.best_scale.clone()), (0.0, vec![0, -1]));
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct LeafRelevance {
     /// `(L,)` leaf node ids, ascending.
@@ -40,6 +64,17 @@ pub struct LeafRelevance {
 }
 
 /// Fused features of the leaves.
+///
+/// ```
+/// let config = o2v_core::MapConfig { feature_dim: 2, num_scales: 2, ..Default::default() };
+/// let mut map = o2v_core::VoxelMap::new(config).unwrap();
+/// map.octree.allocate_points(&[glam::Vec3::ZERO, glam::Vec3::ONE]);
+/// map.queues.observe(1, 0, &[0.0, 5.0], 1.0, 0).unwrap();
+/// let f = map.fused_features(Some(0)).unwrap(); // one scale: (L, D) and (L,)
+/// assert_eq!(f.leaf_ids, vec![0, 1]);
+/// assert_eq!(f.features, vec![0.0, 0.0, 0.0, 1.0]); // a zero row for the unobserved leaf, unit rows otherwise
+/// assert_eq!(f.observed, vec![false, true]);
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FusedFeatures {
     /// `(L,)` leaf node ids, ascending.

@@ -46,12 +46,33 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 /// Quantile used for the robust per-axis extent of a candidate's points (its `1 - q` counterpart is the upper corner).
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::retrieval::{EXTENT_QUANTILE, candidate_box};
+/// let pts: Vec<Vec3> = (0..=100).map(|i| Vec3::new(i as f32, 0.0, 0.0)).collect(); // x = 0, 1, ..., 100
+/// let b = candidate_box(&pts);
+/// assert!((b.extent_min.x as f64 - EXTENT_QUANTILE * 100.0).abs() < 1e-5); // 2, not the outlying minimum 0
+/// assert!((b.extent_max.x as f64 - (1.0 - EXTENT_QUANTILE) * 100.0).abs() < 1e-5); // 98
+/// ```
 pub const EXTENT_QUANTILE: f64 = 0.02;
 
 /// Scoring runs in parallel over instances when `instances x dim` is at least this.
 const PARALLEL_WORK: usize = 1 << 15;
 
 /// The instances as struct-of-arrays; row `i` of every array is instance id `i` (ids are stable and append-only).
+///
+/// ```
+/// use o2v_core::{RetrievalConfig, RetrievalMap};
+/// let mut r = RetrievalMap::new(RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+/// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ONE; 4]);
+/// r.observe_instance_boxes(&[3.0, 4.0], &[0.5], &[b], 7).unwrap();
+/// let t = r.table();
+/// assert_eq!(t.len(), 1);
+/// assert_eq!(t.features, vec![0.6, 0.8]); // row 0, normalised
+/// assert_eq!((t.weights[0], t.point_counts[0], t.observations[0]), (2.0, 4, 1)); // weight 4 points x 0.5
+/// assert_eq!((t.centroids[0], t.first_frame[0], t.last_frame[0]), (glam::Vec3::ONE, 7, 7));
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct InstanceTable {
     /// Unit-norm features, `I x D` row-major.
@@ -96,6 +117,21 @@ impl InstanceTable {
 }
 
 /// One instance, borrowed from a [`RetrievalMap`].
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::{RetrievalConfig, RetrievalMap};
+/// let mut r = RetrievalMap::new(RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+/// let b = |x: f32, n: usize| o2v_core::retrieval::candidate_box(&vec![Vec3::new(x, 0.0, 0.0); n]);
+/// r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b(0.0, 1)], 2).unwrap();
+/// r.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[b(0.2, 3)], 5).unwrap(); // merges: score 1 / 0.2 m = 5 > 3
+/// let i = r.instance(0).unwrap();
+/// assert_eq!((i.id, i.point_count, i.observations), (0, 4, 2));
+/// assert_eq!((i.first_frame, i.last_frame, i.weight), (2, 5, 4.0));
+/// assert!((i.centroid.x - 0.15).abs() < 1e-6); // point-weighted mean (1 x 0 + 3 x 0.2) / 4
+/// assert_eq!((i.extent_min.x, i.extent_max.x), (0.0, 0.2)); // the union of the boxes
+/// assert_eq!(i.feature, &[1.0, 0.0]);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Instance<'a> {
     /// Instance id.
@@ -121,6 +157,19 @@ pub struct Instance<'a> {
 }
 
 /// What happened to one candidate of [`RetrievalMap::observe_instance_boxes`].
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::retrieval::{ObservationResult, RetrievalMap, candidate_box};
+/// let mut r = RetrievalMap::new(Default::default(), 2); // min_points = 20, alpha = 3 / m
+/// let few = candidate_box(&[Vec3::ZERO; 5]);
+/// let near = candidate_box(&[Vec3::ZERO; 30]);
+/// let same = candidate_box(&[Vec3::X * 0.05; 30]); // 0.05 m from `near`
+/// let out = r.observe_instance_boxes(&[1.0, 0.0, 1.0, 0.0, 1.0, 0.0], &[1.0; 3], &[few, near, same], 0).unwrap();
+/// assert_eq!(out[0], ObservationResult::Skipped); // 5 points < 20
+/// assert_eq!(out[1], ObservationResult::Created(0));
+/// assert_eq!(out[2], ObservationResult::Merged { id: 0, score: 10.0 }); // cos 1 / max(0.05 m, 0.1 m)
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ObservationResult {
     /// Fewer than `max(min_points, 1)` points: ignored.
@@ -166,6 +215,18 @@ impl ObservationResult {
 }
 
 /// The top-k instances of one text query, best first.
+///
+/// ```
+/// use o2v_core::{RetrievalConfig, RetrievalMap};
+/// let mut r = RetrievalMap::new(RetrievalConfig { min_points: 1, ..Default::default() }, 2);
+/// let b = o2v_core::retrieval::candidate_box(&[glam::Vec3::ZERO]);
+/// let far = o2v_core::retrieval::CandidateBox { centroid: glam::Vec3::X * 5.0, ..b };
+/// r.observe_instance_boxes(&[1.0, 0.0, 0.6, 0.8], &[1.0, 1.0], &[b, far], 0).unwrap();
+/// let hits = &r.query(&[0.0, 1.0], None, 1).unwrap()[0]; // one text, top 1
+/// assert_eq!((hits.ids.clone(), hits.centroids.clone()), (vec![1], vec![glam::Vec3::X * 5.0]));
+/// assert!((hits.scores[0] - 0.8).abs() < 1e-6);
+/// assert!(hits.relevancy[0].is_nan()); // no negatives given
+/// ```
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct QueryHits {
     /// Instance ids (at most `top_k`, fewer when the map holds fewer instances).
@@ -183,6 +244,18 @@ pub struct QueryHits {
 }
 
 /// Geometry of one candidate (inputs of [`RetrievalMap::observe_instance_boxes`]).
+///
+/// ```
+/// use glam::Vec3;
+/// use o2v_core::retrieval::CandidateBox;
+/// let (lo, hi) = (Vec3::splat(-0.5), Vec3::splat(0.5));
+/// let c = CandidateBox { centroid: Vec3::ZERO, extent_min: lo, extent_max: hi, point_count: 40 };
+/// let mut map = o2v_core::VoxelMap::new(o2v_core::MapConfig { feature_dim: 2, ..Default::default() }).unwrap();
+/// assert_eq!(map.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[c], 0).unwrap()[0].id(), Some(0));
+/// assert_eq!(map.instances.instance(0).unwrap().extent_max, Vec3::splat(0.5));
+/// let inverted = CandidateBox { extent_min: Vec3::ONE, ..c }; // extent_min > extent_max
+/// assert!(map.observe_instance_boxes(&[1.0, 0.0], &[1.0], &[inverted], 1).is_err());
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CandidateBox {
     /// Centroid, meters.
