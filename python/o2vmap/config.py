@@ -121,6 +121,38 @@ class MapperFieldConfig(FieldConfig):
 
 
 @dataclass
+class RayConfig(Checked):
+    """The pool of Ray actors that perceives frames with ``perception.executor = "ray"`` (the ``ray`` extra).
+
+    See :class:`o2vmap.executors.ray_pool.RayPerceptionExecutor`.
+    """
+
+    address: Annotated[str, MinLength(1)] | None = None
+    """Cluster to join: ``"host:port"`` or ``"ray://host:port"`` of a running cluster, ``"auto"`` (the one on this
+    machine), or None: ``ray.init``'s own rule (``$RAY_ADDRESS``, else a cluster started with ``ray start`` on this
+    machine, else a new local cluster that :meth:`~o2vmap.mapper.Mapper.close` shuts down). A process that is already
+    connected to Ray (``ray.init`` called before) keeps its connection."""
+    actors: PositiveInt = 1
+    """Actors in the pool; each loads the segmenter and the embedder once and perceives one frame at a time."""
+    num_cpus: NonNegativeFloat = 1.0
+    """CPUs Ray reserves for each actor (Ray sets the actor's ``OMP_NUM_THREADS`` from it)."""
+    num_gpus: NonNegativeFloat = 0.0
+    """GPUs Ray reserves for each actor (fractions share a GPU; set the backends' ``device`` to ``cuda``)."""
+    max_in_flight: PositiveInt | None = None
+    """Most frames submitted and not yet perceived (queued for a free actor or running); a further frame waits in
+    ``add_frame`` until one finishes (backpressure). None: two per actor."""
+    max_retries: NonNegativeInt = 2
+    """Times a frame is sent again after its actor died (killed, out of memory); the dead actor is replaced each
+    time. A frame whose actor died ``1 + max_retries`` times is skipped and counted, not integrated."""
+    start_timeout: PositiveFloat = 600.0
+    """Seconds to wait for the actors to load their models (e.g. while an autoscaling cluster adds nodes)."""
+
+    def in_flight_limit(self) -> int:
+        """:attr:`max_in_flight`, or two per actor when it is None."""
+        return self.max_in_flight if self.max_in_flight is not None else 2 * self.actors
+
+
+@dataclass
 class PerceptionConfig(Checked):
     """Segmenter and embedder, chosen by name, built from their typed settings unless the caller injects them.
 
@@ -153,6 +185,13 @@ class PerceptionConfig(Checked):
     max_pending: NonNegativeInt = 1
     """With ``background``: frames whose perception may still be running before ``add_frame`` waits for the
     oldest (bounds the lag of semantics behind geometry)."""
+    executor: Literal["thread", "ray"] = "thread"
+    """Where perception runs: ``thread`` (in the calling thread, or in one worker thread with ``background``) or
+    ``ray`` (a pool of Ray actors, :attr:`ray`; with ``background`` the field's steps overlap it, and several actors
+    perceive several frames at once when ``max_pending`` lets that many frames wait). Results are integrated in frame
+    order either way: deterministic backends give the same map."""
+    ray: RayConfig = _field(default_factory=RayConfig)
+    """The Ray actor pool (used with ``executor = "ray"``)."""
 
     def segmenter_config(self) -> Any:
         """The chosen segmenter's settings (None for ``gt``)."""

@@ -7,9 +7,11 @@ Queries (:meth:`query`, :meth:`voxel_relevance`, :meth:`render_relevance`, :meth
 also from another thread while frames are being added (a lock serialises them with integration).
 
 Perception runs in the calling thread, or with ``config.perception.background`` in one worker thread (torch and
-the core release the GIL, so on two cores segmentation overlaps the field's steps); observations are integrated
+the core release the GIL, so on two cores segmentation overlaps the field's steps), or with
+``perception.executor = "ray"`` on a pool of Ray actors (:mod:`o2vmap.executors`); observations are integrated
 in frame order, as soon as they are ready and at the latest when more than ``perception.max_pending`` frames wait.
-Call :meth:`flush` (or :meth:`close`) at the end of a stream before the last queries.
+Call :meth:`flush` (or :meth:`close`) at the end of a stream before the last queries; :meth:`close` also stops the
+executor (a Ray pool's actors, and a local Ray cluster the mapper started).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Mapping
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +28,7 @@ import numpy as np
 from o2vmap import _core
 from o2vmap.config import MapperConfig
 from o2vmap.datasets.frame import Frame, check_frame
+from o2vmap.executors import ExecutorCounters, PerceptionExecutor, make_perception_executor
 from o2vmap.geometry import Intrinsics, backproject_depth, check_intrinsics, check_pose
 from o2vmap.perception.embedder import Embedder
 from o2vmap.perception.segmenter import Segmenter
@@ -108,6 +111,7 @@ class Mapper:
             torch.set_num_threads(int(config.num_threads))
             _core.set_num_threads(int(config.num_threads))
         pc = config.perception
+        self._injected = (segmenter is not None, embedder is not None)  # a Ray pool copies injected models
         if segmenter is None:
             from o2vmap.perception.registry import build_segmenter
 
@@ -131,7 +135,8 @@ class Mapper:
         self._lock = threading.RLock()
         self._view_cache: tuple[tuple[Any, ...], RelevanceSamples] | None = None
         self._pending: list[tuple[Frame, Future[Any]]] = []
-        self._executor: ThreadPoolExecutor | None = None
+        self._executor: PerceptionExecutor | None = None
+        self._past_counters = ExecutorCounters()  # of executors already shut down
         if restored is not None:
             self._set_counters(restored)
 
@@ -195,12 +200,7 @@ class Mapper:
         queued = len(self._pending)
         base_voxels = int(self.map.num_base_voxels)
         if semantic:  # started before the field step, so that background perception overlaps it
-            if self.config.perception.background:
-                if self._executor is None:
-                    self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="o2vmap-perception")
-                self._pending.append((frame, self._executor.submit(self._perceive, frame)))
-            else:
-                self._pending.append((frame, _done(self._perceive(frame))))
+            self._pending.append((frame, self._submit_perception(frame)))
         try:
             with self._lock:
                 t1 = time.perf_counter()
@@ -262,11 +262,57 @@ class Mapper:
         return stats
 
     def close(self) -> None:
-        """Integrate pending perception and stop the background worker."""
-        self.flush()
+        """Integrate pending perception and stop the executor (a Ray pool's actors and a local cluster it started).
+
+        The executor is stopped even when integrating the pending perception raises; a later :meth:`add_frame`
+        starts a new one.
+        """
+        try:
+            self.flush()
+        finally:
+            if self._executor is not None:
+                executor, self._executor = self._executor, None
+                self._past_counters = self._past_counters.add(executor.counters)
+                executor.shutdown()
+
+    def _submit_perception(self, frame: Frame) -> Future[Any]:
+        """Hand a frame to the perception executor (built on first use) and return its future.
+
+        Without ``perception.background`` the frame's perception has finished when this returns: its error is
+        raised here, before the frame is admitted.
+        """
+        if self._executor is None:
+            injected_segmenter, injected_embedder = self._injected
+            self._executor = make_perception_executor(
+                self.config,
+                self._perceive,
+                classes=self.classes,
+                segmenter=self.segmenter if injected_segmenter else None,
+                embedder=self.embedder if injected_embedder else None,
+                expect_embedder=(str(getattr(self.embedder, "name", "")), int(self.embedder.dim)),
+            )
+        future = self._executor.submit(frame)
+        if not self.config.perception.background:
+            future.result()
+        return future
+
+    @property
+    def perception_executor(self) -> PerceptionExecutor | None:
+        """The running perception executor (None before the first semantic frame and after :meth:`close`)."""
+        return self._executor
+
+    def perception_counters(self) -> dict[str, Any]:
+        """What the perception executors did so far, summed over the executors this mapper used.
+
+        Returns:
+            ``submitted``, ``completed``, ``retries`` (frames sent again after their Ray actor died), ``restarts``
+            (actors replaced), ``skipped`` and ``skipped_frames`` (frames given up after too many deaths; never
+            integrated).
+        """
+        counters = self._past_counters
         if self._executor is not None:
-            self._executor.shutdown(wait=True)
-            self._executor = None
+            counters = counters.add(self._executor.counters)
+        return counters.as_dict()
 
     def _perceive(self, frame: Frame) -> Any:
         return perceive(
@@ -285,6 +331,9 @@ class Mapper:
         while self._pending and (self._pending[0][1].done() or len(self._pending) > keep):
             frame, future = self._pending.pop(0)
             observation = future.result()
+            if observation is None:  # the executor gave up on it (its Ray actors kept dying): counted, not integrated
+                stats.setdefault("perception_skipped", []).append(int(frame.index))
+                continue
             with self._lock:
                 t = time.perf_counter()
                 core_stats, _ = integrate_observation(
@@ -532,6 +581,8 @@ class Mapper:
             "segmenter": getattr(self.segmenter, "name", type(self.segmenter).__name__),
             "embedder": getattr(self.embedder, "name", type(self.embedder).__name__),
             "simulated_features": self.simulated,
+            "perception_executor": self.config.perception.executor,
+            "perception": self.perception_counters(),
         }
 
     def mesh(self) -> Any:
@@ -719,13 +770,6 @@ def _map_and_trainer(config: MapperConfig, feature_dim: int, state: _State | Non
         except ValueError as exc:
             raise MapperStateError("trainer", str(exc)) from exc
     return voxel_map, trainer
-
-
-def _done(value: Any) -> Future[Any]:
-    """A finished future holding ``value`` (synchronous perception goes through the same queue)."""
-    future: Future[Any] = Future()
-    future.set_result(value)
-    return future
 
 
 def _view(intrinsics: Intrinsics | np.ndarray, size: tuple[int, int] | None) -> tuple[np.ndarray, int, int]:

@@ -1,15 +1,27 @@
 """``o2vmap eval SCENE_DIR``: the arguments of :func:`o2vmap.eval.runner.run_eval`.
 
 ``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``.
+
+Several scenes (``o2vmap eval SCENE_A SCENE_B --out DIR``, or a quoted glob) write ``DIR/<scene folder name>.json``
+each, one after another or, with ``--ray [ADDRESS]``, as Ray tasks (:mod:`o2vmap.commands.scenes`); a scene whose
+report exists is not evaluated again, a failing scene does not stop the others, and a table at the end gives each
+scene's mean IoU per method. Each report is the one a single-scene run of that scene writes.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
 
+from o2vmap.commands.scenes import GLOB_CHARACTERS, add_scene_options
 from o2vmap.eval.baseline2d import DEFAULT_THRESHOLD, RULES
-from o2vmap.eval.runner import METHODS
+from o2vmap.eval.runner import METHODS, EvalConfig
+
+if TYPE_CHECKING:
+    from o2vmap.executors.scenes import SceneTask
 
 
 def _methods(text: str) -> tuple[str, ...]:
@@ -38,7 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from o2vmap.perception.registry import EMBEDDERS, SEGMENTERS
 
     parser.add_argument(
-        "scene_dir", metavar="SCENE_DIR", help="o2v scene folder with gt/ (e.g. from `o2vmap sim make`)"
+        "scene_dir",
+        metavar="SCENE_DIR",
+        nargs="+",
+        help="o2v scene folder with gt/ (e.g. from `o2vmap sim make`); several, or a quoted glob, write --out "
+        "DIR/<folder name>.json each",
     )
     parser.add_argument(
         "--embedder", default="oracle", choices=EMBEDDERS, help="language embedder (oracle = SIMULATED)"
@@ -68,11 +84,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help="relevance threshold (0.5)")
     parser.add_argument("--no-3d", action="store_true", help="skip the voxel metrics")
     parser.add_argument("--points-per-side", type=int, default=None, help="MobileSAM point grid side")
-    parser.add_argument("--out", default=None, help="write the JSON report here")
+    parser.add_argument(
+        "--out", default=None, help="write the JSON report here (with several scenes: the folder of their reports)"
+    )
+    add_scene_options(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the evaluation, print the table and write the report.
+    """Run the evaluation, print the table and write the report (or, for several scenes, their reports).
 
     Args:
         args: Parsed arguments.
@@ -81,8 +100,68 @@ def run(args: argparse.Namespace) -> int:
         0 on success.
     """
     from o2vmap.eval.report import format_table, write_report
-    from o2vmap.eval.runner import EvalConfig, run_eval
+    from o2vmap.eval.runner import run_eval
 
+    values = list(args.scene_dir) if isinstance(args.scene_dir, (list, tuple)) else [args.scene_dir]
+    config = _eval_config(args)
+    if len(values) > 1 or args.ray is not None or GLOB_CHARACTERS & set(str(values[0])):
+        return _run_scenes(args, values, config)
+    report = run_eval(values[0], config, progress=lambda line: print(line, file=sys.stderr))
+    print(format_table(report))
+    if args.out:
+        print(f"wrote {write_report(report, args.out)}")
+    return 0
+
+
+def _run_scenes(args: argparse.Namespace, values: list[str], config: EvalConfig) -> int:
+    """Several scenes (or one with ``--ray``): one report each, serially or as Ray tasks."""
+    from o2vmap.commands.scenes import run_many, scene_arguments, scene_names, several
+    from o2vmap.eval.scene_job import eval_task
+    from o2vmap.executors.scenes import SceneTask
+
+    scenes = scene_arguments(values, args, "SCENE_DIR")
+    many = several(values, scenes)
+    if not args.out:
+        raise ValueError("--out: several scenes (or --ray) write their reports as files; give the folder (or file)")
+    out = Path(args.out)
+    if many and out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file; several scenes need a folder for their reports")
+    names = scene_names(scenes, "SCENE_DIR")
+    tasks = [
+        SceneTask(name, scene, str(out / f"{name}.json" if many else out))
+        for name, scene in zip(names, scenes, strict=True)
+    ]
+    return run_many(
+        tasks,
+        functools.partial(eval_task, config),
+        args,
+        finished=_report_finished,
+        describe=_report_row,
+    )
+
+
+def _report_finished(task: SceneTask) -> bool:
+    from o2vmap.eval.scene_job import read_report
+
+    return read_report(task.out) is not None
+
+
+def _report_row(task: SceneTask) -> dict[str, str]:
+    """A many-scene table row, read from the scene's report: mean IoU per method."""
+    from o2vmap.eval.scene_job import read_report
+
+    report = read_report(task.out)
+    if report is None:
+        raise ValueError("not a report")
+    row = {"frames": str(report.get("mapped_frames", "?"))}
+    for method, entry in report["methods"].items():
+        value = entry.get("mean_iou") if isinstance(entry, dict) else None
+        row[f"mIoU {method}"] = "-" if not isinstance(value, (int, float)) else f"{value:.3f}"
+    return row
+
+
+def _eval_config(args: argparse.Namespace) -> EvalConfig:
+    """The :class:`~o2vmap.eval.runner.EvalConfig` of the arguments (checked)."""
     segmenter_config = {}
     if args.points_per_side is not None:
         if args.segmenter not in ("mobilesam", "sam"):
@@ -102,8 +181,4 @@ def run(args: argparse.Namespace) -> int:
         with_3d=not args.no_3d,
         segmenter_config=segmenter_config,
     )
-    report = run_eval(args.scene_dir, config, progress=lambda line: print(line, file=sys.stderr))
-    print(format_table(report))
-    if args.out:
-        print(f"wrote {write_report(report, args.out)}")
-    return 0
+    return config

@@ -9,19 +9,30 @@ The run folder's ``log.txt`` gets one line per frame (stage times, fps), the sav
 ``--resume`` appends to it (see :mod:`o2vmap.io.run_log`). ``--rerun`` streams the frames, the growing map and the
 instance boxes to a rerun viewer, ``--rerun-save FILE.rrd`` writes them to a file (see :mod:`o2vmap.viz.rerun_log`;
 needs the ``rerun`` extra).
+
+Several datasets (``o2vmap map SCENE_A SCENE_B --out DIR``, or a quoted glob ``'scans/*'``) map into
+``DIR/<dataset folder name>/``, one run folder each, one after another or, with ``--ray [ADDRESS]``, as Ray tasks
+(see :mod:`o2vmap.commands.scenes`); a finished run is skipped, an unfinished one continues where it was saved (with
+the same settings), one failing dataset does not stop the others, and a table at the end says how each went.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import logging
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from o2vmap.commands.arguments import add_set_option
+from o2vmap.commands.scenes import GLOB_CHARACTERS, add_scene_options
 from o2vmap.io.frame_selection import parse_frames
+
+if TYPE_CHECKING:
+    from o2vmap.executors.scenes import SceneTask
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "dataset",
         type=Path,
-        help="dataset folder (o2v, Replica, ScanNet, TUM, 7-Scenes, nerfstudio) or ROS bag (.bag, ROS 2 folder, .mcap)",
+        nargs="+",
+        metavar="DATASET",
+        help="dataset folder (o2v, Replica, ScanNet, TUM, 7-Scenes, nerfstudio) or ROS bag (.bag, ROS 2 folder, "
+        ".mcap); several, or a quoted glob, map each into --out DIR/<folder name>/",
     )
     parser.add_argument("--format", default=None, help="dataset format (default: detected from the folder)")
     parser.add_argument(
@@ -44,9 +58,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="frame selection, Python slice over the dataset's frames (e.g. 0:200:2); one that selects no frame is "
         "refused",
     )
-    parser.add_argument("--out", required=True, type=Path, help="run folder to write (created)")
     parser.add_argument(
-        "--resume", action="store_true", help="continue the run in --out from its last save (same dataset/frames)"
+        "--out",
+        required=True,
+        type=Path,
+        help="run folder to write (created); with several datasets the folder of their run folders",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last save (same dataset/frames; several datasets always continue "
+        "unfinished runs and skip finished ones)",
     )
     parser.add_argument(
         "--save-every", type=int, default=50, metavar="N", help="save every N frames (0: only at the end; default 50)"
@@ -61,6 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rerun-every", type=int, default=5, metavar="N", help="log the map to rerun every N frames (default 5)"
     )
+    add_scene_options(parser)
     bag = parser.add_argument_group("ROS bags (detected when unambiguous; see o2vmap.datasets.rosbag)")
     for option, what in _BAG_OPTIONS:
         bag.add_argument(f"--{option}", default=None, metavar="NAME", help=what)
@@ -133,7 +156,143 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Map the dataset into the run folder; returns the exit code."""
+    """Map the dataset into the run folder (or several datasets into their run folders); returns the exit code."""
+    values = list(args.dataset) if isinstance(args.dataset, (list, tuple)) else [args.dataset]
+    if len(values) == 1 and args.ray is None and not (GLOB_CHARACTERS & set(str(values[0]))):
+        args.dataset = Path(values[0])
+        return _run_one(args)
+    return _run_scenes(args, values)
+
+
+def _run_scenes(args: argparse.Namespace, values: list[Path]) -> int:
+    """Several datasets (or one with ``--ray``): one run folder each, serially or as Ray tasks."""
+    from o2vmap.commands.scenes import run_many, scene_arguments, scene_names, several
+    from o2vmap.executors.scenes import SceneTask
+    from o2vmap.io.config_file import build_config
+
+    scenes = scene_arguments(values, args, "DATASET")
+    many = several(values, scenes)
+    if args.rerun or args.rerun_save is not None:
+        raise ValueError("--rerun / --rerun-save: one dataset at a time, without --ray")
+    if args.save_every < 0:
+        raise ValueError(f"--save-every: expected >= 0, got {args.save_every}")
+    parse_frames(args.frames)
+    if not args.resume:  # every setting checked before any run starts
+        build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
+    names = scene_names(scenes, "DATASET")
+    out: Path = args.out
+    if many and out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file; several datasets need a folder for their run folders")
+    tasks = [
+        SceneTask(name, scene, str(out / name if many else out)) for name, scene in zip(names, scenes, strict=True)
+    ]
+    job_args = argparse.Namespace(**{k: v for k, v in vars(args).items() if k != "dataset"})
+    return run_many(
+        tasks,
+        functools.partial(map_scene, job_args),
+        args,
+        finished=_scene_finished,
+        describe=_scene_row,
+        quiet=args.quiet,
+    )
+
+
+def map_scene(args: argparse.Namespace, task: SceneTask) -> None:
+    """Map one dataset of a many-dataset run into its run folder (a Ray task or a serial step).
+
+    A finished run is left alone; an unfinished one continues, if it was made with the settings asked for now.
+
+    Raises:
+        ValueError: The run folder holds an unfinished run of other settings (the message says which key differs),
+            or any error of ``o2vmap map`` itself.
+    """
+    from o2vmap.io.run_folder import MANIFEST, read_run_info
+
+    one = argparse.Namespace(**vars(args))
+    one.dataset, one.out = Path(task.scene), Path(task.out)
+    one.quiet, one.rerun, one.rerun_save = True, False, None
+    one.resume = False
+    if (one.out / MANIFEST).is_file():
+        info = read_run_info(one.out)
+        if _complete(info):
+            return
+        one.resume = True
+        if not args.resume:  # continued with the saved settings, which must be the ones asked for
+            _check_same_settings(one, info)
+            one.config, one.overrides = None, []
+    _run_one(one)
+
+
+def _complete(info: Any) -> bool:
+    """Whether a run folder's run mapped every frame of its selection."""
+    total = info.run.get("total")
+    return isinstance(total, int) and int(info.run.get("position", info.frames_added)) >= total
+
+
+def _scene_finished(task: SceneTask) -> bool:
+    from o2vmap.io.run_folder import MANIFEST, RunFolderError, read_run_info
+
+    if not (Path(task.out) / MANIFEST).is_file():
+        return False
+    try:
+        return _complete(read_run_info(task.out))
+    except RunFolderError:
+        return False  # the job reports it
+
+
+def _scene_row(task: SceneTask) -> dict[str, str]:
+    """A many-dataset table row, read from the run folder's manifest."""
+    from o2vmap.io.run_folder import read_run_info
+
+    info = read_run_info(task.out)
+    summary = info.manifest.get("summary", {})
+    row = {
+        "frames": f"{info.run.get('position', info.frames_added)}/{info.run.get('total', '?')}",
+        "leaves": str(summary.get("leaves", "?")),
+        "instances": str(summary.get("instances", "?")),
+    }
+    fps = summary.get("fps")
+    row["fps"] = f"{fps:.2f}" if isinstance(fps, (int, float)) else "-"
+    skipped = summary.get("perception", {}).get("skipped", 0) if isinstance(summary.get("perception"), dict) else 0
+    if skipped:
+        row["perception_skipped"] = str(skipped)
+    return row
+
+
+def _check_same_settings(args: argparse.Namespace, info: Any) -> None:
+    """An unfinished run continues only with the settings asked for now (the preset, --config, --set)."""
+    from o2vmap.config import MapperConfig
+    from o2vmap.io.config_file import build_config
+
+    asked = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides).to_dict()
+    saved = MapperConfig.from_dict(info.manifest["config"]).to_dict()
+    difference = _first_difference(json.loads(json.dumps(asked)), json.loads(json.dumps(saved)))
+    if difference is not None:
+        raise ValueError(
+            f"--out: {args.out} holds an unfinished run made with other settings ({difference}: "
+            f"{_value_at(saved, difference)!r} there, {_value_at(asked, difference)!r} asked); continue it with "
+            f"`o2vmap map {args.dataset} --out {args.out} --resume`, or remove it"
+        )
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            found = _first_difference(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else str(key))
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (prefix or "config")
+
+
+def _value_at(tree: Any, dotted: str) -> Any:
+    for key in dotted.split("."):
+        tree = tree.get(key) if isinstance(tree, dict) else None
+    return tree
+
+
+def _run_one(args: argparse.Namespace) -> int:
+    """Map one dataset into its run folder; returns the exit code."""
     from o2vmap.io.run_folder import MANIFEST, read_run_info
 
     if args.save_every < 0:
@@ -346,6 +505,13 @@ def _map(
         f"{s['fps']:.2f} frames/s"
     )
     log.info("done: %s", summary)
+    counters = s.get("perception", {})
+    if counters.get("retries") or counters.get("skipped"):
+        log.warning(
+            "perception: %d frames sent again after their Ray actor died (%d actors replaced); %d skipped after "
+            "too many deaths (frames %s)",
+            *(counters["retries"], counters["restarts"], counters["skipped"], counters["skipped_frames"]),
+        )
     print(summary)
     return 0
 
