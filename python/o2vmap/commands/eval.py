@@ -126,6 +126,8 @@ def _run_scenes(args: argparse.Namespace, values: list[str], config: EvalConfig)
     out = Path(args.out)
     if many and out.exists() and not out.is_dir():
         raise ValueError(f"--out: {out} is a file; several scenes need a folder for their reports")
+    if not many and out.is_dir():
+        raise ValueError(f"--out: {out} is a folder; one scene writes one report file")
     names = scene_names(scenes, "SCENE_DIR")
     tasks = [
         SceneTask(name, scene, str(out / f"{name}.json" if many else out))
@@ -135,15 +137,29 @@ def _run_scenes(args: argparse.Namespace, values: list[str], config: EvalConfig)
         tasks,
         functools.partial(eval_task, config),
         args,
-        finished=_report_finished,
+        finished=functools.partial(_report_finished, config),
         describe=_report_row,
     )
 
 
-def _report_finished(task: SceneTask) -> bool:
-    from o2vmap.eval.scene_job import read_report
+def _report_finished(config: EvalConfig, task: SceneTask) -> bool:
+    """Whether the scene's report exists (skipped then).
 
-    return read_report(task.out) is not None
+    Raises:
+        ValueError: It is the report of other settings (the message names the first that differs).
+    """
+    from o2vmap.eval.scene_job import read_report, settings_difference
+
+    report = read_report(task.out)
+    if report is None:
+        return False
+    difference = settings_difference(report, config)
+    if difference is not None:
+        raise ValueError(
+            f"--out: {task.out} is a report made with other settings ({difference}); remove it to evaluate the "
+            "scene again, or choose another --out"
+        )
+    return True
 
 
 def _report_row(task: SceneTask) -> dict[str, str]:

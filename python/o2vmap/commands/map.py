@@ -177,8 +177,9 @@ def _run_scenes(args: argparse.Namespace, values: list[Path]) -> int:
     if args.save_every < 0:
         raise ValueError(f"--save-every: expected >= 0, got {args.save_every}")
     parse_frames(args.frames)
+    asked = None
     if not args.resume:  # every setting checked before any run starts
-        build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
+        asked = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
     names = scene_names(scenes, "DATASET")
     out: Path = args.out
     if many and out.exists() and not out.is_dir():
@@ -191,7 +192,7 @@ def _run_scenes(args: argparse.Namespace, values: list[Path]) -> int:
         tasks,
         functools.partial(map_scene, job_args),
         args,
-        finished=_scene_finished,
+        finished=functools.partial(_scene_finished, None if asked is None else asked.to_dict()),
         describe=_scene_row,
         quiet=args.quiet,
     )
@@ -218,7 +219,7 @@ def map_scene(args: argparse.Namespace, task: SceneTask) -> None:
             return
         one.resume = True
         if not args.resume:  # continued with the saved settings, which must be the ones asked for
-            _check_same_settings(one, info)
+            _check_same_settings(_asked(one), one, info)
             one.config, one.overrides = None, []
     _run_one(one)
 
@@ -229,15 +230,29 @@ def _complete(info: Any) -> bool:
     return isinstance(total, int) and int(info.run.get("position", info.frames_added)) >= total
 
 
-def _scene_finished(task: SceneTask) -> bool:
+def _scene_finished(asked: dict[str, Any] | None, task: SceneTask) -> bool:
+    """Whether a dataset's run folder holds its finished run (skipped then).
+
+    Raises:
+        ValueError: It holds a finished run of another dataset or of other settings than ``asked`` (the config
+            asked for; None with ``--resume``: the saved settings are taken as they are).
+    """
     from o2vmap.io.run_folder import MANIFEST, RunFolderError, read_run_info
 
     if not (Path(task.out) / MANIFEST).is_file():
         return False
     try:
-        return _complete(read_run_info(task.out))
+        info = read_run_info(task.out)
     except RunFolderError:
         return False  # the job reports it
+    if not _complete(info):
+        return False
+    saved = info.run.get("dataset", {}).get("path", "")
+    if Path(saved).resolve() != Path(task.scene).resolve():
+        raise ValueError(f"--out: {task.out} holds the run of {saved}, not of {task.scene}")
+    if asked is not None:
+        _check_same_settings(asked, argparse.Namespace(dataset=task.scene, out=task.out), info, finished=True)
+    return True
 
 
 def _scene_row(task: SceneTask) -> dict[str, str]:
@@ -259,20 +274,37 @@ def _scene_row(task: SceneTask) -> dict[str, str]:
     return row
 
 
-def _check_same_settings(args: argparse.Namespace, info: Any) -> None:
-    """An unfinished run continues only with the settings asked for now (the preset, --config, --set)."""
-    from o2vmap.config import MapperConfig
+def _asked(args: argparse.Namespace) -> dict[str, Any]:
+    """The config the arguments ask for (the preset, --config, --set), as plain data."""
     from o2vmap.io.config_file import build_config
 
-    asked = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides).to_dict()
+    return build_config(None if args.preset == "default" else args.preset, args.config, args.overrides).to_dict()
+
+
+def _check_same_settings(
+    asked: dict[str, Any], args: argparse.Namespace, info: Any, *, finished: bool = False
+) -> None:
+    """A run is continued (or counted as done) only with the settings asked for now.
+
+    Raises:
+        ValueError: The saved config differs from ``asked`` (the message names the first key that differs).
+    """
+    from o2vmap.config import MapperConfig
+
     saved = MapperConfig.from_dict(info.manifest["config"]).to_dict()
     difference = _first_difference(json.loads(json.dumps(asked)), json.loads(json.dumps(saved)))
-    if difference is not None:
+    if difference is None:
+        return
+    what = f"{_value_at(saved, difference)!r} there, {_value_at(asked, difference)!r} asked"
+    if finished:
         raise ValueError(
-            f"--out: {args.out} holds an unfinished run made with other settings ({difference}: "
-            f"{_value_at(saved, difference)!r} there, {_value_at(asked, difference)!r} asked); continue it with "
-            f"`o2vmap map {args.dataset} --out {args.out} --resume`, or remove it"
+            f"--out: {args.out} holds a finished run made with other settings ({difference}: {what}); remove it "
+            "to map the dataset again, or choose another --out"
         )
+    raise ValueError(
+        f"--out: {args.out} holds an unfinished run made with other settings ({difference}: {what}); continue it "
+        f"with `o2vmap map {args.dataset} --out {args.out} --resume`, or remove it"
+    )
 
 
 def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:

@@ -56,6 +56,43 @@ def read_report(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     return report if isinstance(report, dict) and isinstance(report.get("methods"), dict) else None
 
 
+def settings_difference(report: dict[str, Any], config: EvalConfig) -> str | None:
+    """The first setting a report was made with that differs from ``config`` (``"key: saved vs asked"``), or None.
+
+    Compared: the backends (the embedder unless ``auto``, which names its choice), the frames, the methods and the
+    protocol (rule, threshold, eval_every, preset, semantic_every when set, field, 3D stride), and the segmenter's
+    options when given.
+    """
+    protocol = report.get("protocol", {}) if isinstance(report.get("protocol"), dict) else {}
+    asked: list[tuple[str, Any, Any]] = [
+        ("segmenter", report.get("segmenter"), config.segmenter),
+        ("frames", report.get("frames"), _frames_text(config.frames)),
+        ("methods", list(report.get("methods", {})), list(config.methods)),
+        ("rule", protocol.get("rule"), config.rule),
+        ("threshold", protocol.get("threshold"), config.threshold),
+        ("eval_every", protocol.get("eval_every"), config.eval_every),
+        ("field_enabled", protocol.get("field_enabled"), config.field_enabled),
+        ("stride_3d", protocol.get("stride_3d"), config.stride_3d),
+    ]
+    if "mapper_config" in report and report["mapper_config"] is not None:
+        asked.append(("preset", protocol.get("preset"), config.preset))
+        if config.semantic_every is not None:
+            asked.append(("semantic_every", protocol.get("semantic_every"), config.semantic_every))
+    if config.embedder != "auto":
+        asked.append(("embedder", report.get("embedder"), config.embedder))
+    if config.segmenter_config:
+        asked.append(("segmenter_options", report.get("segmenter_options"), dict(config.segmenter_config)))
+    for key, saved, wanted in asked:
+        if saved != wanted:
+            return f"{key}: {saved!r} there, {wanted!r} asked"
+    return None
+
+
+def _frames_text(frames: slice) -> str:
+    """``A:B:S`` as the report writes it (empty parts for None)."""
+    return ":".join("" if v is None else str(v) for v in (frames.start, frames.stop, frames.step))
+
+
 def without_timings(report: Any) -> Any:
     """The report without its wall times (:data:`TIMING_KEYS`): what two runs of one evaluation share exactly."""
     if isinstance(report, dict):

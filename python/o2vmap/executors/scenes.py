@@ -73,7 +73,8 @@ def run_scenes(
         tasks: The scenes.
         job: Writes a task's output; raises on failure. With Ray it must pickle (a module-level function or a
             ``functools.partial`` of one) and be importable on every node (o2vmap installed there).
-        finished: Whether a task's output is complete already (then it is ``skipped``, not redone).
+        finished: Whether a task's output is complete already (then it is ``skipped``, not redone); an error it
+            raises (an output of other settings) makes the task ``failed`` without running it.
         use_ray: Run the jobs as Ray tasks instead of one after another in this process.
         ray_address: The cluster (see :func:`o2vmap.executors.ray_cluster.acquire`; None: start or join a local
             one).
@@ -92,7 +93,13 @@ def run_scenes(
     outcomes: list[SceneOutcome] = []
     todo: list[SceneTask] = []
     for task in tasks:
-        if finished(task):
+        try:
+            skip = finished(task)
+        except Exception as exc:  # an output that cannot be continued (e.g. made with other settings)
+            outcomes.append(SceneOutcome(task, "failed", math.nan, _line(exc), traceback.format_exc()))
+            say(outcomes[-1])
+            continue
+        if skip:
             outcomes.append(SceneOutcome(task, "skipped", math.nan))
             say(outcomes[-1])
         else:
