@@ -247,3 +247,22 @@ def test_the_run_folder_keeps_the_executor_setting(tmp_path: Path) -> None:
     loaded, _ = load_mapper(tmp_path / "run", segmenter=ray_fakes.SlowSegmenter(0), embedder=_embedder())
     assert loaded.config.perception.executor == "ray" and loaded.config.perception.ray.actors == 3
     assert loaded.query("red") == [] and loaded.perception_executor is None  # a query starts no actor
+
+
+def test_bench_scale_measures_every_executor_on_the_same_frames(tmp_path: Path) -> None:
+    from o2vmap.bench.scale import ScaleOptions, run_scale_bench
+    from o2vmap.datasets.sim import make_scene
+
+    data = make_scene(tmp_path / "scene", "tabletop", frames=4, width=64, height=48)
+    options = ScaleOptions(
+        data=data, frames=2, repeats=1, segmenter="gt", embedder="oracle", scenes=1, scene_frames=3, scene_size=(48, 36)
+    )
+    options.workdir = tmp_path / "work"
+    result = run_scale_bench(options)
+    perception = result["perception"]
+    for name in ("thread", "ray_1", "ray_2"):
+        assert perception[name]["fps"] > 0 and perception[name]["masks_per_frame"] > 0
+    assert perception["identical"] is True and perception["frames"] == 2
+    assert perception["thread_over_ray_1"] == pytest.approx(perception["thread"]["fps"] / perception["ray_1"]["fps"])
+    assert result["scenes"]["reports_identical"] is True and result["scenes"]["serial_s"] > 0
+    assert result["ray"]["started_local"] is False and ray.is_initialized()  # joined this module's cluster, left it

@@ -281,9 +281,7 @@ def _asked(args: argparse.Namespace) -> dict[str, Any]:
     return build_config(None if args.preset == "default" else args.preset, args.config, args.overrides).to_dict()
 
 
-def _check_same_settings(
-    asked: dict[str, Any], args: argparse.Namespace, info: Any, *, finished: bool = False
-) -> None:
+def _check_same_settings(asked: dict[str, Any], args: argparse.Namespace, info: Any, *, finished: bool = False) -> None:
     """A run is continued (or counted as done) only with the settings asked for now.
 
     Raises:
