@@ -29,6 +29,8 @@ RUN_SETTINGS = [
     "core.instance_min_points=5",
     "semantic_every=2",
     "field.enabled=false",
+    "perception.schedule=every",  # the older run's schedule (today's cpu preset: the novelty rule, never waiting)
+    "perception.when_busy=wait",
 ]
 """The ``--set`` list of the run whose older manifest config is in the data file (``run_manifest``)."""
 

@@ -273,7 +273,10 @@ def test_old_format_config_dicts_load(name: str) -> None:
     assert (p.segmenter, p.embedder, p.max_side, p.background) == (r.segmenter, r.embedder, r.max_side, r.background)
     assert p.segmenter_config() == r.segmenter_config()
     assert p.embedder_kwargs() == r.embedder_kwargs()
-    if name == "cpu":
+    # a config saved before the perception schedule keeps perceiving as it did: every semantic_every-th frame
+    assert (p.schedule, p.when_busy) == ("every", "wait")
+    if name == "cpu":  # the same as today's preset but for the schedule (today's: the novelty rule, never waiting)
+        p.schedule, p.when_busy, p.novelty = r.schedule, r.when_busy, r.novelty
         assert config == reference
 
 

@@ -14,7 +14,7 @@ from o2vmap.io.run_log import LOG_FILE, frame_line, run_log
 
 FRAME_LINE = re.compile(
     r"INFO o2vmap\.run: frame (\d+) \[(\d+)/(\d+)\]( semantic)? field [\d.]+s .*total [\d.]+s, [\d.]+ fps "
-    r"\(avg [\d.]+\), leaves \d+, instances \d+$"
+    r"\(avg [\d.]+\), leaves \d+, instances \d+(, (not )?perceived: [a-z_]+ \((novelty [\d.]+|no measured depth)\))?$"
 )
 
 

@@ -32,6 +32,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "o2vmap.commands.bench_field",
         "Benchmark the neural field on 7-Scenes against a TSDF peer.",
     ),
+    (
+        ("bench", "online"),
+        "o2vmap.commands.bench_online",
+        "Benchmark online mapping: the previous and the current cpu preset on the same frames.",
+    ),
     (("sim", "make"), "o2vmap.commands.sim_make", "Render a built-in simulated scene into an o2v scene folder."),
     (("eval",), "o2vmap.commands.eval", "Evaluate full/2d/no-voting/no-split on a scene with ground truth."),
     (("eval-3d",), "o2vmap.commands.eval3d", "Score a run with the public 3D protocol (Replica, ScanNet, custom)."),

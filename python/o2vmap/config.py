@@ -3,8 +3,9 @@
 Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset` gives the two named presets:
 
 - ``cpu``: runs a 2-core machine without a GPU at >= 1 mapped frame per second including perception (MobileSAM
-  with an 8x8 point grid on a downscaled image, ConSE features, a light field schedule, semantics every 10th
-  frame);
+  with an 8x8 point grid on a downscaled image, ConSE features, a light field schedule, perception in a worker
+  thread on the frames that add surface not seen well yet, never waited for: a newer frame that adds more
+  replaces the one waiting; one thread per loop);
 - ``paper``: the O2V-Mapping seed's settings (16 cm voxels split once to 8 cm, 3 scales, SAM + CLIP, semantics
   every 5th frame) for a GPU.
 
@@ -121,6 +122,37 @@ class MapperFieldConfig(FieldConfig):
 
 
 @dataclass
+class NoveltyConfig(Checked):
+    """The novelty rule of ``perception.schedule = "novelty"`` (:mod:`o2vmap.semantic.schedule`).
+
+    It perceives the frames that see surface no perceived frame has seen well. A frame's novelty is the share of its image (cells of a ``stride`` pixel grid) whose measured depth lands in
+    a base voxel that no perceived frame saw yet, or saw only from farther than ``distance_ratio`` times this
+    frame's distance, or only at an incidence angle above ``max_angle_deg`` while this frame sees it below.
+    """
+
+    threshold: Share = 0.2
+    """Perceive a frame when at least this share of its image is new."""
+    min_gap: PositiveInt = 3
+    """At least this many frames after the last perceived one before the next (1: consecutive frames may be
+    perceived)."""
+    max_gap: NonNegativeInt = 30
+    """Perceive a frame with measured depth at the latest this many frames after the last perceived one, new or
+    not (0: no maximum); at least ``min_gap``."""
+    distance_ratio: Annotated[float, Range(ge=1)] = 2.0
+    """A voxel seen only from farther than this times the new frame's distance to it counts as new."""
+    max_angle_deg: Annotated[float, Range(gt=0, le=90)] = 75.0
+    """A voxel seen only at an incidence angle (viewing ray to surface normal) above this counts as new to a frame
+    that sees it below this angle."""
+    stride: PositiveInt = 8
+    """Pixel grid step of the points the novelty is measured on (a 640x480 frame at 8: 4800 points)."""
+
+    def cross_checks(self) -> Iterable[tuple[str, str]]:
+        """``max_gap`` is 0 or at least ``min_gap``."""
+        if self.max_gap and self.max_gap < self.min_gap:
+            yield "max_gap", f"expected 0 or >= min_gap ({self.min_gap}), got {self.max_gap}"
+
+
+@dataclass
 class PerceptionConfig(Checked):
     """Segmenter and embedder, chosen by name, built from their typed settings unless the caller injects them.
 
@@ -152,7 +184,19 @@ class PerceptionConfig(Checked):
     frame order (the map after :meth:`~o2vmap.mapper.Mapper.flush` is the same as with synchronous perception)."""
     max_pending: NonNegativeInt = 1
     """With ``background``: frames whose perception may still be running before ``add_frame`` waits for the
-    oldest (bounds the lag of semantics behind geometry)."""
+    oldest (bounds the lag of semantics behind geometry). With ``when_busy = "replace"``: frames that may wait
+    for perception to start behind the ones running."""
+    schedule: Literal["every", "novelty"] = "every"
+    """Which frames are perceived: ``every``: every ``semantic_every``-th frame (the first included);
+    ``novelty``: the frames that add surface not seen well yet (``novelty``). The decision, its reason and the
+    frame's novelty are in each frame's stats (``perception``, ``novelty``) and the run log."""
+    novelty: NoveltyConfig = _field(default_factory=NoveltyConfig)
+    """Thresholds of the ``novelty`` schedule."""
+    when_busy: Literal["wait", "replace"] = "wait"
+    """With ``background``, when a frame is to be perceived and ``max_pending`` frames already wait: ``wait``:
+    ``add_frame`` waits for the oldest (the map does not depend on timing); ``replace``: ``add_frame`` never
+    waits: the new frame replaces the waiting frame (not started yet) it adds more than, else it is not
+    perceived (``busy``)."""
 
     def segmenter_config(self) -> Any:
         """The chosen segmenter's settings (None for ``gt``)."""
@@ -262,14 +306,16 @@ class MapperConfig(Checked):
     query: QueryConfig = _field(default_factory=QueryConfig)
     """Queries, relevance and segmentation."""
     semantic_every: PositiveInt = 10
-    """Segmentation + embedding + integration run on every ``semantic_every``-th frame (the first included)."""
+    """With ``perception.schedule = "every"``: segmentation + embedding + integration run on every
+    ``semantic_every``-th frame (the first included)."""
     field_allocate_stride: PositiveInt = 4
     """Without the field, every ``stride``-th depth pixel (in u and v) of non-semantic frames allocates voxels."""
     ablation: Literal["full", "no-voting", "no-split"] = "full"
     """``full``; ``no-voting``: last observation wins (``queue_capacity=1, merge_threshold=1.0``: the single entry
     is replaced by every new observation); ``no-split``: voxels never split (``max_depth=0``)."""
     num_threads: Annotated[int, Range(ge=0, le=4096)] = 0
-    """Threads of the core and of torch (0: leave both at their defaults)."""
+    """Threads of the core, of torch and of OpenCV (0: leave them at their defaults); onnxruntime perception
+    sessions take torch's count unless their own settings say otherwise."""
 
     def validate(self) -> MapperConfig:
         """Check every value again (after changes in place); returns the config.
@@ -361,9 +407,17 @@ def _cpu_preset() -> MapperConfig:
             embedders=EmbedderSettings(conse=ConseConfig(device="cpu")),
             max_side=320,
             background=True,
+            max_pending=1,
+            schedule="novelty",
+            novelty=NoveltyConfig(threshold=0.2, min_gap=3, max_gap=30),
+            when_busy="replace",
         ),
-        semantic_every=10,
-        num_threads=1,  # on a shared 2-core machine, 2 torch threads under contention run up to 40x slower
+        semantic_every=10,  # the every-n-th rule's n, when perception.schedule is set to "every"
+        # 2 cores: the mapping loop (field steps, integration) and the perception worker get one thread each:
+        # torch's process-wide pool, the core's rayon pool, OpenCV's pool and the onnxruntime sessions (their
+        # threads default to torch's count) all at 1. On a shared 2-core machine, 2 torch threads under
+        # contention run up to 40x slower.
+        num_threads=1,
     )
 
 

@@ -71,7 +71,7 @@ def run_demo(
         preset: ``MapperConfig`` preset (``cpu`` or ``paper``).
         segmenter: Segmenter replacing the preset's (its settings stay as the preset has them), or None.
         embedder: Embedder replacing the preset's, or None.
-        semantic_every: Replaces the preset's ``semantic_every``, or None.
+        semantic_every: Perceive every n-th frame (the every rule) instead of the preset's schedule, or None.
         eval_every: Evaluate the IoU on every N-th frame.
         render_size: Size ``(width, height)`` of the relevance PNGs, both >= 8.
         field: Train the neural field (False: semantic-only map, no mesh).
@@ -107,6 +107,7 @@ def run_demo(
         changes["perception.embedder"] = embedder
     if semantic_every is not None:
         changes["semantic_every"] = semantic_every
+        changes["perception.schedule"] = "every"  # the every-n-th rule instead of the preset's novelty rule
     changes["field.enabled"] = bool(field)
     config = _with_changes(MapperConfig.preset(preset), changes)
     if agent is not None:

@@ -1,15 +1,19 @@
 """The online mapper: the one place that wires the field, perception, the semantic glue and the Rust core.
 
 Per frame (:meth:`Mapper.add_frame`): the field (if enabled) allocates voxels from depth and runs its optimisation
-steps; on every ``semantic_every``-th frame (the first included) perception segments and embeds the image and the
-masks are integrated into the core (feature queues, adaptive splitting, voting) and into the retrieval map.
-Queries (:meth:`query`, :meth:`voxel_relevance`, :meth:`render_relevance`, :meth:`segment`) work at any moment,
-also from another thread while frames are being added (a lock serialises them with integration).
+steps; on the frames the schedule picks (``perception.schedule``: every ``semantic_every``-th frame, or the frames
+that see surface no perceived frame has seen well, :mod:`o2vmap.semantic.schedule`) perception segments and embeds
+the image and the masks are integrated into the core (feature queues, adaptive splitting, voting) and into the
+retrieval map. Queries (:meth:`query`, :meth:`voxel_relevance`, :meth:`render_relevance`, :meth:`segment`) work at
+any moment, also from another thread while frames are being added (a lock serialises them with integration).
 
 Perception runs in the calling thread, or with ``config.perception.background`` in one worker thread (torch and
-the core release the GIL, so on two cores segmentation overlaps the field's steps); observations are integrated
-in frame order, as soon as they are ready and at the latest when more than ``perception.max_pending`` frames wait.
-Call :meth:`flush` (or :meth:`close`) at the end of a stream before the last queries.
+the core release the GIL, so on two cores segmentation overlaps the field's steps); frames go to perception
+through :meth:`Mapper._submit_perception` and their observations are integrated in frame order, as soon as they
+are ready. When more than ``perception.max_pending`` frames wait, ``perception.when_busy`` says what happens:
+``wait``: ``add_frame`` waits for the oldest; ``replace``: it never waits, and a newer frame that adds more
+replaces a waiting one that has not started. Call :meth:`flush` (or :meth:`close`) at the end of a stream before
+the last queries.
 """
 
 from __future__ import annotations
@@ -42,6 +46,18 @@ from o2vmap.semantic.render import (
     samples_from_voxels,
     segment_mask,
 )
+from o2vmap.semantic.schedule import (
+    Coverage,
+    Decision,
+    FrameView,
+    NoveltyRule,
+    ViewCoverage,
+    decide,
+    frame_view,
+    novelty,
+    pick_replacement,
+    record_stride,
+)
 
 
 @dataclass(frozen=True)
@@ -58,6 +74,22 @@ class LeafSnapshot:
     """``(N, 3)`` uint8 RGB of the field at each center; None when not asked for or without a field."""
     instances: dict[str, np.ndarray]
     """The core's instance table (``ids``, ``centroids``, ``extent_min``, ``extent_max``, ``point_counts``, ...)."""
+
+
+@dataclass(eq=False)
+class _Pending:
+    """A frame submitted to perception and not integrated yet."""
+
+    frame: Frame
+    future: Future[Any]
+    view: FrameView
+    """What the frame sees (for the novelty of later frames, and recorded when it is integrated)."""
+    score: float | None
+    """Its novelty when it was submitted."""
+    position: int
+    """Frames the mapper had added before it."""
+    seen: ViewCoverage | None = None
+    """Its view by base voxel, once the frame is admitted (its voxels allocated)."""
 
 
 class Mapper:
@@ -103,10 +135,12 @@ class Mapper:
         config.validate()  # every value's type and range, named by its dotted key, before anything is built
         self.config = config
         if config.num_threads:
+            import cv2
             import torch
 
             torch.set_num_threads(int(config.num_threads))
             _core.set_num_threads(int(config.num_threads))
+            cv2.setNumThreads(int(config.num_threads))
         pc = config.perception
         if segmenter is None:
             from o2vmap.perception.registry import build_segmenter
@@ -130,8 +164,16 @@ class Mapper:
         self.last_frame: Frame | None = None
         self._lock = threading.RLock()
         self._view_cache: tuple[tuple[Any, ...], RelevanceSamples] | None = None
-        self._pending: list[tuple[Frame, Future[Any]]] = []
+        self._pending: list[_Pending] = []
         self._executor: ThreadPoolExecutor | None = None
+        self._perception_workers = 1
+        """Frames perception works on at once (the thread executor: one)."""
+        self._coverage: Coverage | None = None  # what the perceived frames saw; built on first use
+        self._last_submitted: int | None = None  # position of the last frame submitted to perception
+        self.decisions: dict[str, int] = {}
+        """How many frames the schedule perceived or skipped, by reason (:mod:`o2vmap.semantic.schedule`)."""
+        self.replaced = 0
+        """Frames whose waiting perception a newer frame replaced (``when_busy = "replace"``)."""
         if restored is not None:
             self._set_counters(restored)
 
@@ -155,18 +197,23 @@ class Mapper:
         ``rgb`` / ``depth`` / ``instances`` of the intrinsics' size and of their dtypes; the ground-truth
         ``instances`` when a ground-truth backend needs them). Depth values that are 0, negative, NaN or infinite
         are no measurement (skipped), not an error; a frame without any depth in range still counts as a frame.
-        A refused frame changes nothing: no voxels, no field step, nothing queued for perception,
-        :attr:`frames_added` unchanged. Then the field steps (or, without a field, base voxels are allocated from
-        the depth) and, on a semantic frame, perception is kept for integration; when the field step fails for a
-        reason the checks cannot see, the frame's perception is dropped, :attr:`frames_added` is unchanged and
-        the error carries a note saying what the step had changed.
+        A refused frame changes nothing: no voxels, no field step, nothing queued for perception (a waiting
+        frame it was to replace keeps its place), :attr:`frames_added` unchanged. Then the schedule decides
+        whether the frame is perceived (``perception.schedule``, ``perception.when_busy``), the field steps (or,
+        without a field, base voxels are allocated from the depth) and, on a semantic frame, perception is kept
+        for integration; when the field step fails for a reason the checks cannot see, the frame's perception is
+        dropped, :attr:`frames_added` is unchanged and the error carries a note saying what the step had changed.
 
         Args:
             frame: The next posed RGB-D frame.
 
         Returns:
-            Per-frame stats: ``frame``, ``semantic`` (whether perception ran), ``seconds`` per stage (``field``,
-            ``segment``, ``embed``, ``integrate``, ``total``), ``field_loss``, ``new_voxels``, the core's
+            Per-frame stats: ``frame``, ``semantic`` (whether the frame went to perception), ``perception`` (why
+            or why not: a reason of :data:`o2vmap.semantic.schedule.PERCEIVE_REASONS` or ``SKIP_REASONS``),
+            ``novelty`` (the share of the image not seen well by perceived frames, None without measured depth),
+            ``replaced`` (the index of the waiting frame it replaced, when it did), ``integrated`` (indices of the
+            frames whose perception was integrated in this call), ``seconds`` per stage (``field``, ``segment``,
+            ``embed``, ``integrate``, ``wait``, ``total``), ``field_loss``, ``new_voxels``, the core's
             integration counters (``pixels_used``, ``voxels_allocated``, ``splits``, ``votes``, ...), ``masks``,
             ``instances_observed`` / ``_new`` / ``_merged``, and map totals ``base_voxels``, ``leaves``,
             ``instances``.
@@ -179,28 +226,35 @@ class Mapper:
         frame = check_frame(frame)
         t0 = time.perf_counter()
         index = self.frames_added
-        semantic = index % self.config.semantic_every == 0
+        K = frame.intrinsics.matrix()
+        view, decision, score, replace = self._schedule(frame, K, index)
+        semantic = decision.perceive
         if semantic and (uses_ground_truth(self.segmenter) or uses_ground_truth(self.embedder)):
             if frame.instances is None:
                 raise ValueError(
                     f"Frame.instances (frame {frame.index}): the gt segmenter / oracle embedder need the "
                     "ground-truth instance map"
                 )
-        K = frame.intrinsics.matrix()
-        stats: dict[str, Any] = {"frame": int(frame.index), "semantic": semantic}
+        stats: dict[str, Any] = {
+            "frame": int(frame.index),
+            "semantic": semantic,
+            "perception": decision.reason,
+            "novelty": None if score is None else round(score, 4),
+        }
         seconds: dict[str, float] = {}
         near, far = self.config.field.sampling.near, self.config.field.sampling.far
         with np.errstate(invalid="ignore"):
             has_depth = bool(np.any((frame.depth > near) & (frame.depth < far)))  # the field's valid pixels
         queued = len(self._pending)
         base_voxels = int(self.map.num_base_voxels)
+        replaced_at: int | None = None
         if semantic:  # started before the field step, so that background perception overlaps it
-            if self.config.perception.background:
-                if self._executor is None:
-                    self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="o2vmap-perception")
-                self._pending.append((frame, self._executor.submit(self._perceive, frame)))
-            else:
-                self._pending.append((frame, _done(self._perceive(frame))))
+            entry = _Pending(frame, self._submit_perception(frame), view, score, index)
+            self._pending.append(entry)
+            if replace is not None and replace.future.cancel():  # not started: the newer frame takes its place
+                replaced_at = self._pending.index(replace)
+                self._pending.remove(replace)
+                queued -= 1
         try:
             with self._lock:
                 t1 = time.perf_counter()
@@ -214,9 +268,12 @@ class Mapper:
                 self.frames_added += 1
                 self.last_frame = frame
         except BaseException as exc:  # not admitted: this frame's perception is dropped, nothing else is queued
-            for _, future in self._pending[queued:]:
-                future.cancel()
+            for pending in self._pending[queued:]:
+                pending.future.cancel()
             del self._pending[queued:]
+            if replace is not None and replaced_at is not None:  # the frame it replaced gets its place back
+                replace.future = self._submit_perception(replace.frame)
+                self._pending.insert(replaced_at, replace)
             grown = int(self.map.num_base_voxels) - base_voxels
             stepped = self.trainer is not None and has_depth
             changed = f"it had allocated {grown} base voxels" + (" and may have updated the field" if stepped else "")
@@ -226,9 +283,21 @@ class Mapper:
                     f"frames_added stays {self.frames_added}; before the field step failed, {changed}"
                 )
             raise
-        # integrate finished perception in frame order; wait when more than max_pending frames are queued
+        self.decisions[decision.reason] = self.decisions.get(decision.reason, 0) + 1
+        if semantic:
+            self._last_submitted = index
+            entry.view = self._recorded_view(frame, K, view)
+            entry.seen = ViewCoverage(
+                self.map.base_of_points(entry.view.points), entry.view.distance, entry.view.cosine
+            )
+        if replace is not None and replaced_at is not None:
+            self.replaced += 1
+            stats["replaced"] = int(replace.frame.index)
+        # integrate finished perception in frame order; with when_busy = "wait", wait while more than max_pending
+        # frames are queued
         t2 = time.perf_counter()
-        integrated = self._integrate_ready(keep=self.config.perception.max_pending, stats=stats, seconds=seconds)
+        keep = self.config.perception.max_pending if self._waits() else None
+        integrated = self._integrate_ready(keep=keep, stats=stats, seconds=seconds)
         seconds["wait"] = time.perf_counter() - t2 - seconds.get("integrate", 0.0)
         stats["integrated"] = integrated
         stats["base_voxels"] = int(self.map.num_base_voxels)
@@ -268,6 +337,98 @@ class Mapper:
             self._executor.shutdown(wait=True)
             self._executor = None
 
+    # ------------------------------------------------------------------ perception schedule
+
+    @property
+    def pending_frames(self) -> list[int]:
+        """Indices of the frames submitted to perception and not integrated yet, in frame order."""
+        return [int(p.frame.index) for p in self._pending]
+
+    def _submit_perception(self, frame: Frame) -> Future[Any]:
+        """Start perception of a frame: in the worker (``perception.background``) or here, done on return.
+
+        The one place frames go to perception: the returned future's result is the frame's
+        :class:`~o2vmap.semantic.integrate.SemanticObservation`; :meth:`Future.cancel` withdraws a submission
+        that has not started (a frame replaced under backpressure).
+        """
+        if not self.config.perception.background:
+            return _done(self._perceive(frame))
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="o2vmap-perception")
+            self._perception_workers = 1
+        return self._executor.submit(self._perceive, frame)
+
+    def _waits(self) -> bool:
+        """Whether ``add_frame`` waits for perception when more than ``max_pending`` frames are queued."""
+        pc = self.config.perception
+        return not pc.background or pc.when_busy == "wait"
+
+    def _schedule(
+        self, frame: Frame, K: np.ndarray, position: int
+    ) -> tuple[FrameView, Decision, float | None, _Pending | None]:
+        """The frame's view and novelty, the schedule's decision, and the waiting frame it replaces (or None).
+
+        Changes nothing: the caller applies the decision once the frame is admitted.
+        """
+        pc = self.config.perception
+        rule = self._novelty_rule()
+        view = frame_view(
+            frame.depth,
+            K,
+            frame.pose,
+            stride=rule.stride,
+            depth_min=self.config.core.depth_min,
+            depth_max=self.config.core.depth_max,
+        )
+        ids = self.map.base_of_points(view.points)  # before the frame's step: its new surface has no voxel yet
+        coverage = self._seen_coverage()
+        score = novelty(view, ids, [coverage, *(p.seen for p in self._pending if p.seen is not None)], rule)
+        since = None if self._last_submitted is None else position - self._last_submitted
+        decision = decide(pc.schedule, position, since, score, self.config.semantic_every, rule)
+        if not decision.perceive or self._waits():
+            return view, decision, score, None
+        running = [p for p in self._pending if not p.future.done()]
+        if len(running) < self._perception_workers + pc.max_pending:
+            return view, decision, score, None
+        # backpressure: compare with each waiting frame, both scored against everything seen but that frame
+        queued = [p for p in running if not p.future.running()]
+        new_scores, queued_scores = [], []
+        for waiting in queued:
+            others = [coverage, *(p.seen for p in self._pending if p is not waiting and p.seen is not None)]
+            new_scores.append(novelty(view, ids, others, rule) or 0.0)
+            waiting_ids = self.map.base_of_points(waiting.view.points)
+            queued_scores.append(novelty(waiting.view, waiting_ids, others, rule) or 0.0)
+        choice = pick_replacement(new_scores, queued_scores)
+        if choice is None:
+            return view, Decision(False, "busy"), score, None
+        return view, decision, score, queued[choice]
+
+    def _recorded_view(self, frame: Frame, K: np.ndarray, view: FrameView) -> FrameView:
+        """The view a perceived frame is recorded with: ``view``, or a denser one where its samples would skip voxels."""
+        core = self.config.core
+        stride = self.config.perception.novelty.stride
+        dense = record_stride(frame.depth, K, core.voxel_size, stride, core.depth_max)
+        if dense == stride:
+            return view
+        return frame_view(frame.depth, K, frame.pose, stride=dense, depth_min=core.depth_min, depth_max=core.depth_max)
+
+    def _novelty_rule(self) -> NoveltyRule:
+        nc = self.config.perception.novelty
+        return NoveltyRule(
+            threshold=nc.threshold,
+            min_gap=nc.min_gap,
+            max_gap=nc.max_gap,
+            distance_ratio=nc.distance_ratio,
+            max_angle_deg=nc.max_angle_deg,
+            stride=nc.stride,
+        )
+
+    def _seen_coverage(self) -> Coverage:
+        """What the integrated perceived frames saw; for a map given as a state, its observed voxels."""
+        if self._coverage is None:
+            self._coverage = Coverage.from_map(self.map) if self.semantic_frames else Coverage()
+        return self._coverage
+
     def _perceive(self, frame: Frame) -> Any:
         return perceive(
             frame.rgb,
@@ -279,12 +440,17 @@ class Mapper:
             min_mask_area=self.config.perception.min_mask_area,
         )
 
-    def _integrate_ready(self, keep: int, stats: dict[str, Any], seconds: dict[str, float]) -> list[int]:
-        """Integrate pending observations in frame order: finished ones, and older ones while more than ``keep``."""
+    def _integrate_ready(self, keep: int | None, stats: dict[str, Any], seconds: dict[str, float]) -> list[int]:
+        """Integrate pending observations in frame order: finished ones, and older ones while more than ``keep``.
+
+        ``keep=None``: only the finished ones (never waits).
+        """
         done: list[int] = []
-        while self._pending and (self._pending[0][1].done() or len(self._pending) > keep):
-            frame, future = self._pending.pop(0)
-            observation = future.result()
+        coverage = self._seen_coverage()
+        while self._pending and (self._pending[0].future.done() or (keep is not None and len(self._pending) > keep)):
+            entry = self._pending.pop(0)
+            frame = entry.frame
+            observation = entry.future.result()
             with self._lock:
                 t = time.perf_counter()
                 core_stats, _ = integrate_observation(
@@ -298,6 +464,8 @@ class Mapper:
                 )
                 seconds["integrate"] = seconds.get("integrate", 0.0) + time.perf_counter() - t
                 self.semantic_frames += 1
+                view = entry.view  # what it saw, now that its voxels are allocated
+                coverage.add(self.map.base_of_points(view.points), view.distance, view.cosine)
             seconds["segment"] = seconds.get("segment", 0.0) + observation.seconds_segment
             seconds["embed"] = seconds.get("embed", 0.0) + observation.seconds_embed
             for key, value in core_stats.items():
@@ -520,10 +688,23 @@ class Mapper:
         return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
 
     def summary(self) -> dict[str, Any]:
-        """Run totals: frames, semantic frames, fps, seconds per stage, map sizes, whether features are simulated."""
+        """Run totals: frames, semantic frames, the schedule's decisions, fps, stage seconds, map sizes, simulation.
+
+        ``simulated_features`` says whether the language features are simulated from ground truth.
+        ``perception``: ``schedule``, ``when_busy``, ``decisions`` (frames by reason, this session), ``replaced``
+        (waiting frames a newer one replaced), ``pending`` (frames submitted and not integrated yet).
+        """
+        pc = self.config.perception
         return {
             "frames": self.frames_added,
             "semantic_frames": self.semantic_frames,
+            "perception": {
+                "schedule": pc.schedule,
+                "when_busy": pc.when_busy,
+                "decisions": dict(sorted(self.decisions.items())),
+                "replaced": self.replaced,
+                "pending": len(self._pending),
+            },
             "fps": self.fps,
             "seconds": dict(self.totals),
             "base_voxels": int(self.map.num_base_voxels),
@@ -559,7 +740,11 @@ class Mapper:
         Returns:
             ``map``: the core map as ``bytes`` (its own versioned, checksummed format, :meth:`VoxelMap.to_bytes`);
             ``trainer``: :meth:`o2vmap.field.trainer.FieldTrainer.state_dict` (None without a field);
-            ``frames_added``, ``semantic_frames``: ints; ``totals``: seconds per stage (floats).
+            ``frames_added``, ``semantic_frames``: ints; ``totals``: seconds per stage (floats); ``schedule``: the
+            perception schedule's memory as JSON-able data (``last_perceived``: the position of the last
+            perceived frame or None; ``distance`` / ``cosine``: what the perceived frames saw per base voxel,
+            :meth:`o2vmap.semantic.schedule.Coverage.to_state`), so that a resumed run decides as the
+            uninterrupted one would.
         """
         self.flush()
         with self._lock:
@@ -569,6 +754,7 @@ class Mapper:
                 "frames_added": int(self.frames_added),
                 "semantic_frames": int(self.semantic_frames),
                 "totals": {str(k): float(v) for k, v in self.totals.items()},
+                "schedule": {"last_perceived": self._last_submitted, **self._seen_coverage().to_state()},
             }
 
     @classmethod
@@ -619,8 +805,8 @@ class Mapper:
         checked = _State(state)
         voxel_map, trainer = _map_and_trainer(self.config, int(self.embedder.dim), checked)
         with self._lock:
-            for _, future in self._pending:
-                future.cancel()
+            for pending in self._pending:
+                pending.future.cancel()
             self._pending.clear()
             self.map, self.trainer = voxel_map, trainer
             self._set_counters(checked)
@@ -631,6 +817,11 @@ class Mapper:
         self.frames_added = state.frames_added
         self.semantic_frames = state.semantic_frames
         self.totals = dict(state.totals)
+        if state.coverage is not None:
+            self._coverage, self._last_submitted = state.coverage, state.last_perceived
+        else:  # a state from before the schedule: gaps count from where it was saved, what it saw from its map
+            self._coverage = None  # Coverage.from_map on first use
+            self._last_submitted = self.frames_added - 1 if self.semantic_frames else None
 
 
 class MapperStateError(ValueError):
@@ -638,7 +829,7 @@ class MapperStateError(ValueError):
 
     Attributes:
         key: The part of the state at fault: ``map``, ``trainer``, ``frames_added``, ``semantic_frames``,
-            ``totals`` or ``state`` (the whole).
+            ``totals``, ``schedule`` or ``state`` (the whole).
     """
 
     def __init__(self, key: str, message: str) -> None:
@@ -674,6 +865,24 @@ class _State:
         ):
             raise MapperStateError("totals", f"expected seconds per stage (str -> finite number), got {totals!r}")
         self.totals = {k: float(v) for k, v in totals.items()}
+        self.coverage: Coverage | None = None  # None: a state from before the schedule (rebuilt from the map)
+        self.last_perceived: int | None = None
+        schedule = state.get("schedule")
+        if schedule is not None:
+            if not isinstance(schedule, Mapping):
+                raise MapperStateError("schedule", f"expected a dict or None, got {type(schedule).__name__}")
+            last = schedule.get("last_perceived")
+            if last is not None and (
+                isinstance(last, bool) or not isinstance(last, (int, np.integer)) or not 0 <= last < self.frames_added
+            ):
+                raise MapperStateError(
+                    "schedule", f"last_perceived: expected None or 0 <= n < frames_added, got {last!r}"
+                )
+            try:
+                self.coverage = Coverage.from_state(schedule)
+            except ValueError as exc:
+                raise MapperStateError("schedule", str(exc)) from None
+            self.last_perceived = None if last is None else int(last)
 
 
 def _count(state: Mapping[str, Any], key: str) -> int:

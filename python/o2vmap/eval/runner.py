@@ -288,6 +288,10 @@ def mapper_config(config: EvalConfig, method: str = "full") -> Any:
         changes["semantic_every"] = config.semantic_every
     out = MapperConfig.preset(config.preset, **changes)
     out.field.enabled = config.field_enabled
+    # the protocol perceives every semantic_every-th frame (the frames the 2d baseline is scored on), whatever
+    # the timing: not the preset's novelty schedule
+    out.perception.schedule = "every"
+    out.perception.when_busy = "wait"
     return out
 
 

@@ -212,7 +212,7 @@ def save_mapper(
         "files": files,
         "sha256": {key: hashlib.sha256(data).hexdigest() for key, data in blobs.items()},
         "stats_lines": stats_lines,
-        "state": {k: state[k] for k in ("frames_added", "semantic_frames", "totals")},
+        "state": {k: state[k] for k in ("frames_added", "semantic_frames", "totals", "schedule") if k in state},
         "summary": _json_safe(mapper.summary()),
         "config": config,
         "run": run if run is not None else (previous.run if previous else {}),

@@ -86,7 +86,9 @@ def frame_line(position: int, total: int, stats: dict[str, Any], session_fps: fl
 
     Returns:
         E.g. ``frame 12 [3/8] semantic field 0.081s segment 0.004s ... total 0.095s, 10.53 fps (avg 9.80), leaves
-        2319, instances 7``.
+        2319, instances 7, perceived: novel (novelty 0.420)``; the schedule's decision comes last: ``perceived:
+        REASON`` or ``not perceived: REASON`` with the frame's novelty, and ``replaced waiting frame N`` when the
+        frame took the place of a frame waiting for perception.
     """
     seconds = stats.get("seconds", {})
     total_s = float(seconds.get("total", 0.0))
@@ -101,6 +103,13 @@ def frame_line(position: int, total: int, stats: dict[str, Any], session_fps: fl
     if stats.get("budget_reached") or refused:  # the memory budget (core.max_leaves / max_feature_bytes) was met
         what = ", ".join(f"{n} {k}" for k, n in sorted(refused.items()))
         extras.append(f"budget met (core.max_leaves / max_feature_bytes){': refused ' + what if what else ''}")
+    reason = stats.get("perception")
+    if reason:  # the perception schedule's decision (o2vmap.semantic.schedule)
+        novelty = stats.get("novelty")
+        score = "no measured depth" if novelty is None else f"novelty {float(novelty):.3f}"
+        extras.append(f"{'perceived' if stats.get('semantic') else 'not perceived'}: {reason} ({score})")
+    if stats.get("replaced") is not None:
+        extras.append(f"replaced waiting frame {stats['replaced']}")
     return line + (", " + ", ".join(extras) if extras else "")
 
 

@@ -1,0 +1,255 @@
+"""Benchmark of online mapping with perception (``o2vmap bench online SCENE``): previous vs current ``cpu`` preset.
+
+Both runs map the same frames in one process (read into memory first: reading and decoding images is not timed) with the same
+perception models (built once, and run once on the first frame before timing, so that loading and one-time
+exports count in neither run): ``before`` is the ``cpu`` preset as it was before the perception schedule
+(:func:`previous_cpu_config`: every 10th frame perceived in the worker thread, ``add_frame`` waiting when more than
+one frame waits), ``after`` is today's :meth:`MapperConfig.preset("cpu") <o2vmap.config.MapperConfig.preset>`
+(the novelty schedule, never waiting). ``--segmenter`` / ``--embedder`` replace the backend in both. The new preset
+maps first, so a one-time cost left in the process (torch's first kernels) falls on it, not on the reference.
+
+Figures: ``fps_*`` = mapped frames / wall seconds from the first ``add_frame`` to the end of ``flush`` (the wait
+for the last perception included), ``speedup = fps_after / fps_before``, ``perceived_*`` = frames whose perception
+was integrated. On a scene with ground truth (``gt/``): ``mean_iou_*``, the mean over the scene's queries of the
+pooled 2D IoU (sum of intersections / sum of unions, :mod:`o2vmap.eval.metrics2d`) over every ``eval_every``-th
+mapped frame, each query's relevance rendered at the frame's pose with its measured depth and turned into masks
+by the evaluation's ``argmax`` rule (:func:`o2vmap.eval.baseline2d.decide`), scored after the whole run. The
+machine's load average is reported with each run: timings on a shared machine depend on it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from o2vmap.config import MapperConfig
+from o2vmap.datasets import Frame, load
+
+
+def previous_cpu_config() -> MapperConfig:
+    """The ``cpu`` preset before the perception schedule: every 10th frame perceived, ``add_frame`` waits.
+
+    Today's preset with its perception scheduling set back to what it was (everything else, the field and the
+    perception models' settings, is shared with today's preset).
+    """
+    config = MapperConfig.preset("cpu")
+    pc = config.perception
+    pc.background = True
+    pc.max_pending = 1
+    pc.schedule = "every"
+    pc.when_busy = "wait"
+    config.semantic_every = 10
+    config.num_threads = 1
+    return config.validate()
+
+
+@dataclass
+class OnlineBenchOptions:
+    """What ``o2vmap bench online`` maps and scores (its command-line options)."""
+
+    scene: Path
+    """A dataset folder any reader of :func:`o2vmap.datasets.load` takes (``gt/`` for the IoU)."""
+    frames: slice = field(default_factory=lambda: slice(None))
+    """Frames of the dataset to map, ``A:B:S``."""
+    segmenter: str | None = None
+    """Segmenter replacing the preset's in both runs (its settings as the preset has them)."""
+    embedder: str | None = None
+    """Embedder replacing the preset's in both runs."""
+    eval_every: int = 5
+    """Score the IoU on every n-th mapped frame."""
+    after: MapperConfig | None = None
+    """The config of the ``after`` run; None: today's ``cpu`` preset."""
+
+
+def run_online_bench(options: OnlineBenchOptions, progress: Any = None) -> dict[str, Any]:
+    """Map the frames with the previous and the current ``cpu`` preset and compare.
+
+    Args:
+        options: The scene, frames and backends.
+        progress: Called with a line of text at each stage (None: silent).
+
+    Returns:
+        The figures (see the module docstring) and per-run details (``before``, ``after``: seconds per stage,
+        the schedule's decisions, load average, process CPU seconds).
+
+    Raises:
+        ValueError: ``eval_every`` < 1, a selection with no frame, an unknown backend.
+    """
+    from o2vmap.perception.registry import build_embedder, build_segmenter
+    from o2vmap.semantic.perceive import perceive
+
+    say = progress or (lambda line: None)
+    if options.eval_every < 1:
+        raise ValueError(f"eval_every: expected >= 1, got {options.eval_every}")
+    before_config = previous_cpu_config()
+    after_config = options.after.validate() if options.after is not None else MapperConfig.preset("cpu")
+    for config in (before_config, after_config):
+        if options.segmenter is not None:
+            config.perception.segmenter = options.segmenter  # type: ignore[assignment]
+        if options.embedder is not None:
+            config.perception.embedder = options.embedder  # type: ignore[assignment]
+        config.validate()
+    dataset = load(options.scene)
+    say(f"reading frames {_frames_text(options.frames)} of {options.scene}")
+    frames: list[Frame] = list(dataset[options.frames])
+    if not frames:
+        raise ValueError(f"frames {_frames_text(options.frames)} selects no frame of {len(dataset)}")
+    gt = dataset.ground_truth
+    objects = {int(k): v for k, v in gt.objects.items()} if gt is not None and gt.objects else {}
+    classes = {k: str(v["class"]) for k, v in objects.items()}
+    queries = list(gt.queries or []) if gt is not None else []
+    scored = bool(objects) and all(f.instances is not None for f in frames[:: options.eval_every])
+
+    pc = after_config.perception
+    if after_config.num_threads:  # the models are built as the mapper would build them (its thread settings)
+        import torch
+
+        from o2vmap import _core
+
+        torch.set_num_threads(int(after_config.num_threads))
+        _core.set_num_threads(int(after_config.num_threads))
+    say(f"building {pc.segmenter} + {pc.embedder}")
+    segmenter = build_segmenter(pc.segmenter, pc.segmenters)
+    embedder = build_embedder(pc.embedder, pc.embedders)
+    t = time.perf_counter()
+    perceive(
+        frames[0].rgb,
+        segmenter,
+        embedder,
+        instances=frames[0].instances,
+        classes=classes,
+        max_side=pc.max_side,
+        min_mask_area=pc.min_mask_area,
+    )
+    warm = time.perf_counter() - t
+    say(f"warm-up perception of one frame: {warm:.1f} s")
+
+    runs: dict[str, dict[str, Any]] = {}
+    for name, config in (("after", after_config), ("before", before_config)):
+        say(f"{name}: mapping {len(frames)} frames ({_schedule_text(config)})")
+        runs[name] = _map_run(
+            config, frames, segmenter, embedder, classes, objects if scored else None, queries, options
+        )
+        say(
+            f"{name}: {runs[name]['fps']:.3f} frames/s, {runs[name]['perceived']} perceived"
+            + (f", mean IoU {runs[name]['mean_iou']:.3f}" if runs[name].get("mean_iou") is not None else "")
+        )
+    before, after = runs["before"], runs["after"]
+    out: dict[str, Any] = {
+        "scene": str(options.scene),
+        "frames": _frames_text(options.frames),
+        "mapped_frames": len(frames),
+        "size": [frames[0].width, frames[0].height],
+        "segmenter": getattr(segmenter, "name", type(segmenter).__name__),
+        "embedder": getattr(embedder, "name", type(embedder).__name__),
+        "simulated_features": bool(getattr(embedder, "simulated", False)),
+        "fps_before": before["fps"],
+        "fps_after": after["fps"],
+        "speedup": after["fps"] / before["fps"] if before["fps"] > 0 else None,
+        "perceived_before": before["perceived"],
+        "perceived_after": after["perceived"],
+    }
+    if scored:
+        out["mean_iou_before"] = before["mean_iou"]
+        out["mean_iou_after"] = after["mean_iou"]
+        ratio = None
+        if before["mean_iou"] and after["mean_iou"] is not None:
+            ratio = after["mean_iou"] / before["mean_iou"]
+        out["iou_ratio"] = ratio
+        out["eval_every"] = options.eval_every
+        out["iou_protocol"] = (
+            "mean over queries of pooled 2D IoU at every eval_every-th mapped frame; relevance rendered with the "
+            "frame's measured depth, argmax rule (threshold 0.5), scored after mapping"
+        )
+    out["warmup_perception_seconds"] = warm
+    out["cpus"] = os.cpu_count()
+    out["order"] = ["after", "before"]
+    out["before"] = before
+    out["after"] = after
+    return out
+
+
+def _map_run(
+    config: MapperConfig,
+    frames: list[Frame],
+    segmenter: Any,
+    embedder: Any,
+    classes: dict[int, str],
+    objects: dict[int, Any] | None,
+    queries: list[Any],
+    options: OnlineBenchOptions,
+) -> dict[str, Any]:
+    """Map the frames with one config; timed from the first ``add_frame`` to the end of ``flush``."""
+    from o2vmap.mapper import Mapper
+
+    mapper = Mapper(config, segmenter=segmenter, embedder=embedder, classes=classes)
+    try:
+        load_start = _load()
+        cpu = time.process_time()
+        start = time.perf_counter()
+        for frame in frames:
+            mapper.add_frame(frame)
+        mapper.flush()
+        wall = time.perf_counter() - start
+        cpu = time.process_time() - cpu
+        summary = mapper.summary()
+        run: dict[str, Any] = {
+            "schedule": _schedule_text(config),
+            "seconds": wall,
+            "fps": len(frames) / wall if wall > 0 else float("nan"),
+            "perceived": int(mapper.semantic_frames),
+            "decisions": summary["perception"]["decisions"],
+            "replaced": summary["perception"]["replaced"],
+            "stage_seconds": {k: round(v, 3) for k, v in sorted(summary["seconds"].items())},
+            "process_cpu_seconds": cpu,
+            "load_average": [load_start, _load()],
+            "leaves": summary["leaves"],
+            "instances": summary["instances"],
+            "threads": config.num_threads,
+        }
+        if objects is not None:
+            run.update(_score(mapper, frames[:: options.eval_every], objects, queries))
+        return run
+    finally:
+        mapper.close()
+
+
+def _score(mapper: Any, frames: list[Frame], objects: dict[int, Any], gt_queries: list[Any]) -> dict[str, Any]:
+    """Mean pooled IoU of the scene's queries at the given frames (see the module docstring)."""
+    from o2vmap.eval.baseline2d import decide
+    from o2vmap.eval.metrics2d import QueryIoU, query_targets, scene_queries
+    from o2vmap.eval.runner import render_queries
+
+    queries = scene_queries(gt_queries, objects)
+    texts = [q.text for q in queries]
+    score = QueryIoU(texts)
+    for frame in frames:
+        relevance = render_queries(mapper, texts, frame)
+        score.add(decide(relevance, "argmax"), query_targets(frame.instances, objects, queries))
+    summary = score.summary()
+    return {"mean_iou": summary["mean_iou"], "per_query_iou": summary.get("per_query")}
+
+
+def _schedule_text(config: MapperConfig) -> str:
+    pc = config.perception
+    if pc.schedule == "every":
+        rule = f"every {config.semantic_every}th frame"
+    else:
+        n = pc.novelty
+        rule = f"novelty >= {n.threshold:g}, gap {n.min_gap}..{n.max_gap or 'inf'}"
+    busy = "waits" if pc.when_busy == "wait" or not pc.background else "replaces"
+    return f"{rule}, {'background' if pc.background else 'in line'}, {busy} when busy (max_pending {pc.max_pending})"
+
+
+def _frames_text(frames: slice) -> str:
+    def part(v: int | None) -> str:
+        return "" if v is None else str(v)
+
+    return f"{part(frames.start)}:{part(frames.stop)}:{part(frames.step)}"
+
+
+def _load() -> float:
+    return float(os.getloadavg()[0]) if hasattr(os, "getloadavg") else float("nan")
