@@ -19,21 +19,9 @@ pytest.importorskip("pybullet", reason="the simulated scene needs pybullet (pip 
 from o2vmap import cli  # noqa: E402
 from o2vmap.io.run_folder import read_run_info, read_stats  # noqa: E402
 from rosbag_fixtures import BagSpec, write_bag  # noqa: E402
+from tiny_run import FRAMES, HEIGHT, TINY_FIELD, WIDTH  # noqa: E402
 
-FRAMES, WIDTH, HEIGHT = 8, 64, 48
-SETTINGS = [
-    "perception.segmenter=felzenszwalb",
-    "perception.embedder=conse",
-    "perception.min_mask_area=0",
-    "core.instance_min_points=5",
-    "semantic_every=2",
-    "field.sampling.num_rays=256",
-    "field.color_grid.levels=0",
-    "field.optim.first_frame_iters=30",
-    "field.optim.iters_per_frame=2",
-    "field.mesh.subdivisions=4",
-    "field.render.n_coarse=12",
-]
+SETTINGS = ["perception.segmenter=felzenszwalb", "perception.embedder=conse", *TINY_FIELD]
 
 
 @pytest.fixture(scope="module")

@@ -18,22 +18,9 @@ pytest.importorskip("pybullet", reason="the simulator needs pybullet (pip instal
 from o2vmap import cli  # noqa: E402
 from o2vmap.io.export_instances import TOP_LABELS, oriented_box  # noqa: E402
 from o2vmap.io.ply import read_ply_header  # noqa: E402
+from tiny_run import FRAMES, GT_ORACLE, HEIGHT, TINY_FIELD, WIDTH  # noqa: E402
 
-FRAMES, WIDTH, HEIGHT = 8, 64, 48
-SETTINGS = [
-    "perception.segmenter=gt",
-    "perception.embedder=oracle",
-    "perception.background=false",
-    "perception.min_mask_area=0",
-    "core.instance_min_points=5",
-    "semantic_every=2",
-    "field.sampling.num_rays=256",
-    "field.color_grid.levels=0",
-    "field.optim.first_frame_iters=30",
-    "field.optim.iters_per_frame=2",
-    "field.mesh.subdivisions=4",
-    "field.render.n_coarse=12",
-]
+SETTINGS = [*GT_ORACLE, *TINY_FIELD]
 
 
 @pytest.fixture(scope="module")

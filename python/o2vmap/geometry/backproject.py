@@ -51,20 +51,11 @@ def backproject_depth(
         >>> points.tolist(), pixels.tolist()
         ([[2.0, 0.0, 2.0], [1.0, 1.0, 1.0]], [1, 3])
     """
-    if not isinstance(depth, np.ndarray) or not np.issubdtype(depth.dtype, np.floating):
-        got = f"{depth.dtype} array" if isinstance(depth, np.ndarray) else type(depth).__name__
-        raise TypeError(f"depth: expected a float (H, W) array of meters, got {got}")
-    if depth.ndim != 2 or depth.size == 0:
-        raise ValueError(f"depth: expected a non-empty (H, W) array, got shape {depth.shape}")
-    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
-        raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
-    depth_min, depth_max = float(depth_min), float(depth_max)
-    if not (math.isfinite(depth_min) and depth_min >= 0.0 and depth_max > depth_min):
-        raise ValueError(f"depth_min, depth_max: expected 0 <= depth_min < depth_max, got {depth_min}, {depth_max}")
+    stride, depth_min, depth_max = check_depth_grid_args(depth, stride, depth_min, depth_max)
     height, width = depth.shape
     k = check_intrinsics(K, width, height)
     T = check_pose(pose)
-    s = int(stride)
+    s = stride
     grid = depth[::s, ::s]
     with np.errstate(invalid="ignore"):
         measured = np.isfinite(grid) & (grid > 0) & (grid >= depth_min) & (grid <= depth_max)
@@ -76,3 +67,38 @@ def backproject_depth(
     world = np.stack([x, y, z], axis=1) @ T[:3, :3].T + T[:3, 3]
     pixels = v.astype(np.int64) * width + u
     return np.ascontiguousarray(world, dtype=np.float32), pixels
+
+
+def check_depth_grid_args(
+    depth: object, stride: object, depth_min: object, depth_max: object
+) -> tuple[int, float, float]:
+    """Check the arguments of a strided pass over a depth image; the one rule of every such function here.
+
+    Args:
+        depth: Must be a non-empty ``(H, W)`` float array of meters.
+        stride: Must be an integer >= 1.
+        depth_min: Nearest measured depth, meters (finite, >= 0).
+        depth_max: Farthest measured depth (> ``depth_min``; may be infinite).
+
+    Returns:
+        ``(stride, depth_min, depth_max)`` as int, float, float.
+
+    Raises:
+        TypeError: ``depth`` is not a float array.
+        ValueError: ``depth`` is not a non-empty 2-D array, a bad ``stride`` or depth range (each named).
+
+    Example:
+        >>> check_depth_grid_args(np.ones((2, 2), np.float32), 2, 0.1, np.inf)
+        (2, 0.1, inf)
+    """
+    if not isinstance(depth, np.ndarray) or not np.issubdtype(depth.dtype, np.floating):
+        got = f"{depth.dtype} array" if isinstance(depth, np.ndarray) else type(depth).__name__
+        raise TypeError(f"depth: expected a float (H, W) array of meters, got {got}")
+    if depth.ndim != 2 or depth.size == 0:
+        raise ValueError(f"depth: expected a non-empty (H, W) array, got shape {depth.shape}")
+    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
+    low, high = float(depth_min), float(depth_max)  # type: ignore[arg-type]
+    if not (math.isfinite(low) and low >= 0.0 and high > low):
+        raise ValueError(f"depth_min, depth_max: expected 0 <= depth_min < depth_max, got {low}, {high}")
+    return int(stride), low, high

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from o2vmap.geometry.backproject import check_depth_grid_args
 from o2vmap.geometry.intrinsics import check_intrinsics
 
 
@@ -48,19 +49,10 @@ def incidence_cosines(
         >>> float(incidence_cosines(wall, K)[2, 2])
         1.0
     """
-    if not isinstance(depth, np.ndarray) or not np.issubdtype(depth.dtype, np.floating):
-        got = f"{depth.dtype} array" if isinstance(depth, np.ndarray) else type(depth).__name__
-        raise TypeError(f"depth: expected a float (H, W) array of meters, got {got}")
-    if depth.ndim != 2 or depth.size == 0:
-        raise ValueError(f"depth: expected a non-empty (H, W) array, got shape {depth.shape}")
-    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
-        raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
-    depth_min, depth_max = float(depth_min), float(depth_max)
-    if not (math.isfinite(depth_min) and depth_min >= 0.0 and depth_max > depth_min):
-        raise ValueError(f"depth_min, depth_max: expected 0 <= depth_min < depth_max, got {depth_min}, {depth_max}")
+    stride, depth_min, depth_max = check_depth_grid_args(depth, stride, depth_min, depth_max)
     height, width = depth.shape
     k = check_intrinsics(K, width, height)
-    s = int(stride)
+    s = stride
     z = depth[::s, ::s].astype(np.float64)
     with np.errstate(invalid="ignore"):
         measured = np.isfinite(z) & (z > 0) & (z >= depth_min) & (z <= depth_max)
