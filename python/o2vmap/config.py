@@ -3,8 +3,9 @@
 Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset` gives the two named presets:
 
 - ``cpu``: runs a 2-core machine without a GPU at >= 1 mapped frame per second including perception (MobileSAM
-  with an 8x8 point grid on a downscaled image, ConSE features, a light field schedule, semantics every 10th
-  frame);
+  with an 8x8 point grid on a downscaled image, ConSE features, a light field schedule, perception in a worker
+  thread on the frames that add surface not seen well yet, never waited for: a newer frame that adds more
+  replaces the one waiting; one thread per loop);
 - ``paper``: the O2V-Mapping seed's settings (16 cm voxels split once to 8 cm, 3 scales, SAM + CLIP, semantics
   every 5th frame) for a GPU.
 
@@ -121,6 +122,69 @@ class MapperFieldConfig(FieldConfig):
 
 
 @dataclass
+class RayConfig(Checked):
+    """The pool of Ray actors that perceives frames with ``perception.executor = "ray"`` (the ``ray`` extra).
+
+    See :class:`o2vmap.executors.ray_pool.RayPerceptionExecutor`.
+    """
+
+    address: Annotated[str, MinLength(1)] | None = None
+    """Cluster to join: ``"host:port"`` or ``"ray://host:port"`` of a running cluster, ``"auto"`` (the one on this
+    machine), or None: ``ray.init``'s own rule (``$RAY_ADDRESS``, else a cluster started with ``ray start`` on this
+    machine, else a new local cluster that :meth:`~o2vmap.mapper.Mapper.close` shuts down). A process that is already
+    connected to Ray (``ray.init`` called before) keeps its connection."""
+    actors: PositiveInt = 1
+    """Actors in the pool; each loads the segmenter and the embedder once and perceives one frame at a time."""
+    num_cpus: NonNegativeFloat = 1.0
+    """CPUs Ray reserves for each actor (Ray sets the actor's ``OMP_NUM_THREADS`` from it)."""
+    num_gpus: NonNegativeFloat = 0.0
+    """GPUs Ray reserves for each actor (fractions share a GPU; set the backends' ``device`` to ``cuda``)."""
+    max_in_flight: PositiveInt | None = None
+    """Most frames submitted and not yet perceived (queued for a free actor or running); a further frame waits in
+    ``add_frame`` until one finishes (backpressure). None: two per actor."""
+    max_retries: NonNegativeInt = 2
+    """Times a frame is sent again after its actor died (killed, out of memory); the dead actor is replaced each
+    time. A frame whose actor died ``1 + max_retries`` times is skipped and counted, not integrated."""
+    start_timeout: PositiveFloat = 600.0
+    """Seconds to wait for the actors to load their models (e.g. while an autoscaling cluster adds nodes)."""
+
+    def in_flight_limit(self) -> int:
+        """:attr:`max_in_flight`, or two per actor when it is None."""
+        return self.max_in_flight if self.max_in_flight is not None else 2 * self.actors
+
+
+@dataclass
+class NoveltyConfig(Checked):
+    """The novelty rule of ``perception.schedule = "novelty"`` (:mod:`o2vmap.semantic.schedule`).
+
+    It perceives the frames that see surface no perceived frame has seen well. A frame's novelty is the share of
+    its image (cells of a ``stride`` pixel grid) whose measured depth lands in a base voxel that no perceived frame saw yet, or saw only from farther than ``distance_ratio`` times this
+    frame's distance, or only at an incidence angle above ``max_angle_deg`` while this frame sees it below.
+    """
+
+    threshold: Share = 0.2
+    """Perceive a frame when at least this share of its image is new."""
+    min_gap: PositiveInt = 3
+    """At least this many frames after the last perceived one before the next (1: consecutive frames may be
+    perceived)."""
+    max_gap: NonNegativeInt = 30
+    """Perceive a frame with measured depth at the latest this many frames after the last perceived one, new or
+    not (0: no maximum); at least ``min_gap``."""
+    distance_ratio: Annotated[float, Range(ge=1)] = 2.0
+    """A voxel seen only from farther than this times the new frame's distance to it counts as new."""
+    max_angle_deg: Annotated[float, Range(gt=0, le=90)] = 75.0
+    """A voxel seen only at an incidence angle (viewing ray to surface normal) above this counts as new to a frame
+    that sees it below this angle."""
+    stride: PositiveInt = 8
+    """Pixel grid step of the points the novelty is measured on (a 640x480 frame at 8: 4800 points)."""
+
+    def cross_checks(self) -> Iterable[tuple[str, str]]:
+        """``max_gap`` is 0 or at least ``min_gap``."""
+        if self.max_gap and self.max_gap < self.min_gap:
+            yield "max_gap", f"expected 0 or >= min_gap ({self.min_gap}), got {self.max_gap}"
+
+
+@dataclass
 class PerceptionConfig(Checked):
     """Segmenter and embedder, chosen by name, built from their typed settings unless the caller injects them.
 
@@ -152,7 +216,26 @@ class PerceptionConfig(Checked):
     frame order (the map after :meth:`~o2vmap.mapper.Mapper.flush` is the same as with synchronous perception)."""
     max_pending: NonNegativeInt = 1
     """With ``background``: frames whose perception may still be running before ``add_frame`` waits for the
-    oldest (bounds the lag of semantics behind geometry)."""
+    oldest (bounds the lag of semantics behind geometry). With ``when_busy = "replace"``: frames that may wait
+    for perception to start behind the ones running."""
+    schedule: Literal["every", "novelty"] = "every"
+    """Which frames are perceived: ``every``: every ``semantic_every``-th frame (the first included);
+    ``novelty``: the frames that add surface not seen well yet (``novelty``). The decision, its reason and the
+    frame's novelty are in each frame's stats (``perception``, ``novelty``) and the run log."""
+    novelty: NoveltyConfig = _field(default_factory=NoveltyConfig)
+    """Thresholds of the ``novelty`` schedule."""
+    when_busy: Literal["wait", "replace"] = "wait"
+    """With ``background``, when a frame is to be perceived and ``max_pending`` frames already wait: ``wait``:
+    ``add_frame`` waits for the oldest (the map does not depend on timing); ``replace``: ``add_frame`` never
+    waits: the new frame replaces the waiting frame (not started yet) it adds more than, else it is not
+    perceived (``busy``)."""
+    executor: Literal["thread", "ray"] = "thread"
+    """Where perception runs: ``thread`` (in the calling thread, or in one worker thread with ``background``) or
+    ``ray`` (a pool of Ray actors, :attr:`ray`; with ``background`` the field's steps overlap it, and several actors
+    perceive several frames at once when ``max_pending`` lets that many frames wait). Results are integrated in frame
+    order either way: deterministic backends give the same map."""
+    ray: RayConfig = _field(default_factory=RayConfig)
+    """The Ray actor pool (used with ``executor = "ray"``)."""
 
     def segmenter_config(self) -> Any:
         """The chosen segmenter's settings (None for ``gt``)."""
@@ -262,14 +345,16 @@ class MapperConfig(Checked):
     query: QueryConfig = _field(default_factory=QueryConfig)
     """Queries, relevance and segmentation."""
     semantic_every: PositiveInt = 10
-    """Segmentation + embedding + integration run on every ``semantic_every``-th frame (the first included)."""
+    """With ``perception.schedule = "every"``: segmentation + embedding + integration run on every
+    ``semantic_every``-th frame (the first included)."""
     field_allocate_stride: PositiveInt = 4
     """Without the field, every ``stride``-th depth pixel (in u and v) of non-semantic frames allocates voxels."""
     ablation: Literal["full", "no-voting", "no-split"] = "full"
     """``full``; ``no-voting``: last observation wins (``queue_capacity=1, merge_threshold=1.0``: the single entry
     is replaced by every new observation); ``no-split``: voxels never split (``max_depth=0``)."""
     num_threads: Annotated[int, Range(ge=0, le=4096)] = 0
-    """Threads of the core and of torch (0: leave both at their defaults)."""
+    """Threads of the core, of torch and of OpenCV (0: leave them at their defaults); onnxruntime perception
+    sessions take torch's count unless their own settings say otherwise."""
 
     def validate(self) -> MapperConfig:
         """Check every value again (after changes in place); returns the config.
@@ -361,9 +446,17 @@ def _cpu_preset() -> MapperConfig:
             embedders=EmbedderSettings(conse=ConseConfig(device="cpu")),
             max_side=320,
             background=True,
+            max_pending=1,
+            schedule="novelty",
+            novelty=NoveltyConfig(threshold=0.2, min_gap=3, max_gap=30),
+            when_busy="replace",
         ),
-        semantic_every=10,
-        num_threads=1,  # on a shared 2-core machine, 2 torch threads under contention run up to 40x slower
+        semantic_every=10,  # the every-n-th rule's n, when perception.schedule is set to "every"
+        # 2 cores: the mapping loop (field steps, integration) and the perception worker get one thread each:
+        # torch's process-wide pool, the core's rayon pool, OpenCV's pool and the onnxruntime sessions (their
+        # threads default to torch's count) all at 1. On a shared 2-core machine, 2 torch threads under
+        # contention run up to 40x slower.
+        num_threads=1,
     )
 
 

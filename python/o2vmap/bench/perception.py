@@ -8,6 +8,13 @@ weights ship here): its timing is real, its features are not. ``--json`` prints:
 
     {"segmenters": {"mobilesam": {"ms_per_frame": .., "masks_per_frame": ..}, "felzenszwalb": {..}},
      "embedders": {"conse": {"ms_per_mask": ..}, "clip": {"ms_per_mask": ..}}}
+
+``--variants default,nopad,enc640,...`` adds MobileSAM speed variants measured against the float baseline in
+the same process (see :mod:`o2vmap.bench.perception_variants`) on real frames (``--scene``: any dataset folder;
+``--frames A:B:S`` or ``--num-frames`` spread over it; each downscaled to ``--max-side`` as the ``cpu`` preset
+does) and ConSE's classifier in torch against onnxruntime; the JSON gets a ``"variants"`` entry
+``{"frames": [...], "baseline": row, "variants": {name: row}, "conse": {...}}`` with speed ratios, the masks'
+mean matched IoU against the baseline and whether each variant passes the bound.
 """
 
 from __future__ import annotations
@@ -16,6 +23,8 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+
+from o2vmap.bench.perception_variants import COUNT_TOLERANCE, IOU_BOUND
 
 SEGMENTERS = ("mobilesam", "felzenszwalb")
 EMBEDDERS = ("conse", "clip")
@@ -106,6 +115,116 @@ def _check_names(names: tuple[str, ...], allowed: tuple[str, ...], what: str) ->
     for n in names:
         if n not in allowed:
             raise ValueError(f"unknown {what} {n!r}; choose from {', '.join(allowed)}")
+
+
+def print_variants(v: dict) -> None:
+    """Print the table of :func:`run_variants`' result."""
+    base = v["baseline"]
+    print(
+        f"MobileSAM variants on {len(v['frames'])} frames (max side {v['max_side']}), in one process; pass: mean "
+        f"matched IoU both ways >= {v['iou_bound']} and mask count within {v['count_tolerance']:.0%}"
+    )
+    print(
+        f"{'setting':12s} {'ms/frame':>9s} {'CPU ms':>8s} {'speedup':>7s} {'CPU x':>6s} {'IoU':>6s} {'IoU rev':>7s} "
+        f"{'masks':>6s} {'count':>6s} pass"
+    )
+    print(
+        f"{'baseline':12s} {base['ms_per_frame']:9.0f} {base['cpu_ms_per_frame']:8.0f} {1:7.2f} {1:6.2f} {1:6.3f} "
+        f"{1:7.3f} {base['masks_per_frame']:6.1f} {1:6.2f} -"
+    )
+    for name, r in v["variants"].items():
+        print(
+            f"{name:12s} {r['ms_per_frame']:9.0f} {r['cpu_ms_per_frame']:8.0f} {r['speedup']:7.2f} {r['cpu_speedup']:6.2f} "
+            f"{r['mean_matched_iou']:6.3f} {r['mean_matched_iou_reverse']:7.3f} {r['masks_per_frame']:6.1f} "
+            f"{r['mask_count_ratio']:6.2f} {'yes' if r['passes'] else 'no'}"
+        )
+    c = v["conse"]
+    print(
+        f"conse classifier over {c['masks']} masks: torch {c['torch']['ms_per_mask']:.1f} ms/mask, onnxruntime "
+        f"{c['onnxruntime']['ms_per_mask']:.1f} ms/mask (x{c['onnxruntime']['speedup']:.2f}, CPU "
+        f"x{c['onnxruntime']['cpu_speedup']:.2f}), max feature difference {c['onnxruntime']['max_abs_diff']:.1e}"
+    )
+
+
+def variant_frames(
+    scene: str | None, frames: str | None, num_frames: int, width: int, height: int
+) -> tuple[list[int], list[np.ndarray]]:
+    """Indices and full-resolution RGB of the variant frames (without ``scene``: the coffee frame).
+
+    Args:
+        scene: Dataset folder, or None for the coffee frame.
+        frames: ``A:B`` or ``A:B:S`` (see :func:`o2vmap.io.frame_selection.parse_frames`), or None for
+            ``num_frames`` spread evenly over the scene.
+        num_frames: Frames spread over the scene without ``frames``.
+        width: Coffee frame width.
+        height: Coffee frame height.
+
+    Raises:
+        ValueError: An empty scene, a bad ``frames`` or ``num_frames``, or a selection without frames.
+    """
+    if scene is None:
+        return [0], [_frame(width, height)]
+    from o2vmap.datasets import load
+    from o2vmap.io.frame_selection import parse_frames
+
+    dataset = load(scene)
+    if len(dataset) == 0:
+        raise ValueError(f"--scene {scene}: no frames")
+    if frames:
+        indices = list(range(len(dataset)))[parse_frames(frames)]
+    else:
+        if num_frames < 1:
+            raise ValueError(f"--num-frames: expected >= 1, got {num_frames}")
+        indices = sorted(set(np.linspace(0, len(dataset) - 1, num_frames).round().astype(int).tolist()))
+    if not indices:
+        raise ValueError(f"--frames {frames!r} selects no frame of the {len(dataset)} in {scene}")
+    return indices, [dataset[i].rgb for i in indices]
+
+
+def run_variants(
+    names: tuple[str, ...],
+    frames: tuple[list[int], list[np.ndarray]],
+    max_side: int,
+    threads: int,
+    points_per_side: int,
+    iou_bound: float = IOU_BOUND,
+    count_tolerance: float = COUNT_TOLERANCE,
+) -> dict:
+    """MobileSAM speed variants against the float baseline on the same frames, and ConSE torch vs onnxruntime.
+
+    Args:
+        names: Variant names from :data:`o2vmap.bench.perception_variants.VARIANTS`.
+        frames: ``(indices, rgb frames)`` from :func:`variant_frames`.
+        max_side: Frames are downscaled to this longer side before segmenting (0: none).
+        threads: torch and onnxruntime intra-op threads.
+        points_per_side: MobileSAM point grid.
+        iou_bound: Passing mean matched IoU against the baseline.
+        count_tolerance: Passing relative change of the mask count.
+
+    Raises:
+        ValueError: ``threads`` < 1.
+    """
+    import torch
+
+    from o2vmap.bench.perception_variants import compare_conse, compare_variants, downscale
+    from o2vmap.perception.config import MobileSamConfig
+    from o2vmap.semantic.perceive import upscale_masks
+
+    if threads < 1:
+        raise ValueError(f"--threads: expected >= 1, got {threads}")
+    torch.set_num_threads(threads)
+    indices, full = frames
+    small = [downscale(rgb, max_side) for rgb in full]
+    config = MobileSamConfig(points_per_side=points_per_side, threads=threads)
+    out, base = compare_variants(small, list(names), config, iou_bound, count_tolerance)
+    # ConSE on the baseline's masks at full resolution, as the mapper embeds them
+    full_masks = [upscale_masks(m, *f.shape[:2]) for m, f in zip(base, full, strict=True)]
+    out["conse"] = compare_conse(full, full_masks, threads)
+    out["frames"] = indices
+    out["max_side"] = max_side
+    out["iou_bound"] = iou_bound
+    out["count_tolerance"] = count_tolerance
+    return out
 
 
 def _masks_for_embedders(rgb: np.ndarray, mask_sets: dict, count: int):
