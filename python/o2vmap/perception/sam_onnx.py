@@ -88,7 +88,12 @@ class OnnxSharedDecoder:
         """Same contract as :func:`decode_shared` (``dense``: the ``(1, C, h, w)`` no-mask embedding)."""
         emb = as_numpy(image_embeddings)
         vh, vw = emb.shape[2:] if valid is None else valid
-        pe, prompts, no_mask, region = as_numpy(image_pe), as_numpy(sparse), as_numpy(dense[:1]), np.empty((vh, vw))
+        pe, prompts, no_mask, region = (
+            as_numpy(image_pe),
+            as_numpy(sparse),
+            as_numpy(dense[:1]),
+            np.empty((vh, vw), np.float32),
+        )
         parts = [  # a few prompts a run (see PROMPTS_PER_RUN)
             self.model(emb, pe, prompts[start : start + PROMPTS_PER_RUN], no_mask, region)
             for start in range(0, max(len(prompts), 1), PROMPTS_PER_RUN)
