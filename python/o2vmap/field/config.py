@@ -212,12 +212,13 @@ class OptimConfig(Checked):
     """Keyframes mixed into each batch: the newest plus random earlier ones (seeded)."""
     max_keyframes: PositiveInt = 200
     """Keyframes kept in memory (oldest dropped beyond this)."""
-    keyframe_pixels: PositiveInt | None = 32768
+    keyframe_pixels: PositiveInt | None = 16384
     """Pixels a keyframe keeps for the window's draws: a seeded uniform subset of its sampled pixels (None: all of
-    them). Stored compactly (9 bytes a pixel: uint16 u, v and depth, uint8 color), 32768 pixels are 0.3 MB a
-    keyframe, 59 MB for 200; a whole 640x480 frame would be 2.8 MB (24 bytes a pixel as floats: 7.4 MB). On
-    ``o2vmap bench field`` (seed 0, one thread) the subset measured 20.36 dB held-out PSNR and 6.36 cm depth L1,
-    all pixels 20.20 dB and 6.63 cm: no loss within the benchmark's seed-to-seed spread."""
+    them). Stored compactly (9 bytes a pixel: uint16 u, v and depth, uint8 color), 16384 pixels are 0.15 MB a
+    keyframe, 29.5 MB for 200 (in memory and in the run folder); a whole 640x480 frame would be 2.8 MB (7.4 MB as
+    the float arrays kept before). On ``o2vmap bench field`` (seed 0, one thread; 10 keyframes, each drawn about
+    12,000 times) held-out PSNR / depth L1 were 20.20 dB / 6.63 cm with all pixels, 20.36 dB / 6.36 cm with 32768
+    and 20.73 dB / 6.23 cm with 16384: no loss within the benchmark's seed-to-seed spread."""
     allocate_stride: PositiveInt = 4
     """Back-project every allocate_stride-th pixel (in u and v) of a frame's depth to allocate voxels."""
 
