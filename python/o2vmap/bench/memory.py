@@ -6,16 +6,15 @@
 - ``peak_rss_mb``: the child's peak resident memory (``ru_maxrss`` of ``wait4`` on that child: its own, not the
   benchmark's);
 - ``rss_timeline_mb``: its resident memory sampled once a second (``VmRSS``), as ``[seconds, MB]`` pairs, cut to
-  at most 60 points; with ``rss_after_models_mb`` (the first sample after the models were built: the run log's
-  ``start`` line) it says how much is the process and its models and how much grows with the frames;
+  at most 60 points (with ``baseline_mb`` it says how much is the process and its models and how much grows with
+  the frames);
 - ``baseline_mb``: in a second child, the resident memory after the imports (``imports_mb``) and after
   ``Mapper(config)`` built the models (``models_mb``), with no frame mapped;
 - ``run_folder_mb`` and ``files_mb`` (per file), and ``field_state_mb``: what the field file holds (``keyframes``,
   ``field`` tensors, ``optimizer`` states), from ``torch.load`` of it;
 - ``seconds`` and ``fps`` of the mapping child; ``targets``: peak RSS < 3 GB and run folder < 100 MB for 1000
-  frames of 640x480 (``met`` is only claimed for a run of at least 1000 frames; a shorter run reports
-  ``per_frame``
-  growth figures and says it is shorter).
+  frames of 640x480 (``met`` is only claimed for a run of at least 1000 frames; a shorter run says so and
+  reports ``per_frame`` growth figures: RSS above the models' and run-folder megabytes per frame).
 
 Prints one JSON object with ``--json``; timings depend on the machine's load, memory and sizes do not.
 """
