@@ -37,3 +37,7 @@ def test_the_paper_config_puts_every_model_on_the_device(device: str) -> None:
     with_sam, chosen_sam = paper_config(device, "/models/sam_vit_b.pth")
     assert with_sam.perception.segmenter == "sam" and with_sam.perception.segmenters.sam.device == device
     assert "sam_vit_b" in chosen_sam["segmenter"]
+    small, _ = paper_config(device, None, ["perception.segmenters.mobilesam.points_per_side=4"])
+    assert small.perception.segmenters.mobilesam.points_per_side == 4  # --set comes last
+    with pytest.raises(ValueError, match="nope"):
+        paper_config(device, None, ["field.nope=1"])

@@ -12,6 +12,8 @@ over the run (``field``, ``segment``, ``embed``, ``integrate``, ``wait``, ``tota
 ``gpu_memory_peak_mb`` (``torch.cuda.max_memory_allocated``) and ``gpu_memory_reserved_peak_mb``, the
 ``devices`` each part ran on, the models and weights, the frames' source and size.
 
+``--set KEY=VALUE`` changes a setting after all that (e.g. a smaller point grid for a quick run).
+
 Without CUDA it prints ``{"cuda": false, "reason": ...}`` and exits with 2: no number is made up. ``--device
 cpu`` runs the same path on the CPU as a plumbing check (``"cuda": false, "plumbing_only": true``; its timings are
 the CPU's, not a GPU's).
@@ -24,6 +26,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,38 +47,46 @@ def _frames(count: int) -> tuple[list[Any], str]:
         return list(sim.frames(count)), "sim tabletop (pybullet)"
 
 
-def paper_config(device: str, sam_checkpoint: str | None) -> tuple[Any, dict[str, str]]:
-    """The ``paper`` preset on ``device``, with the models this machine has; what was chosen."""
+def paper_config(device: str, sam_checkpoint: str | None, overrides: Sequence[str] = ()) -> tuple[Any, dict[str, str]]:
+    """The ``paper`` preset on ``device``, with the models this machine has, then ``overrides``; what was chosen.
+
+    Args:
+        device: Torch device of the field and every model.
+        sam_checkpoint: A SAM checkpoint (None: MobileSAM with the paper's 32 x 32 point grid).
+        overrides: ``--set`` strings applied last (dotted from the MapperConfig root).
+    """
     from o2vmap.config import MapperConfig
+    from o2vmap.io.config_file import build_config
     from o2vmap.perception.clip import find_local_clip_weights
 
-    config = MapperConfig.preset("paper")
-    config.field.device = device
-    pc = config.perception
+    preset = MapperConfig.preset("paper")
+    changes = [f"field.device={device}", "perception.embedder=clip", f"perception.embedders.clip.device={device}"]
     chosen: dict[str, str] = {}
     if sam_checkpoint:
-        pc.segmenter = "sam"
-        pc.segmenters.sam.checkpoint = sam_checkpoint
-        pc.segmenters.sam.device = device
-        chosen["segmenter"] = f"sam ({sam_checkpoint})"
+        changes += ["perception.segmenter=sam", f"perception.segmenters.sam.device={device}"]
+        changes.append(f"perception.segmenters.sam.checkpoint={sam_checkpoint}")
     else:
-        pc.segmenter = "mobilesam"
-        pc.segmenters.mobilesam.device = device
-        pc.segmenters.mobilesam.points_per_side = pc.segmenters.sam.points_per_side
-        chosen["segmenter"] = f"mobilesam (packaged weights, {pc.segmenters.mobilesam.points_per_side} points a side)"
-    clip = pc.embedders.clip
-    clip.device = device
-    found = find_local_clip_weights(clip)
+        grid = preset.perception.segmenters.sam.points_per_side
+        changes += ["perception.segmenter=mobilesam", f"perception.segmenters.mobilesam.device={device}"]
+        changes.append(f"perception.segmenters.mobilesam.points_per_side={grid}")
+    found = find_local_clip_weights(preset.perception.embedders.clip)
     if found is None:
-        clip.allow_random_weights = True
-        chosen["embedder"] = f"clip {clip.model_name} (RANDOM weights: timing only, features meaningless)"
+        changes.append("perception.embedders.clip.allow_random_weights=true")
+    config = build_config("paper", None, [*changes, *overrides])
+    pc = config.perception
+    if pc.segmenter == "sam":
+        chosen["segmenter"] = f"sam ({pc.segmenters.sam.checkpoint})"
     else:
-        chosen["embedder"] = f"clip {clip.model_name} ({found})"
-    pc.embedder = "clip"
-    return config.validate(), chosen
+        chosen["segmenter"] = f"{pc.segmenter} ({pc.segmenter_config().points_per_side} points a side)"
+    clip = pc.embedders.clip
+    weights = f"({found})" if found is not None else "(RANDOM weights: timing only, features meaningless)"
+    chosen["embedder"] = f"{pc.embedder} {clip.model_name} {weights}" if pc.embedder == "clip" else pc.embedder
+    return config, chosen
 
 
-def run_gpu_check(frames: int = 30, device: str = "cuda", sam_checkpoint: str | None = None) -> tuple[dict, int]:
+def run_gpu_check(
+    frames: int = 30, device: str = "cuda", sam_checkpoint: str | None = None, overrides: Sequence[str] = ()
+) -> tuple[dict, int]:
     """Map and measure; the JSON-able result and the exit status (see the module docstring)."""
     import torch
 
@@ -91,7 +102,7 @@ def run_gpu_check(frames: int = 30, device: str = "cuda", sam_checkpoint: str | 
         }, NO_CUDA_EXIT
     from o2vmap.mapper import Mapper
 
-    config, chosen = paper_config(device, sam_checkpoint)
+    config, chosen = paper_config(device, sam_checkpoint, overrides)
     sequence, source = _frames(frames)
     if on_cuda:
         torch.cuda.reset_peak_memory_stats()
@@ -144,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=30, help="frames to map (default 30)")
     parser.add_argument("--device", default="cuda", help="torch device (default cuda; cpu: a plumbing run)")
     parser.add_argument("--sam-checkpoint", default=None, help="a SAM ViT checkpoint (default: MobileSAM)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="a setting")
     args = parser.parse_args(argv)
     try:
-        result, status = run_gpu_check(args.frames, args.device, args.sam_checkpoint)
+        result, status = run_gpu_check(args.frames, args.device, args.sam_checkpoint, args.overrides)
     except Exception as exc:  # one JSON line whatever happens, naming the failure
         print(json.dumps({"cuda": None, "error": f"{type(exc).__name__}: {exc}"}))
         return 1
