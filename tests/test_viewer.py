@@ -242,7 +242,11 @@ def test_a_failed_browser_start_leaves_nothing_behind(tmp_path: Path, monkeypatc
         with browser:
             pass
     started = [int(p) for p in pids.read_text().split()]
-    assert len(started) == 2 and not any(_alive(pid) for pid in started)  # the browser and its child
+    assert len(started) == 2  # the browser and its child
+    deadline = time.monotonic() + 5.0  # killed at once; an orphaned child is reaped by init soon after
+    while any(_alive(pid) for pid in started) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(pid) for pid in started)
     assert not profile.exists()
 
 
