@@ -67,11 +67,13 @@ def test_pixel_rays_and_depth_are_exact() -> None:
         rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
         pose[:3, :3] = pose[:3, :3] @ rz
         frame = sim.render(pose)
+        floor_ids = [o.instance_id for o in sim.room if o.cls == "floor"]
+    assert len(floor_ids) == 1, "the room's floor is labelled"
     k = frame.intrinsics
     v, u = np.mgrid[0 : k.height, 0 : k.width]
     rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones(u.shape)], axis=-1) @ pose[:3, :3].T
     analytic = -pose[2, 3] / rays[..., 2]  # depth where the ray meets z = 0 (the ray has unit camera z)
-    floor = (frame.instances == 0) & (analytic > 0) & (rays[..., 2] < 0)
+    floor = (frame.instances == floor_ids[0]) & (analytic > 0) & (rays[..., 2] < 0)
     # keep floor pixels away from walls: where the analytic floor point lies inside the room
     hit = pose[:3, 3] + rays * analytic[..., None]
     sx, sy = (s / 2 - 0.05 for s in sim.spec.room[:2])
@@ -142,7 +144,9 @@ def test_reprojection_check_catches_half_a_pixel(tmp_path: Path, monkeypatch: py
 def test_gt_instances_lie_inside_pybullet_aabbs(tabletop: Path) -> None:
     ds = load(tabletop)
     worst = aabb_excess(ds)
-    assert set(worst) == set(ds.ground_truth.objects), "every object is seen at least once"
+    objects = {i for i, o in ds.ground_truth.objects.items() if o["asset"] != "room"}
+    assert objects <= set(worst), "every object is seen at least once"
+    assert {ds.ground_truth.class_of(i) for i in set(worst) - objects} >= {"floor", "wall"}, "the room is labelled"
     for instance_id, excess in worst.items():
         assert excess < 0.01, f"{ds.ground_truth.class_of(instance_id)}: {excess:.4f} m outside its AABB"
 
@@ -152,13 +156,19 @@ def test_every_scene_builds_with_gt(name: str, tmp_path: Path) -> None:
     root = make_scene(tmp_path / name, name, frames=8, seed=1, width=96, height=72)
     ds = load(root)
     assert ds.format == "o2v" and len(ds) == 8
-    objects = json.loads((root / "gt" / "objects.json").read_text())
+    labelled = json.loads((root / "gt" / "objects.json").read_text())
     queries = json.loads((root / "gt" / "queries.json").read_text())
     assert len(queries) >= 3
+    objects = {i: o for i, o in labelled.items() if o["asset"] != "room"}
+    room = sorted(o["class"] for o in labelled.values() if o["asset"] == "room")
+    assert room == ["ceiling", "floor", "wall", "wall", "wall", "wall"]  # the room's surfaces, after the objects
+    assert sorted(int(i) for i in labelled) == list(range(1, len(labelled) + 1))
+    assert max(int(i) for i in objects) == len(objects)
     classes = {o["class"] for o in objects.values()}
-    assert all(set(q["classes"]) <= classes and q["classes"] for q in queries)
+    assert all(set(q["classes"]) <= classes and q["classes"] for q in queries)  # the queries name objects only
     visible = set().union(*(np.unique(f.instances).tolist() for f in ds)) - {0}
-    assert len(visible) >= len(objects) - 1  # at 8 frames one small object may hide
+    assert len(visible & {int(i) for i in objects}) >= len(objects) - 1  # at 8 frames one small object may hide
+    assert (np.concatenate([f.instances.reshape(-1) for f in ds]) == 0).mean() < 0.01  # nearly every pixel labelled
     for frame in ds:
         assert frame.depth.dtype == np.float32 and (frame.depth > 0).mean() > 0.99  # a closed room
     assert max(reprojection_medians(ds)) < 0.002

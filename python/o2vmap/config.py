@@ -144,7 +144,7 @@ class PerceptionConfig(Checked):
     nearest neighbour); 0: segment at full resolution."""
     min_mask_area: Annotated[float, Range(ge=0, lt=1)] = 0.001
     """Masks covering less than this share of the image (in [0, 1)) are dropped before label maps and
-    instances."""
+    instances (segmenter fragments; the ``gt`` segmenter's masks are all kept)."""
     instance_point_stride: PositiveInt = 2
     """Every ``stride``-th pixel (in u and v) of a mask back-projects to the instance candidate's 3D points."""
     background: bool = False

@@ -1,6 +1,8 @@
 """``o2vmap eval SCENE_DIR``: the arguments of :func:`o2vmap.eval.runner.run_eval`.
 
-``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``.
+``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``;
+``--label-noise P --feature-noise S`` give the oracle per-frame mistakes; ``--config FILE`` and ``--set KEY=VALUE``
+(dotted from the MapperConfig root, as for ``o2vmap map``) set everything else.
 """
 
 from __future__ import annotations
@@ -8,7 +10,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from o2vmap.eval.baseline2d import DEFAULT_THRESHOLD, RULES
+from pathlib import Path
+
+from o2vmap.commands.arguments import add_set_option
+from o2vmap.eval.baseline2d import DEFAULT_RULE, DEFAULT_THRESHOLD, RULES
 from o2vmap.eval.runner import METHODS
 
 
@@ -50,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=_frames, default=slice(None), help="frames to map, A:B:S (default all)")
     parser.add_argument("--eval-every", type=int, default=1, help="evaluate every n-th mapped frame (default 1)")
     parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
+    parser.add_argument("--config", type=Path, default=None, help="partial config file (.json, .toml, .yaml)")
+    add_set_option(parser, "applied to the 3D methods' maps and to the chosen perception backends")
+    add_noise_options(parser)
     parser.add_argument(
         "--semantic-every",
         type=int,
@@ -60,15 +68,54 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--field", action="store_true", help="train the neural field too (slower)")
     parser.add_argument(
         "--rule",
-        default="argmax",
+        default=DEFAULT_RULE,
         choices=(*RULES, "segment"),
-        help="pixel decision rule for every method (default argmax over the scene's queries); segment: the "
-        "mapper's own Mapper.segment for the 3D methods and threshold for 2d",
+        help="pixel decision rule for every method (default classes: argmax over the queries and the scene's other "
+        "ground-truth classes, none where another class wins or nothing beats the canonical negatives; argmax: over "
+        "the queries alone); segment: the mapper's own Mapper.segment for the 3D methods and threshold for 2d",
     )
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help="relevance threshold (0.5)")
     parser.add_argument("--no-3d", action="store_true", help="skip the voxel metrics")
     parser.add_argument("--points-per-side", type=int, default=None, help="MobileSAM point grid side")
     parser.add_argument("--out", default=None, help="write the JSON report here")
+
+
+def add_noise_options(parser: argparse.ArgumentParser) -> None:
+    """Add ``--label-noise P`` and ``--feature-noise S`` (the oracle embedder's per-frame mistakes).
+
+    Args:
+        parser: The subcommand's parser.
+    """
+    parser.add_argument(
+        "--label-noise",
+        type=float,
+        default=None,
+        metavar="P",
+        help="oracle embedder: each mask of each frame gets another class's feature with probability P in [0, 1] "
+        "(default 0; = --set perception.embedders.oracle.label_noise=P)",
+    )
+    parser.add_argument(
+        "--feature-noise",
+        type=float,
+        default=None,
+        metavar="S",
+        help="oracle embedder: Gaussian noise of std S >= 0 added to each unit feature (default 0; = --set "
+        "perception.embedders.oracle.feature_noise=S)",
+    )
+
+
+def check_noise_options(args: argparse.Namespace, embedder: str | None) -> None:
+    """Refuse noise options out of range or for an embedder other than the oracle (ValueError naming the option)."""
+    for option, value, ok, expected in (
+        ("--label-noise", args.label_noise, lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]"),
+        ("--feature-noise", args.feature_noise, lambda v: v >= 0.0, "a standard deviation >= 0"),
+    ):
+        if value is None:
+            continue
+        if not ok(value):
+            raise ValueError(f"{option}: expected {expected}, got {value}")
+        if embedder != "oracle":
+            raise ValueError(f"{option}: applies to the oracle embedder (--embedder oracle), not {embedder!r}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     from o2vmap.eval.report import format_table, write_report
     from o2vmap.eval.runner import EvalConfig, run_eval
 
+    check_noise_options(args, args.embedder)
     segmenter_config = {}
     if args.points_per_side is not None:
         if args.segmenter not in ("mobilesam", "sam"):
@@ -101,6 +149,10 @@ def run(args: argparse.Namespace) -> int:
         threshold=args.threshold,
         with_3d=not args.no_3d,
         segmenter_config=segmenter_config,
+        config_file=None if args.config is None else str(args.config),
+        overrides=tuple(args.overrides),
+        label_noise=args.label_noise,
+        feature_noise=args.feature_noise,
     )
     report = run_eval(args.scene_dir, config, progress=lambda line: print(line, file=sys.stderr))
     print(format_table(report))

@@ -183,7 +183,13 @@ class SimObject:
 
 
 class Simulator:
-    """A built scene that renders frames; use as a context manager (or call :meth:`close`)."""
+    """A built scene that renders frames; use as a context manager (or call :meth:`close`).
+
+    Attributes:
+        objects: The placed objects (instances ``1..N``, in the scene's order).
+        room: The room's surfaces as instances ``N+1..`` (floor, walls, ceiling), empty when the scene leaves them
+            unlabelled (:attr:`~o2vmap.datasets.sim_scenes.SceneSpec.room_classes` None).
+    """
 
     def __init__(self, scene: str | SceneSpec, seed: int = 0, width: int = 160, height: int = 120) -> None:
         """Build the scene.
@@ -215,12 +221,14 @@ class Simulator:
         try:
             self._p.setAdditionalSearchPath(self._data, physicsClientId=self._client)
             self._textures: dict[str, int] = {}
-            self._build_room()
+            room_bodies = self._build_room()
             self.objects: list[SimObject] = []
             for spec in scene.objects:
                 self._place(spec)
-            lut = np.zeros(max(b for o in self.objects for b in o.bodies) + 2, dtype=np.int32)
-            for o in self.objects:
+            self.room = self._room_instances(room_bodies)
+            labelled = self.objects + self.room
+            lut = np.zeros(max(b for o in labelled for b in o.bodies) + 2, dtype=np.int32)
+            for o in labelled:
                 lut[np.asarray(o.bodies) + 1] = o.instance_id
             self._instance_lut = lut
             self.phase = float(self._rng.uniform(0.0, 2.0 * math.pi))
@@ -247,17 +255,38 @@ class Simulator:
         p.changeVisualShape(body, -1, textureUniqueId=self._texture(texture), physicsClientId=c)
         return body
 
-    def _build_room(self) -> None:
+    def _build_room(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        """Floor, ceiling and four walls: ``(body, part, lo, hi)`` each, part 0 = floor, 1 = wall, 2 = ceiling, and
+        the box's world AABB (the boxes are visual shapes only, so pybullet gives them none)."""
         sx, sy, sz = (v / 2.0 for v in self.spec.room)
         t = 0.05
         white = [1.0, 1.0, 1.0, 1.0]
         wall = list(self.spec.wall_color)
-        self._box((0.0, 0.0, -t), (sx, sy, t), self.spec.floor_texture, white)
-        self._box((0.0, 0.0, 2 * sz + t), (sx, sy, t), self.spec.wall_texture, wall)
-        self._box((sx + t, 0.0, sz), (t, sy, sz), self.spec.wall_texture, wall)
-        self._box((-sx - t, 0.0, sz), (t, sy, sz), self.spec.wall_texture, wall)
-        self._box((0.0, sy + t, sz), (sx, t, sz), self.spec.wall_texture, wall)
-        self._box((0.0, -sy - t, sz), (sx, t, sz), self.spec.wall_texture, wall)
+        boxes = [
+            ((0.0, 0.0, -t), (sx, sy, t), self.spec.floor_texture, white, 0),
+            ((0.0, 0.0, 2 * sz + t), (sx, sy, t), self.spec.wall_texture, wall, 2),
+            ((sx + t, 0.0, sz), (t, sy, sz), self.spec.wall_texture, wall, 1),
+            ((-sx - t, 0.0, sz), (t, sy, sz), self.spec.wall_texture, wall, 1),
+            ((0.0, sy + t, sz), (sx, t, sz), self.spec.wall_texture, wall, 1),
+            ((0.0, -sy - t, sz), (sx, t, sz), self.spec.wall_texture, wall, 1),
+        ]
+        out = []
+        for center, half, texture, rgba, part in boxes:
+            body = self._box(center, half, texture, rgba)
+            out.append((body, part, np.subtract(center, half), np.add(center, half)))
+        return out
+
+    def _room_instances(self, boxes: list[tuple[int, int, np.ndarray, np.ndarray]]) -> list[SimObject]:
+        """The room's surfaces as instances numbered after the objects (none when the scene leaves them unlabelled):
+        the floor, then the walls, then the ceiling."""
+        names = self.spec.room_classes
+        if names is None:
+            return []
+        out: list[SimObject] = []
+        for body, part, lo, hi in sorted(boxes, key=lambda box: (box[1], box[0])):
+            instance_id = len(self.objects) + len(out) + 1
+            out.append(SimObject(instance_id, names[part], "room", (body,), tuple(lo.tolist()), tuple(hi.tolist())))
+        return out
 
     def _load(self, spec: ObjectSpec, orientation: list[float]) -> tuple[int, ...]:
         p, c = self._p, self._client
@@ -394,7 +423,8 @@ class Simulator:
             timestamp: Time to store, seconds.
 
         Returns:
-            The frame, with ``instances`` (0 = walls, floor, ceiling).
+            The frame, with ``instances`` (the room's surfaces numbered after the objects, or 0 when the scene
+            leaves them unlabelled).
         """
         p, k = self._p, self.intrinsics
         pose = np.asarray(pose, dtype=np.float64)
@@ -429,8 +459,8 @@ class Simulator:
             yield self.render(pose, i, i / fps)
 
     def objects_json(self) -> dict[int, dict[str, object]]:
-        """gt/objects.json content: instance id -> class, asset and pybullet AABB."""
-        return {o.instance_id: o.to_json() for o in self.objects}
+        """gt/objects.json content: instance id -> class, asset (``"room"`` for its surfaces) and pybullet AABB."""
+        return {o.instance_id: o.to_json() for o in self.objects + self.room}
 
     def queries_json(self) -> list[dict[str, object]]:
         """gt/queries.json content: the scene's queries whose classes are present."""

@@ -9,8 +9,8 @@ result covers every part of the object's outer surface that some direction sees,
 camera path does, in the scene's world frame.
 
 :func:`write_sim_gt3d` stores it in the plain custom form (:mod:`o2vmap.datasets.gt3d_form`): class ``i`` is the
-``i``-th of the scene's sorted class names (the order ``o2vmap eval`` uses), walls, floor and ceiling (instance 0)
-carry no class and are not sampled. Same scene and seed give the same points.
+``i``-th of the sorted class names of the scene's objects; walls, floor and ceiling (labelled in the frames when
+the scene labels its room, see :attr:`~o2vmap.datasets.sim_scenes.SceneSpec.room_classes`) are not sampled. Same scene and seed give the same points.
 """
 
 from __future__ import annotations

@@ -100,6 +100,10 @@ class SceneSpec:
     """pybullet_data image for the walls and ceiling."""
     wall_color: RGBA = (0.85, 0.82, 0.75, 1.0)
     """Tint of the wall texture."""
+    room_classes: tuple[str, str, str] | None = ("floor", "wall", "ceiling")
+    """Classes of the room's ``(floor, walls, ceiling)`` in the ground truth: each surface (the floor, each of the
+    four walls, the ceiling) is an instance of its class, numbered after the objects, as every real room's ground
+    truth labels them; the queries need not name them. None: the room is unlabelled (instance 0)."""
     extra: dict[str, str] = field(default_factory=dict)
     """Free-form notes."""
 

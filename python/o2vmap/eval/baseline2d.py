@@ -6,12 +6,18 @@ top-3 masks per pixel by score, the O2V scales) pick, per pixel and scale, one m
 query is the maximum over scales of that mask's LERF relevancy (pixels no mask covers get 0). So the 2D and 3D
 methods differ only in where the per-pixel relevance comes from (this frame's masks vs. the fused map).
 
-Decision rule (:func:`decide`), applied to the relevance images of every method alike:
+Decision rule (:func:`decide`), applied to the relevance images of every method alike. The images come in one
+stack: the ``Q`` queries first, then the scene's other classes (:func:`other_classes`: the ground-truth classes
+that no query names, e.g. floor, wall, shelf), which compete for pixels but are never scored:
 
-- ``argmax`` (default, closed set of the scene's queries): a pixel belongs to the query with the highest
-  relevance when that relevance is above ``threshold`` (0.5 = no better than the closest canonical negative);
-  otherwise to none. Each pixel goes to at most one query, so a predicted mask is the union of the pixels (for
-  the 2D baseline: of the masks' pixels) whose best query it is.
+- ``classes`` (default): a pixel goes to the query with the highest relevance among the queries **and** the
+  scene's other classes, when that relevance is above ``threshold`` (the paper's relevancy against the canonical
+  negatives: 0.5 = no better than the closest of "object", "things", "stuff", "texture"); it is none of the
+  queries when another class wins or when nothing beats the negatives (where the scene's classes are not known,
+  that threshold alone says "none"). Each pixel goes to at most one query.
+- ``argmax``: the same over the queries alone (the closed set of the scene's queries; the other classes'
+  images are ignored), so a floor pixel goes to whichever query it resembles most once that beats the
+  negatives.
 - ``threshold``: each query on its own, pixels with relevance above ``threshold``.
 """
 
@@ -24,8 +30,20 @@ import numpy as np
 from o2vmap.perception import DEFAULT_NEGATIVES, MaskSet, to_label_maps
 from o2vmap.perception.embedder import Embedder
 
-RULES: tuple[str, ...] = ("argmax", "threshold")
+RULES: tuple[str, ...] = ("classes", "argmax", "threshold")
 """Names of the decision rules of :func:`decide`."""
+
+DEFAULT_RULE = "classes"
+"""The default decision rule: argmax over the queries and the scene's other classes, thresholded."""
+
+RULE_TEXT: dict[str, str] = {
+    "classes": "argmax of relevance over the queries and the scene's other ground-truth classes; a pixel is none of "
+    "the queries when another class wins or the best relevancy (against the canonical negatives) is <= threshold",
+    "argmax": "argmax of relevance over the queries alone; none where the best relevancy (against the canonical "
+    "negatives) is <= threshold",
+    "threshold": "each query on its own: pixels whose relevancy (against the canonical negatives) is > threshold",
+}
+"""One line per rule, as reports record it."""
 
 DEFAULT_THRESHOLD = 0.5
 """Relevance a pixel must exceed to be predicted (LERF relevancy: 0.5 = tie with the closest negative)."""
@@ -57,32 +75,56 @@ def pixel_relevance(label_maps: np.ndarray, mask_relevancy: np.ndarray) -> np.nd
     return np.ascontiguousarray(per_scale.max(axis=0).transpose(2, 0, 1))
 
 
-def decide(relevance: np.ndarray, rule: str = "argmax", threshold: float = DEFAULT_THRESHOLD) -> np.ndarray:
+def other_classes(queries: Sequence[tuple[str, Sequence[str]]], class_names: Sequence[str]) -> list[str]:
+    """The scene's classes that no query names: the extra candidates of the ``classes`` rule.
+
+    Args:
+        queries: ``(text, classes)`` of each query.
+        class_names: Every ground-truth class of the scene.
+
+    Returns:
+        The classes in no query's ``classes`` and equal to no query's text, in the given order, without repeats.
+    """
+    named = {c for _, classes in queries for c in classes} | {text for text, _ in queries}
+    return [c for c in dict.fromkeys(class_names) if c not in named]
+
+
+def decide(
+    relevance: np.ndarray,
+    rule: str = DEFAULT_RULE,
+    threshold: float = DEFAULT_THRESHOLD,
+    num_queries: int | None = None,
+) -> np.ndarray:
     """Predicted masks of every query from relevance images (see the module docstring).
 
     Args:
-        relevance: float ``(Q, H, W)``.
-        rule: ``"argmax"`` or ``"threshold"``.
+        relevance: float ``(Q + E, H, W)``: the ``Q`` queries, then ``E`` other classes.
+        rule: One of :data:`RULES`.
         threshold: Relevance a pixel must exceed.
+        num_queries: ``Q``; None: every row is a query (``E = 0``).
 
     Returns:
         bool ``(Q, H, W)``.
 
     Raises:
-        ValueError: On an unknown rule or a relevance that is not 3-D.
+        ValueError: On an unknown rule, a relevance that is not 3-D or a ``num_queries`` out of range.
     """
     rel = np.asarray(relevance)
     if rel.ndim != 3:
         raise ValueError(f"relevance must be (Q, H, W), got {rel.shape}")
-    if rule == "threshold":
-        return rel > threshold
-    if rule != "argmax":
+    if rule not in RULES:
         raise ValueError(f"rule must be one of {', '.join(RULES)}, got {rule!r}")
-    if rel.shape[0] == 0:
-        return np.zeros(rel.shape, dtype=bool)
-    best = np.argmax(rel, axis=0)
-    top = np.take_along_axis(rel, best[None], axis=0)[0]
-    return (np.arange(rel.shape[0])[:, None, None] == best[None]) & (top > threshold)[None]
+    queries = rel.shape[0] if num_queries is None else int(num_queries)
+    if not 0 <= queries <= rel.shape[0]:
+        raise ValueError(f"num_queries must be in 0..{rel.shape[0]} (rows of relevance), got {num_queries}")
+    if rule == "threshold":
+        return rel[:queries] > threshold
+    candidates = rel if rule == "classes" else rel[:queries]
+    if queries == 0:
+        return np.zeros((0, *rel.shape[1:]), dtype=bool)
+    best = np.argmax(candidates, axis=0)
+    top = np.take_along_axis(candidates, best[None], axis=0)[0]
+    return (np.arange(queries)[:, None, None] == best[None]) & (top > threshold)[None]
 
 
 class Baseline2D:
@@ -135,7 +177,13 @@ class Baseline2D:
         return pixel_relevance(labels, rel)
 
     def predict(
-        self, mask_set: MaskSet, features: np.ndarray, rule: str = "argmax", threshold: float = DEFAULT_THRESHOLD
+        self,
+        mask_set: MaskSet,
+        features: np.ndarray,
+        rule: str = DEFAULT_RULE,
+        threshold: float = DEFAULT_THRESHOLD,
+        num_queries: int | None = None,
     ) -> np.ndarray:
-        """Predicted masks of the queries for one frame: :func:`decide` on :meth:`relevance`."""
-        return decide(self.relevance(mask_set, features), rule, threshold)
+        """Predicted masks for one frame: :func:`decide` on :meth:`relevance` (the first ``num_queries`` texts are
+        the queries, the rest the other classes; None: all are queries)."""
+        return decide(self.relevance(mask_set, features), rule, threshold, num_queries)

@@ -5,12 +5,19 @@ Methods: ``full`` (the O2V mapper), ``no-voting`` (last observation wins), ``no-
 per frame, no map). One :class:`~o2vmap.eval.cache.PerceptionCache` segments and encodes each frame once; every
 method sees identical masks and features.
 
+Settings: the 3D methods' :class:`~o2vmap.config.MapperConfig` is built like ``o2vmap map``'s (a preset, then a
+config file, then ``--set`` overrides, :func:`o2vmap.io.config_file.build_config`); the perception backends are
+chosen by name (:attr:`EvalConfig.segmenter`, :attr:`EvalConfig.embedder`) and take their settings from that
+config (``perception.segmenters.<name>``, ``perception.embedders.<name>``); ``label_noise`` / ``feature_noise``
+set the ``oracle`` embedder's per-frame mistakes (:mod:`o2vmap.perception.oracle`).
+
 Protocol: every frame of the selected range is mapped (the mapper runs perception on its own schedule,
 ``semantic_every``); after the last frame, each method's relevance image of every query is rendered at every
 ``eval_every``-th frame of the range (the map is evaluated when complete; the 3D methods render with the frame's
 measured depth), the 2D baseline segments and encodes those frames itself, the same decision rule
-(:func:`~o2vmap.eval.baseline2d.decide`) turns relevance into masks, and :class:`~o2vmap.eval.metrics2d.QueryIoU`
-scores them. The 3D scores (:mod:`o2vmap.eval.metrics3d`) use each map's own leaves, with ground-truth votes from
+(:func:`~o2vmap.eval.baseline2d.decide`; by default ``classes``: argmax over the queries and the scene's other
+ground-truth classes, thresholded against the canonical negatives) turns relevance into masks, and
+:class:`~o2vmap.eval.metrics2d.QueryIoU` scores them. The 3D scores (:mod:`o2vmap.eval.metrics3d`) use each map's own leaves, with ground-truth votes from
 every mapped frame.
 """
 
@@ -26,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from o2vmap.datasets import Frame, load
-from o2vmap.eval.baseline2d import DEFAULT_THRESHOLD, RULES, Baseline2D, decide
+from o2vmap.eval.baseline2d import DEFAULT_RULE, DEFAULT_THRESHOLD, RULE_TEXT, RULES, Baseline2D, decide, other_classes
 from o2vmap.eval.cache import CachedEmbedder, CachedSegmenter, PerceptionCache
 from o2vmap.eval.metrics2d import Query, QueryIoU, query_targets, scene_queries
 from o2vmap.eval.metrics3d import PROMPT_TEMPLATE, VoxelVotes, evaluate_voxels
@@ -58,10 +65,10 @@ class EvalConfig:
     """Run perception in the mapper every n-th frame; the preset's value when None."""
     field_enabled: bool = False
     """Train the neural field while mapping (off: relevance is rendered with the measured depth, much faster)."""
-    rule: str = "argmax"
-    """Pixel decision rule: :data:`o2vmap.eval.baseline2d.RULES` applied to every method's relevance images, or
-    ``segment``: the 3D methods answer with ``Mapper.segment`` (the mapper's own rule) and ``2d`` with
-    ``threshold``."""
+    rule: str = DEFAULT_RULE
+    """Pixel decision rule: :data:`o2vmap.eval.baseline2d.RULES` applied to every method's relevance images
+    (default ``classes``: argmax over the queries and the scene's other classes, thresholded), or ``segment``: the
+    3D methods answer with ``Mapper.segment`` (the mapper's own rule) and ``2d`` with ``threshold``."""
     threshold: float = DEFAULT_THRESHOLD
     """Relevance threshold of the decision rule."""
     with_3d: bool = True
@@ -69,12 +76,28 @@ class EvalConfig:
     stride_3d: int = 2
     """Pixel stride of the ground-truth voxel votes."""
     segmenter_config: dict[str, Any] = field(default_factory=dict)
-    """Config of the segmenter backend; empty: the preset's options when the preset uses the same backend."""
+    """Settings of the segmenter backend replacing those of the mapper config (``perception.segmenters.<name>``)."""
     embedder_config: dict[str, Any] = field(default_factory=dict)
-    """Config of the embedder backend; empty: the preset's options when the preset uses the same backend."""
+    """Settings of the embedder backend replacing those of the mapper config (``perception.embedders.<name>``)."""
+    config_file: str | None = None
+    """A (partial) MapperConfig file (.json, .toml, .yaml) applied over the preset, as ``o2vmap map --config``."""
+    overrides: tuple[str, ...] = ()
+    """``KEY=VALUE`` settings dotted from the MapperConfig root, applied last, as ``o2vmap map --set``."""
+    label_noise: float | None = None
+    """``oracle`` embedder: probability of a per-frame wrong-class feature per mask; None: as the config says."""
+    feature_noise: float | None = None
+    """``oracle`` embedder: std of the Gaussian noise on each unit feature; None: as the config says."""
 
     def __post_init__(self) -> None:
         """Check the settings (ValueError naming the field)."""
+        if self.label_noise is not None and not 0.0 <= float(self.label_noise) <= 1.0:
+            raise ValueError(f"label_noise must be in [0, 1], got {self.label_noise}")
+        if self.feature_noise is not None and not float(self.feature_noise) >= 0.0:
+            raise ValueError(f"feature_noise must be >= 0, got {self.feature_noise}")
+        noisy = self.label_noise is not None or self.feature_noise is not None
+        if noisy and self.embedder != "oracle":
+            raise ValueError(f"label_noise / feature_noise apply to the oracle embedder only, not {self.embedder!r}")
+        self.overrides = tuple(self.overrides)
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise ValueError(f"methods must be a non-empty subset of {', '.join(METHODS)}, got {list(self.methods)}")
@@ -134,6 +157,12 @@ class _Scene:
         self.queries: list[Query] = scene_queries(gt.queries, self.objects)
         self.class_names = sorted(set(self.classes.values()))
         self.texts = [q.text for q in self.queries]
+        self.other_classes = other_classes([(q.text, q.classes) for q in self.queries], self.class_names)
+        """The scene's classes no query names (competitors of the ``classes`` rule)."""
+
+    def candidates(self, rule: str) -> list[str]:
+        """The texts whose relevance the rule compares: the queries, then (``classes`` rule) the other classes."""
+        return self.texts + (self.other_classes if rule == "classes" else [])
 
 
 def run_eval(
@@ -166,12 +195,8 @@ def run_eval(
     scene = _Scene(scene_dir, config.frames)
     base_config = mapper_config(config)
     perception = base_config.perception
-    seg_options = backend_options(
-        config.segmenter, config.segmenter_config, perception.segmenter, perception.segmenter_kwargs()
-    )
-    emb_options = backend_options(
-        config.embedder, config.embedder_config, perception.embedder, perception.embedder_kwargs()
-    )
+    seg_options = backend_options(perception, "segmenter", config.segmenter)
+    emb_options = backend_options(perception, "embedder", config.embedder)
     segmenter = segmenter or make_segmenter(config.segmenter, **seg_options)
     embedder = embedder or make_embedder(config.embedder, **emb_options)
     cache = PerceptionCache(
@@ -184,6 +209,9 @@ def run_eval(
     cache.register(scene.frames)
     eval_frames = scene.frames[:: config.eval_every]
     targets = [query_targets(f.instances, scene.objects, scene.queries) for f in eval_frames]
+    rule = "threshold" if config.rule == "segment" else config.rule  # the 2d baseline's under ``segment``
+    candidates = scene.candidates(rule)
+    count = len(scene.texts)
     factory = mapper_factory or (lambda method, seg, emb: make_mapper(method, config, seg, emb, scene.classes))
     results: dict[str, Any] = {}
     for method in config.methods:
@@ -191,12 +219,11 @@ def run_eval(
         score = QueryIoU(scene.texts)
         if method == "2d":
             say(f"{method}: segmenting {len(eval_frames)} frames")
-            baseline = Baseline2D(CachedEmbedder(cache), scene.texts)
+            baseline = Baseline2D(CachedEmbedder(cache), candidates)
             for frame, target in zip(eval_frames, targets, strict=True):
                 masks = cache.masks(frame)
                 features, _ = cache.features(frame)
-                rule = "threshold" if config.rule == "segment" else config.rule
-                score.add(baseline.predict(masks, features, rule, config.threshold), target)
+                score.add(baseline.predict(masks, features, rule, config.threshold, count), target)
             entry: dict[str, Any] = score.summary()
             entry["miou3d"] = None
         else:
@@ -212,8 +239,8 @@ def run_eval(
                 if config.rule == "segment":
                     score.add(segment_queries(mapper, scene.texts, frame), target)
                 else:
-                    relevance = render_queries(mapper, scene.texts, frame)
-                    score.add(decide(relevance, config.rule, config.threshold), target)
+                    relevance = render_queries(mapper, candidates, frame)
+                    score.add(decide(relevance, config.rule, config.threshold, count), target)
             entry = score.summary()
             entry["map_seconds"] = map_seconds
             entry["miou3d"] = None
@@ -238,12 +265,17 @@ def run_eval(
         "size": [scene.frames[0].width, scene.frames[0].height],
         "queries": [{"text": q.text, "classes": list(q.classes)} for q in scene.queries],
         "class_names": scene.class_names,
+        "perception_noise": _noise_record(embedder),
         "protocol": {
             "iou": "pooled over evaluated frames: sum intersections / sum unions per query (o2vmap.eval.metrics2d)",
             "rule": config.rule,
+            "rule_text": RULE_TEXT.get(config.rule, "the mapper's own Mapper.segment (3D methods); threshold (2d)"),
+            "other_classes": scene.other_classes if rule == "classes" else [],
             "threshold": config.threshold,
             "eval_every": config.eval_every,
             "preset": config.preset,
+            "config_file": config.config_file,
+            "overrides": list(config.overrides),
             "semantic_every": base_config.semantic_every,
             "field_enabled": config.field_enabled,
             "prompt_template_3d": PROMPT_TEMPLATE,
@@ -259,20 +291,41 @@ def run_eval(
     }
 
 
-def backend_options(
-    name: str, given: dict[str, Any], preset_name: str, preset_options: dict[str, Any]
-) -> dict[str, Any]:
-    """Config of a perception backend: the given options, else the preset's when it names the same backend.
+def backend_options(perception: Any, kind: str, name: str, given: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Settings of a perception backend by name, from the mapper config, with ``given`` values replacing them.
 
-    So ``--segmenter mobilesam`` with the ``cpu`` preset uses the preset's 8x8 point grid.
+    So ``--segmenter mobilesam`` with the ``cpu`` preset uses the preset's 8x8 point grid
+    (``perception.segmenters.mobilesam``), and ``--set perception.embedders.oracle.label_noise=0.4`` reaches the
+    oracle.
+
+    Args:
+        perception: The mapper config's :class:`~o2vmap.config.PerceptionConfig`.
+        kind: ``"segmenter"`` or ``"embedder"``.
+        name: The backend's name.
+        given: Values replacing the config's (keyword arguments of ``make_segmenter`` / ``make_embedder``).
+
+    Returns:
+        Keyword arguments of ``make_segmenter(name, ...)`` / ``make_embedder(name, ...)``.
+
+    Raises:
+        ValueError: ``kind`` or ``name`` is unknown.
     """
-    if given:
-        return dict(given)
-    return dict(preset_options) if name == preset_name else {}
+    from dataclasses import asdict
+
+    if kind == "segmenter":
+        settings = perception.segmenters.of(name)
+        out = {} if settings is None else asdict(settings)
+    elif kind == "embedder":
+        settings = perception.embedders.of(name)
+        out = asdict(settings["conse"]) | asdict(settings["clip"]) if name == "auto" else asdict(settings)
+    else:
+        raise ValueError(f"kind: expected 'segmenter' or 'embedder', got {kind!r}")
+    return out | dict(given or {})
 
 
 def mapper_config(config: EvalConfig, method: str = "full") -> Any:
-    """The ``MapperConfig`` of a 3D method: the preset with the run's ``semantic_every`` and field setting.
+    """The ``MapperConfig`` of a 3D method: preset, config file and ``--set`` overrides (as ``o2vmap map`` builds
+    it), then the run's backends, segmenter / embedder settings, noise, ``semantic_every`` and field setting.
 
     Args:
         config: The run's settings.
@@ -280,15 +333,51 @@ def mapper_config(config: EvalConfig, method: str = "full") -> Any:
 
     Returns:
         The mapper config.
-    """
-    from o2vmap.config import MapperConfig
 
-    changes: dict[str, Any] = {"ablation": method}
+    Raises:
+        ValueError: A bad preset, file, key or value (naming where it came from).
+    """
+    from o2vmap.config_schema import build
+    from o2vmap.io.config_file import build_config
+
+    base = build_config(config.preset, config.config_file, list(config.overrides))
+    tree = base.to_dict()
+    perception = tree["perception"]
+    perception["segmenter"], perception["embedder"] = config.segmenter, config.embedder
+    if config.segmenter_config and config.segmenter != "gt":
+        perception["segmenters"][config.segmenter].update(config.segmenter_config)
+    if config.embedder_config:
+        for backend in ("clip", "conse") if config.embedder == "auto" else (config.embedder,):
+            section = perception["embedders"][backend]
+            section.update({k: v for k, v in config.embedder_config.items() if k in section})
+    oracle = perception["embedders"]["oracle"]
+    if config.label_noise is not None:
+        oracle["label_noise"] = float(config.label_noise)
+    if config.feature_noise is not None:
+        oracle["feature_noise"] = float(config.feature_noise)
+    tree["ablation"] = method
     if config.semantic_every is not None:
-        changes["semantic_every"] = config.semantic_every
-    out = MapperConfig.preset(config.preset, **changes)
-    out.field.enabled = config.field_enabled
-    return out
+        tree["semantic_every"] = config.semantic_every
+    tree["field"]["enabled"] = config.field_enabled
+    return build(type(base), tree)
+
+
+def _noise_record(embedder: Any) -> dict[str, Any] | None:
+    """The oracle's per-frame mistakes as set and as drawn (None for a real embedder)."""
+    settings = getattr(embedder, "config", None)
+    if getattr(embedder, "name", "") != "oracle" or settings is None:
+        return None
+    counts = dict(getattr(embedder, "counts", {}))
+    masks = counts.get("masks", 0)
+    return {
+        "label_noise": float(settings.label_noise),
+        "feature_noise": float(settings.feature_noise),
+        "visibility_noise": float(settings.noise),
+        "seed": int(settings.seed),
+        "masks_encoded": int(masks),
+        "masks_swapped": int(counts.get("swapped", 0)),
+        "swap_rate": (counts.get("swapped", 0) / masks) if masks else None,
+    }
 
 
 def make_mapper(

@@ -6,6 +6,17 @@ mask (``noise * (1 - visible share)``), then normalised. Pixels of no named clas
 ``config.background_phrase`` ("background"), as a real embedder gives floor and wall masks features of their
 own (None: they get no share and background-only masks cast no vote). Text queries use the same sentence model,
 so a query for a class scores highest on masks of that class.
+
+Per-frame mistakes, for measuring what multi-view fusion wins back (both 0 by default, both seeded by
+``config.seed``; the draws follow the order in which masks are encoded):
+
+- ``label_noise`` P: each mask, independently, with probability P gets instead the feature of another class,
+  drawn uniformly from the scene's classes other than the mask's dominant one (a mask mostly on background may
+  get any of them);
+- ``feature_noise`` S: Gaussian noise of standard deviation S per dimension is added to each unit feature, which
+  is then normalised again.
+
+:attr:`OracleEmbedder.counts` keeps how many masks were encoded and how many were swapped.
 """
 
 from __future__ import annotations
@@ -41,6 +52,8 @@ class OracleEmbedder(Embedder):
         self.sentences = get_sentence_encoder(self.config.sentence_model, "cpu")
         self.rng = np.random.default_rng(self.config.seed)
         self.label = "SIMULATED from ground truth (oracle embedder), not a perception result"
+        self.counts = {"masks": 0, "swapped": 0}
+        """Masks encoded so far, and how many of them got another class's feature (``label_noise``)."""
 
     def encode_masks(  # type: ignore[override]
         self,
@@ -103,10 +116,43 @@ class OracleEmbedder(Embedder):
             elif fg.any():
                 j = np.argmax(np.where(fg, n_in, -1))
                 visible[k] = n_in[j] / max(inst_total[ids_in[j]], 1)
+        if self.config.label_noise > 0 and names:
+            feats = self._swap_labels(feats, share[:, : len(names)], class_emb, share.sum(1) > 0)
         noise = self.rng.normal(size=feats.shape) * (self.config.noise * (1.0 - visible))[:, None]
         feats = normalise_rows(feats + noise)
+        if self.config.feature_noise > 0:
+            feats = normalise_rows(feats + self.rng.normal(scale=self.config.feature_noise, size=feats.shape))
+        self.counts["masks"] += len(mask_set)
         confidence = mask_confidence(mask_set) * share.sum(1).astype(np.float32)
         return feats, confidence.astype(np.float32)
+
+    def _swap_labels(
+        self, feats: np.ndarray, class_share: np.ndarray, class_emb: np.ndarray, featured: np.ndarray
+    ) -> np.ndarray:
+        """``label_noise``: masks drawn with that probability get the feature of another of the scene's classes.
+
+        Args:
+            feats: ``(M, D)`` features before noise.
+            class_share: ``(M, C)`` pixel share of each of the scene's classes in each mask.
+            class_emb: ``(C, D)`` the classes' features.
+            featured: ``(M,)`` masks that have a feature at all (not background-only without a background phrase).
+
+        Returns:
+            The features, swapped rows replaced.
+        """
+        count, classes = class_share.shape
+        named = class_share.max(axis=1) > 0
+        # the dominant named class, or ``classes`` (none) where the mask is mostly background or has no named pixel
+        background = 1.0 - class_share.sum(axis=1)
+        dominant = np.where(named & (class_share.max(axis=1) >= background), class_share.argmax(axis=1), classes)
+        options = classes - (dominant < classes)  # the other classes
+        swap = (self.rng.random(count) < self.config.label_noise) & featured & (options > 0)
+        pick = np.floor(self.rng.random(count) * np.maximum(options, 1)).astype(np.int64)
+        pick += (dominant < classes) & (pick >= dominant)  # skip the mask's own class
+        out = np.array(feats, dtype=np.float64, copy=True)
+        out[swap] = class_emb[pick[swap]]
+        self.counts["swapped"] += int(swap.sum())
+        return out
 
     def encode_text(self, texts: Sequence[str]) -> np.ndarray:
         """See :meth:`Embedder.encode_text`."""

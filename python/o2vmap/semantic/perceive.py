@@ -54,7 +54,8 @@ def perceive(
         instances: Ground-truth instance map, required by the ``gt`` segmenter and the ``oracle`` embedder.
         classes: Class name per instance id, required by the ``oracle`` embedder.
         max_side: Segment a copy downscaled to this longer side (0: full size); ignored by ``gt``.
-        min_mask_area: Masks under this share of the image's pixels are dropped.
+        min_mask_area: Masks under this share of the image's pixels are dropped (a segmenter's fragments; the
+            ``gt`` segmenter's masks are ground truth and are all kept, however small).
 
     Returns:
         The observation (masks at the image's resolution).
@@ -75,7 +76,7 @@ def perceive(
             size = (max(1, round(width * scale)), max(1, round(height * scale)))
             image = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
         masks = upscale_masks(segmenter.segment(image), height, width)
-    if len(masks) and min_mask_area > 0:
+    if len(masks) and min_mask_area > 0 and not uses_ground_truth(segmenter):  # ground truth has no fragments
         masks = masks.subset(masks.areas >= min_mask_area * height * width)
     t1 = time.perf_counter()
     if len(masks) == 0:
