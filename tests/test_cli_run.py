@@ -376,3 +376,28 @@ def test_a_save_past_the_file_size_limit_names_the_file(scene: Path, tmp_path: P
     assert done.returncode == 1 and len(errors) == 1 and "Traceback" not in done.stderr, done.stderr
     assert "File too large" in errors[0] and f"{out}/map.g000001.o2vmap" in errors[0], errors
     assert not list(out.glob(".*.tmp")) and not (out / "manifest.json").exists()
+
+
+def test_map_takes_backends_and_oracle_noise(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "noisy"
+    settings = ["perception.background=false", "field.enabled=false", "semantic_every=2"]
+    args = ["map", str(scene), "--out", str(out), "--quiet", "--frames", "0:4"]
+    args += [a for s in settings for a in ("--set", s)]
+    assert cli.main([*args, "--segmenter", "gt", "--embedder", "oracle", "--label-noise", "0.3"]) == 0
+    perception = read_run_info(out).manifest["config"]["perception"]
+    assert (perception["segmenter"], perception["embedder"]) == ("gt", "oracle")
+    assert perception["embedders"]["oracle"]["label_noise"] == 0.3
+    assert perception["embedders"]["oracle"]["feature_noise"] == 0.0
+    capsys.readouterr()
+    # the noise is the oracle's; gt backends need ground truth
+    assert cli.main([*args[:3], str(tmp_path / "a"), "--embedder", "conse", "--label-noise", "0.3"]) == 1
+    assert "--label-noise" in capsys.readouterr().err
+    assert cli.main([*args[:3], str(tmp_path / "b"), "--embedder", "oracle", "--feature-noise", "-1"]) == 1
+    assert "--feature-noise" in capsys.readouterr().err
+    bare = tmp_path / "bare"
+    shutil.copytree(scene, bare, ignore=shutil.ignore_patterns("gt"))
+    assert cli.main(["map", str(bare), "--out", str(tmp_path / "c"), "--segmenter", "gt"]) == 1
+    err = capsys.readouterr().err
+    assert "--segmenter gt" in err and "ground-truth" in err and not (tmp_path / "c").exists()
+    assert cli.main(["map", str(scene), "--out", str(out), "--resume", "--label-noise", "0.1"]) == 1
+    assert "--resume" in capsys.readouterr().err

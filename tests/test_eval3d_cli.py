@@ -54,7 +54,8 @@ def run_dir(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_sim_make_writes_object_surface_ground_truth(scene: Path) -> None:
     gt = load_ground_truth("custom", scene / "gt")
-    objects = json.loads((scene / "gt" / "objects.json").read_text())
+    labelled = json.loads((scene / "gt" / "objects.json").read_text())
+    objects = {i: o for i, o in labelled.items() if o["asset"] != "room"}  # the room's surfaces are not sampled
     names = sorted({o["class"] for o in objects.values()})
     assert list(gt.protocol.class_names) == names
     assert (gt.labels >= 0).all() and gt.vertices.shape[0] > 1000

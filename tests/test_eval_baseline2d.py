@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from o2vmap.eval.baseline2d import Baseline2D, decide, pixel_relevance
+from o2vmap.eval.baseline2d import DEFAULT_RULE, Baseline2D, decide, other_classes, pixel_relevance
 from o2vmap.perception import Embedder, MaskSet
 
 _VOCAB = {"mug": 0, "bear": 1, "object": 2, "things": 3, "stuff": 4, "texture": 5}
@@ -46,6 +46,31 @@ def test_decide_argmax_and_threshold() -> None:
     assert thr[0, 0].tolist() == [True, False, True] and thr[1, 0].tolist() == [True, False, True]
     with pytest.raises(ValueError, match="rule"):
         decide(rel, "nope")
+
+
+def test_decide_classes_lets_a_pixel_be_none_of_the_queries() -> None:
+    # rows: query "table", query "robot", then the scene's other class "floor"
+    rel = np.array([[[0.9, 0.6, 0.3, 0.55]], [[0.2, 0.7, 0.2, 0.52]], [[0.1, 0.95, 0.4, 0.6]]], np.float32)
+    out = decide(rel, "classes", 0.5, num_queries=2)
+    assert out.shape == (2, 1, 4)
+    # pixel 0: table wins; pixel 1: the floor wins (none); pixel 2: nothing beats the negatives; pixel 3: the floor
+    assert out[0, 0].tolist() == [True, False, False, False] and not out[1].any()
+    # the closed-set rule over the queries alone gives the floor pixels to some query
+    closed = decide(rel, "argmax", 0.5, num_queries=2)
+    assert closed[0, 0].tolist() == [True, False, False, True] and closed[1, 0].tolist() == [False, True, False, False]
+    assert decide(rel, "threshold", 0.5, num_queries=2).shape == (2, 1, 4)
+    # without other classes, classes and argmax agree
+    np.testing.assert_array_equal(decide(rel[:2], "classes"), decide(rel[:2], "argmax"))
+    assert DEFAULT_RULE == "classes"
+    with pytest.raises(ValueError, match="num_queries"):
+        decide(rel, "classes", 0.5, num_queries=4)
+
+
+def test_other_classes_are_those_no_query_names() -> None:
+    queries = [("table", ["table"]), ("something to drink from", ["mug", "cup"])]
+    names = ["cup", "floor", "mug", "table", "wall", "floor"]
+    assert other_classes(queries, names) == ["floor", "wall"]
+    assert other_classes([("floor", ["rug"])], ["floor", "rug"]) == []  # a query's text names its class too
 
 
 def test_baseline_on_synthetic_frame() -> None:

@@ -62,13 +62,43 @@ def test_parse_frames() -> None:
         parse_frames("a:b")
 
 
-def test_backend_options_follow_the_preset() -> None:
+def test_backend_options_follow_the_config() -> None:
+    from o2vmap.config import MapperConfig
     from o2vmap.eval.runner import backend_options
 
-    preset = {"points_per_side": 8}
-    assert backend_options("mobilesam", {}, "mobilesam", preset) == preset
-    assert backend_options("gt", {}, "mobilesam", preset) == {}
-    assert backend_options("mobilesam", {"points_per_side": 4}, "mobilesam", preset) == {"points_per_side": 4}
+    perception = MapperConfig.preset("cpu").perception
+    assert backend_options(perception, "segmenter", "mobilesam")["points_per_side"] == 8  # the preset's grid
+    assert backend_options(perception, "segmenter", "gt") == {}
+    assert backend_options(perception, "segmenter", "mobilesam", {"points_per_side": 4})["points_per_side"] == 4
+    assert backend_options(perception, "embedder", "oracle")["label_noise"] == 0.0
+    with pytest.raises(ValueError, match="kind"):
+        backend_options(perception, "decoder", "oracle")
+
+
+def test_mapper_config_takes_overrides_and_noise(tmp_path: Path) -> None:
+    from o2vmap.eval.runner import mapper_config
+
+    file = tmp_path / "c.json"
+    file.write_text(json.dumps({"core": {"split_threshold": 0.7}}))
+    config = EvalConfig(
+        embedder="oracle",
+        segmenter="gt",
+        config_file=str(file),
+        overrides=("core.max_depth=2", "perception.embedders.oracle.seed=5"),
+        label_noise=0.4,
+        feature_noise=0.1,
+    )
+    built = mapper_config(config, "no-split")
+    assert built.core.split_threshold == 0.7 and built.core.max_depth == 2 and built.ablation == "no-split"
+    oracle = built.perception.embedders.oracle
+    assert (oracle.label_noise, oracle.feature_noise, oracle.seed) == (0.4, 0.1, 5)
+    assert (built.perception.segmenter, built.perception.embedder) == ("gt", "oracle")
+    with pytest.raises(ValueError, match="label_noise"):
+        EvalConfig(embedder="oracle", label_noise=1.5)
+    with pytest.raises(ValueError, match="oracle"):
+        EvalConfig(embedder="conse", label_noise=0.2)
+    with pytest.raises(ValueError, match="core.max_depth"):
+        mapper_config(EvalConfig(overrides=("core.max_depth=99",)))
 
 
 def test_config_rejects_unknown_method() -> None:
@@ -166,3 +196,26 @@ def test_runner_segment_rule_with_real_mapper(scene: Path) -> None:
     assert report["protocol"]["rule"] == "segment" and report["evaluated_frames"] == 3
     assert report["methods"]["full"]["miou3d"] is None
     assert 0.0 <= report["methods"]["full"]["mean_iou"] <= 1.0
+
+
+def test_cli_eval_noise_and_settings_are_recorded(
+    scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from o2vmap.cli import main
+
+    out = tmp_path / "noisy.json"
+    base = ["eval", str(scene), "--embedder", "oracle", "--segmenter", "gt", "--frames", "0:6:2", "--no-3d"]
+    args = [*base, "--methods", "full,2d", "--label-noise", "0.4", "--set", "core.split_threshold=0.7"]
+    assert main([*args, "--set", "perception.background=false", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    noise = report["perception_noise"]
+    assert noise["label_noise"] == 0.4 and noise["feature_noise"] == 0.0 and noise["masks_encoded"] > 0
+    assert 0.0 < noise["masks_swapped"] < noise["masks_encoded"]
+    protocol = report["protocol"]
+    assert protocol["rule"] == "classes" and "none of the queries" in protocol["rule_text"]
+    assert {"floor", "wall"} <= set(protocol["other_classes"])  # the room is labelled, no query names it
+    assert protocol["overrides"] == ["core.split_threshold=0.7", "perception.background=false"]
+    assert main([*base, "--methods", "2d", "--embedder", "conse", "--label-noise", "0.4"]) == 1
+    assert "--label-noise" in capsys.readouterr().err
+    assert main([*base, "--methods", "2d", "--label-noise", "2"]) == 1
+    assert "[0, 1]" in capsys.readouterr().err

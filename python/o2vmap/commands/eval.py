@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-
 from pathlib import Path
 
-from o2vmap.commands.arguments import add_set_option
+from o2vmap.commands.arguments import add_noise_options, add_set_option, check_noise_options
 from o2vmap.eval.baseline2d import DEFAULT_RULE, DEFAULT_THRESHOLD, RULES
 from o2vmap.eval.runner import METHODS
 
@@ -78,44 +77,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-3d", action="store_true", help="skip the voxel metrics")
     parser.add_argument("--points-per-side", type=int, default=None, help="MobileSAM point grid side")
     parser.add_argument("--out", default=None, help="write the JSON report here")
-
-
-def add_noise_options(parser: argparse.ArgumentParser) -> None:
-    """Add ``--label-noise P`` and ``--feature-noise S`` (the oracle embedder's per-frame mistakes).
-
-    Args:
-        parser: The subcommand's parser.
-    """
-    parser.add_argument(
-        "--label-noise",
-        type=float,
-        default=None,
-        metavar="P",
-        help="oracle embedder: each mask of each frame gets another class's feature with probability P in [0, 1] "
-        "(default 0; = --set perception.embedders.oracle.label_noise=P)",
-    )
-    parser.add_argument(
-        "--feature-noise",
-        type=float,
-        default=None,
-        metavar="S",
-        help="oracle embedder: Gaussian noise of std S >= 0 added to each unit feature (default 0; = --set "
-        "perception.embedders.oracle.feature_noise=S)",
-    )
-
-
-def check_noise_options(args: argparse.Namespace, embedder: str | None) -> None:
-    """Refuse noise options out of range or for an embedder other than the oracle (ValueError naming the option)."""
-    for option, value, ok, expected in (
-        ("--label-noise", args.label_noise, lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]"),
-        ("--feature-noise", args.feature_noise, lambda v: v >= 0.0, "a standard deviation >= 0"),
-    ):
-        if value is None:
-            continue
-        if not ok(value):
-            raise ValueError(f"{option}: expected {expected}, got {value}")
-        if embedder != "oracle":
-            raise ValueError(f"{option}: applies to the oracle embedder (--embedder oracle), not {embedder!r}")
 
 
 def run(args: argparse.Namespace) -> int:

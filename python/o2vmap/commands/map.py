@@ -9,6 +9,10 @@ The run folder's ``log.txt`` gets one line per frame (stage times, fps), the sav
 ``--resume`` appends to it (see :mod:`o2vmap.io.run_log`). ``--rerun`` streams the frames, the growing map and the
 instance boxes to a rerun viewer, ``--rerun-save FILE.rrd`` writes them to a file (see :mod:`o2vmap.viz.rerun_log`;
 needs the ``rerun`` extra).
+
+``--segmenter NAME`` / ``--embedder NAME`` choose the perception backends as ``o2vmap eval`` does (the same as
+``--set perception.segmenter=NAME``; ``gt`` and ``oracle`` need a dataset with ground truth, e.g. an o2v scene
+folder with ``gt/``); ``--label-noise P`` / ``--feature-noise S`` give the oracle its per-frame mistakes.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from o2vmap.commands.arguments import add_set_option
+from o2vmap.commands.arguments import add_noise_options, add_set_option, check_noise_options
 from o2vmap.io.frame_selection import parse_frames
 
 
@@ -37,6 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--config", type=Path, default=None, help="partial config file (.json, .toml, .yaml)")
     add_set_option(parser)
+    add_backend_options(parser)
     parser.add_argument(
         "--frames",
         default=None,
@@ -71,6 +76,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         help="largest color-depth stamp difference of a frame (default 0.02)",
     )
+
+
+def add_backend_options(parser: argparse.ArgumentParser) -> None:
+    """Add ``--segmenter``, ``--embedder`` (default: the config's) and the oracle's noise options."""
+    from o2vmap.perception.config import EMBEDDER_NAMES, SEGMENTER_NAMES
+
+    parser.add_argument(
+        "--segmenter",
+        default=None,
+        choices=SEGMENTER_NAMES,
+        help="segment-everything backend (default: the config's; gt = ground-truth masks from the dataset's gt/)",
+    )
+    parser.add_argument(
+        "--embedder",
+        default=None,
+        choices=EMBEDDER_NAMES,
+        help="language embedder (default: the config's; oracle = SIMULATED features from the dataset's gt/)",
+    )
+    add_noise_options(parser)
+
+
+def backend_overrides(args: argparse.Namespace) -> list[str]:
+    """``--set`` lines for ``--segmenter``, ``--embedder`` and the noise options (applied after ``--set``)."""
+    out = []
+    if getattr(args, "segmenter", None) is not None:
+        out.append(f"perception.segmenter={args.segmenter}")
+    if getattr(args, "embedder", None) is not None:
+        out.append(f"perception.embedder={args.embedder}")
+    for key in ("label_noise", "feature_noise"):
+        if getattr(args, key, None) is not None:
+            out.append(f"perception.embedders.oracle.{key}={float(getattr(args, key))!r}")
+    return out
 
 
 _BAG_OPTIONS = (
@@ -144,8 +181,10 @@ def run(args: argparse.Namespace) -> int:
     options = dataset_options(args)
     if args.resume:
         info = read_run_info(out)
-        if args.config is not None or args.overrides:
-            raise ValueError("--resume: the run keeps its saved config; drop --config / --set")
+        if args.config is not None or args.overrides or backend_overrides(args):
+            raise ValueError(
+                "--resume: the run keeps its saved config; drop --config / --set / --segmenter / --embedder / noise"
+            )
         saved = info.run.get("dataset", {})
         if Path(saved.get("path", "")).resolve() != Path(args.dataset).resolve():
             raise ValueError(f"--resume: {out} was mapped from {saved.get('path')}, not {args.dataset}")
@@ -165,7 +204,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.resume:
         from o2vmap.io.config_file import build_config
 
-        config = build_config(None if args.preset == "default" else args.preset, args.config, args.overrides)
+        check_noise_options(args, None)
+        overrides = [*args.overrides, *backend_overrides(args)]
+        config = build_config(None if args.preset == "default" else args.preset, args.config, overrides)
+        check_noise_options(args, config.perception.embedder)
     rerun = _open_rerun(args)
     try:
         first = int(info.run.get("position", info.frames_added)) if args.resume else 0
@@ -175,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.resume:  # the models are built before the run folder is created: a failure leaves nothing
             from o2vmap.mapper import Mapper
 
+            _check_ground_truth(config, dataset, args.dataset)
             mapper = Mapper(config, classes=_classes(dataset))
         from o2vmap.io.run_log import run_log
 
@@ -213,6 +256,22 @@ def _open_frames(
     if 0 <= first < len(frames):
         frames[first]  # read the first frame to map, so an unreadable dataset (e.g. 8-bit depth) fails here
     return dataset, frames
+
+
+def _check_ground_truth(config: Any, dataset: Any, path: Path) -> None:
+    """Refuse the ``gt`` segmenter / ``oracle`` embedder on a dataset without ground-truth instances.
+
+    Raises:
+        ValueError: Naming the option and the dataset.
+    """
+    perception = config.perception
+    needs = [f"--segmenter {perception.segmenter}"] if perception.segmenter == "gt" else []
+    needs += [f"--embedder {perception.embedder}"] if perception.embedder == "oracle" else []
+    if needs and not _classes(dataset):
+        raise ValueError(
+            f"{' / '.join(needs)}: needs ground-truth instances and classes (gt/instances/ and gt/objects.json of an "
+            f"o2v scene folder), and {path} has none"
+        )
 
 
 def _classes(dataset: Any) -> dict[int, str]:

@@ -206,8 +206,11 @@ class Simulator:
         return body
 
     def _build_room(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
-        """Floor, ceiling and four walls: ``(body, part, lo, hi)`` each, part 0 = floor, 1 = wall, 2 = ceiling, and
-        the box's world AABB (the boxes are visual shapes only, so pybullet gives them none)."""
+        """Floor, ceiling and four walls as ``(body, part, lo, hi)``.
+
+        ``part`` is 0 = floor, 1 = wall, 2 = ceiling; ``lo, hi`` the box's world AABB (the boxes are visual shapes
+        only, so pybullet gives them none).
+        """
         sx, sy, sz = (v / 2.0 for v in self.spec.room)
         t = 0.05
         white = [1.0, 1.0, 1.0, 1.0]
@@ -227,8 +230,10 @@ class Simulator:
         return out
 
     def _room_instances(self, boxes: list[tuple[int, int, np.ndarray, np.ndarray]]) -> list[SimObject]:
-        """The room's surfaces as instances numbered after the objects (none when the scene leaves them unlabelled):
-        the floor, then the walls, then the ceiling."""
+        """The room's surfaces as instances numbered after the objects.
+
+        The floor, then the walls, then the ceiling; none when the scene leaves them unlabelled.
+        """
         names = self.spec.room_classes
         if names is None:
             return []

@@ -184,6 +184,8 @@ class Baseline2D:
         threshold: float = DEFAULT_THRESHOLD,
         num_queries: int | None = None,
     ) -> np.ndarray:
-        """Predicted masks for one frame: :func:`decide` on :meth:`relevance` (the first ``num_queries`` texts are
-        the queries, the rest the other classes; None: all are queries)."""
+        """Predicted masks for one frame: :func:`decide` on :meth:`relevance`.
+
+        The first ``num_queries`` texts are the queries, the rest the other classes (None: all are queries).
+        """
         return decide(self.relevance(mask_set, features), rule, threshold, num_queries)

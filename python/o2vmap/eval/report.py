@@ -22,6 +22,9 @@ def format_table(report: dict[str, Any]) -> str:
     if not texts and methods:
         texts = list(next(iter(methods.values()))["per_query"])
     simulated = " (SIMULATED features)" if report.get("embedder_simulated") else ""
+    noise = report.get("perception_noise") or {}
+    if noise.get("label_noise") or noise.get("feature_noise"):
+        simulated += f" with label noise {noise['label_noise']:g}, feature noise {noise['feature_noise']:g}"
     lines = [
         f"scene {report.get('scene', '?')}: embedder {report['embedder']}{simulated}, segmenter "
         f"{report['segmenter']}, frames {report['frames']} ({report.get('mapped_frames', '?')} mapped, "

@@ -324,8 +324,10 @@ def backend_options(perception: Any, kind: str, name: str, given: dict[str, Any]
 
 
 def mapper_config(config: EvalConfig, method: str = "full") -> Any:
-    """The ``MapperConfig`` of a 3D method: preset, config file and ``--set`` overrides (as ``o2vmap map`` builds
-    it), then the run's backends, segmenter / embedder settings, noise, ``semantic_every`` and field setting.
+    """The ``MapperConfig`` of a 3D method, built as ``o2vmap map`` builds it.
+
+    The preset, the config file and the ``--set`` overrides, then the run's backends, segmenter / embedder
+    settings, noise, ``semantic_every`` and field setting.
 
     Args:
         config: The run's settings.
