@@ -62,14 +62,17 @@ def _objects(scene: Path) -> dict[str, dict]:
 
 
 def _visible_class(scene: Path) -> str:
-    """The class of the object (not the table) with the most ground-truth pixels over the frames."""
+    """The class of the object (not the table, nor the room's floor, walls, ceiling) with the most ground-truth
+    pixels over the frames.
+    """
     counts: dict[int, int] = {}
     for png in sorted((scene / "gt" / "instances").glob("*.png")):
         ids, n = np.unique(cv2.imread(str(png), cv2.IMREAD_UNCHANGED), return_counts=True)
         for i, c in zip(ids.tolist(), n.tolist(), strict=True):
             counts[i] = counts.get(i, 0) + c
     objects = _objects(scene)
-    ranked = sorted((n, i) for i, n in counts.items() if str(i) in objects and objects[str(i)]["class"] != "table")
+    objects = {i: o for i, o in objects.items() if o["class"] != "table" and o["asset"] != "room"}
+    ranked = sorted((n, i) for i, n in counts.items() if str(i) in objects)
     return str(objects[str(ranked[-1][1])]["class"])
 
 

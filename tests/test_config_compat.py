@@ -29,6 +29,8 @@ RUN_SETTINGS = [
     "core.instance_min_points=5",
     "semantic_every=2",
     "field.enabled=false",
+    "core.max_depth=1",  # the split defaults when the older manifest was written
+    "core.split_min_pixels=4",
 ]
 """The ``--set`` list of the run whose older manifest config is in the data file (``run_manifest``)."""
 

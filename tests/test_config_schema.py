@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 import pytest
 
-from o2vmap.config import MapperConfig
+from o2vmap.config import CoreConfig, MapperConfig
 from o2vmap.config_schema import (
     Checked,
     ConfigError,
@@ -265,8 +265,14 @@ def test_old_format_config_dicts_load(name: str) -> None:
     reference = MapperConfig() if name == "default" else MapperConfig.preset(name)
     new, ref = config.to_dict(), reference.to_dict()
     # everything but the settings of backends the preset does not use is the same
-    for section in ("core", "field", "query"):
+    for section in ("field", "query"):
         assert new[section] == ref[section]
+    # the saved split settings are kept as they were written (the defaults changed since: depth 3, 2 pixels)
+    kept = ("max_depth", "split_min_pixels")
+    assert {k: v for k, v in new["core"].items() if k not in kept} == {
+        k: v for k, v in ref["core"].items() if k not in kept
+    }
+    assert all(new["core"][k] == old["core"][k] for k in kept if k in old["core"])
     for key in ("semantic_every", "field_allocate_stride", "ablation", "num_threads"):
         assert new[key] == ref[key]
     p, r = config.perception, reference.perception
@@ -274,7 +280,7 @@ def test_old_format_config_dicts_load(name: str) -> None:
     assert p.segmenter_config() == r.segmenter_config()
     assert p.embedder_kwargs() == r.embedder_kwargs()
     if name == "cpu":
-        assert config == reference
+        assert config == reference.replace(core=type(reference.core)(**new["core"]))
 
 
 def test_old_format_options_go_to_their_backends() -> None:
@@ -322,7 +328,7 @@ def test_build_config_names_the_source(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"^--set core\.depth_min: expected depth_min < depth_max"):
         build_config("cpu", None, ["core.depth_max=0.01"])  # the check names the other key; the source is --set
     cfg = build_config("cpu", None, ['core={"voxel_size": 0.08}', "field.optim={}"])
-    assert cfg.core.voxel_size == 0.08 and cfg.core.max_depth == 1
+    assert cfg.core.voxel_size == 0.08 and cfg.core.max_depth == CoreConfig().max_depth
     toml = tmp_path / "c.toml"
     toml.write_text("[field.optim]\niters_per_frame = -1\n")
     with pytest.raises(ValueError, match=rf"^--config {toml}: field\.optim\.iters_per_frame: expected an integer >= 1"):

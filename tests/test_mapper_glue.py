@@ -315,7 +315,8 @@ def test_config_presets_ablations_and_round_trip() -> None:
     assert cpu.replace(ablation="no-voting").core_kwargs()["queue_capacity"] == 1
     assert cpu.replace(ablation="no-voting").core_kwargs()["merge_threshold"] == 1.0
     assert cpu.replace(ablation="no-split").core_kwargs()["max_depth"] == 0
-    assert cpu.core_kwargs()["max_depth"] == 1
+    assert cpu.core_kwargs()["max_depth"] == 3  # 2 cm leaves at object boundaries
+    assert MapperConfig.preset("paper").core_kwargs()["max_depth"] == 1  # the paper's single split
     assert MapperConfig.from_dict(cpu.to_dict()) == cpu
     with pytest.raises(ValueError, match="ablation"):
         MapperConfig(ablation="none")  # type: ignore[arg-type]

@@ -8,6 +8,9 @@ Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset`
 - ``paper``: the O2V-Mapping seed's settings (16 cm voxels split once to 8 cm, 3 scales, SAM + CLIP, semantics
   every 5th frame) for a GPU.
 
+Both presets keep the core's other defaults; the default split depth (:attr:`CoreConfig.max_depth` 3, to 2 cm at
+object boundaries) is finer than the paper's single split, which the ``paper`` preset keeps.
+
 ``ablation`` maps the paper's ablations onto core settings (see :meth:`MapperConfig.core_kwargs`).
 
 Every value is typed and checked when a config is built (:mod:`o2vmap.config_schema`): a field's type hint holds
@@ -72,8 +75,11 @@ class CoreConfig(Checked):
 
     voxel_size: Annotated[float, Range(gt=0.001, le=100)] = 0.16
     """Edge of a base voxel in meters (the paper: 16 cm)."""
-    max_depth: Annotated[int, Range(ge=0, le=6)] = 1
-    """Octree levels below a base voxel (1: one split into 8 children of half the edge; 0: never split)."""
+    max_depth: Annotated[int, Range(ge=0, le=6)] = 3
+    """Octree levels below a base voxel (1: one split into 8 children of half the edge, the paper's 8 cm; 0: never
+    split). Default 3: down to 2 cm leaves, only where masks disagree (object boundaries): with ground-truth masks
+    and oracle features at 160x120 the built-in scenes render 0.91-0.96 mean IoU against 0.79-0.93 at depth 1, for
+    1.2-1.4x the leaves (benchmarks/results/README.md)."""
     num_scales: Annotated[int, Range(ge=1, le=16)] = 3
     """Label maps per frame: each pixel keeps its top ``num_scales`` masks by score (the paper: 3)."""
     queue_capacity: Annotated[int, Range(ge=1, le=64)] = 4
@@ -82,8 +88,9 @@ class CoreConfig(Checked):
     """Cosine at or above which an observation merges into its closest queue entry (else a new entry)."""
     split_threshold: Cosine = 0.75
     """A voxel splits when two masks of one scale in one frame have feature cosine below this."""
-    split_min_pixels: UInt32 = 4
-    """Pixels each of the two disagreeing masks needs in a voxel for it to split."""
+    split_min_pixels: UInt32 = 2
+    """Pixels each of the two disagreeing masks needs in a voxel for it to split (small leaves at boundaries hold
+    few pixels of a 160x120 frame)."""
     feature_precision: Literal["f16", "f32"] = "f16"
     """Storage precision of queue features: ``"f16"`` or ``"f32"``."""
     depth_min: NonNegativeFloat = 0.05
@@ -374,7 +381,7 @@ def _paper_preset() -> MapperConfig:
     fc.optim.first_frame_iters = 30
     fc.color_grid.levels = 0  # the paper's field: corner features only
     return MapperConfig(
-        core=CoreConfig(voxel_size=0.16, max_depth=1, num_scales=3, feature_precision="f32"),
+        core=CoreConfig(voxel_size=0.16, max_depth=1, split_min_pixels=4, num_scales=3, feature_precision="f32"),
         field=fc,
         perception=PerceptionConfig(
             segmenter="sam",

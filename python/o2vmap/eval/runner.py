@@ -243,6 +243,7 @@ def run_eval(
                     score.add(decide(relevance, config.rule, config.threshold, count), target)
             entry = score.summary()
             entry["map_seconds"] = map_seconds
+            entry["map_size"] = map_size(mapper)
             entry["miou3d"] = None
             if config.with_3d:
                 scores3d = voxel_scores(mapper, scene, scene.frames, config.stride_3d)
@@ -406,6 +407,26 @@ def make_mapper(
     cfg.perception.max_side = 0
     cfg.perception.min_mask_area = 0.0
     return Mapper(cfg, segmenter=segmenter, embedder=embedder, classes=classes)
+
+
+def map_size(mapper: Any) -> dict[str, int] | None:
+    """What a 3D method's map holds: base voxels, leaves, instances and heap bytes (None for a stand-in).
+
+    Returns:
+        ``base_voxels``, ``leaves``, ``instances``, ``feature_bytes`` (stored language features) and
+        ``total_bytes`` (the core map's heap), or None when the mapper exposes no core map.
+    """
+    core = getattr(mapper, "map", None)
+    if core is None or not callable(getattr(core, "memory_bytes", None)):
+        return None
+    memory = core.memory_bytes()
+    return {
+        "base_voxels": int(core.num_base_voxels),
+        "leaves": int(core.num_leaves),
+        "instances": int(core.num_instances),
+        "feature_bytes": int(memory["feature_bytes"]),
+        "total_bytes": int(memory["total"]),
+    }
 
 
 def _finish(mapper: Any) -> None:
