@@ -105,3 +105,50 @@ def test_auto_says_which_backend_it_chose(tmp_path, monkeypatch) -> None:
     emb = make_embedder("auto", cache_dir=str(tmp_path))
     assert emb.name == "conse"
     assert emb.auto_choice.startswith("conse:") and "not CLIP" in emb.auto_choice  # type: ignore[attr-defined]
+
+
+def test_offline_refusal_names_the_switch_and_the_places(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    with pytest.raises(FileNotFoundError) as error:
+        ClipEmbedder(ClipConfig(pretrained="openai", cache_dir=str(tmp_path)))
+    message = str(error.value)
+    assert "perception.embedders.clip.download=true" in message and "'openai'" in message
+    assert str(tmp_path) in message and str(tmp_path / "hf" / "hub") in message
+    # auto falls back to ConSE offline and says how to get CLIP
+    from o2vmap.perception.config import ConseConfig
+    from o2vmap.perception.registry import _make_auto
+
+    auto = _make_auto(ClipConfig(cache_dir=str(tmp_path)), ConseConfig())
+    assert auto.name == "conse" and "download=true" in auto.auto_choice  # type: ignore[attr-defined]
+
+
+def test_download_opt_in_fetches_the_tag(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import open_clip
+
+    real = open_clip.create_model
+    calls: list[dict] = []
+
+    def fake_create_model(model_name: str, pretrained: str | None = None, **kwargs: object) -> torch.nn.Module:
+        calls.append({"model_name": model_name, "pretrained": pretrained, **kwargs})
+        return real(model_name, pretrained=None, device="cpu")  # no network in tests: random weights stand in
+
+    monkeypatch.setattr(open_clip, "create_model", fake_create_model)
+    from o2vmap.perception.clip import download_tag
+
+    assert download_tag(ClipConfig(model_name="ViT-B-16", download=True)) == "openai"  # the model's first tag
+    tag = "some_tag"  # ViT-S-32 (small: quick to build) has no pretrained tag of its own
+    config = ClipConfig(model_name="ViT-S-32", pretrained=tag, cache_dir=str(tmp_path), download=True)
+    embedder = ClipEmbedder(config)
+    assert calls[-1]["pretrained"] == tag and calls[-1]["cache_dir"] == str(tmp_path)
+    assert not embedder.random_weights and "downloaded" in embedder.weights
+
+    def failing(*args: object, **kwargs: object) -> torch.nn.Module:
+        raise OSError("no route to host")
+
+    monkeypatch.setattr(open_clip, "create_model", failing)
+    with pytest.raises(RuntimeError, match="could not download.*no route to host"):
+        ClipEmbedder(
+            ClipConfig(model_name="ViT-S-32", pretrained="laion400m_e32", cache_dir=str(tmp_path), download=True)
+        )
+    with pytest.raises(ValueError, match="file path"):
+        download_tag(ClipConfig(pretrained=str(tmp_path / "w.pt"), download=True))

@@ -1,9 +1,11 @@
 """open_clip embedder: object-level CLIP features of mask crops and CLIP text features.
 
 Weights come from a local checkpoint file or an open_clip pretrained tag that is already in a local cache
-(Hugging Face hub cache or open_clip's URL cache); nothing is downloaded. ``allow_random_weights=True`` builds
-the architecture with random weights, for tests of shapes, batching and devices only: such features mean
-nothing.
+(Hugging Face hub cache or open_clip's URL cache); by default nothing is downloaded, and missing weights fail at
+once with a message naming the folders searched and the opt-in switch. ``download=True``
+(``--set perception.embedders.clip.download=true``) lets open_clip fetch the tag when it is not cached.
+``allow_random_weights=True`` builds the architecture with random weights, for tests of shapes, batching and
+devices only: such features mean nothing.
 """
 
 from __future__ import annotations
@@ -90,19 +92,73 @@ def find_local_clip_weights(config: ClipConfig) -> Path | None:
     return None
 
 
+DOWNLOAD_SWITCH = "--set perception.embedders.clip.download=true"
+"""The command-line switch that lets the CLIP backend fetch its pretrained tag."""
+
+
+def download_tag(config: ClipConfig) -> str:
+    """The open_clip pretrained tag that ``download=True`` fetches: ``pretrained``, else the model's first tag.
+
+    Raises:
+        ValueError: ``pretrained`` names a file (nothing to download), or the model has no pretrained tag.
+    """
+    import open_clip
+
+    if config.pretrained:
+        if Path(config.pretrained).suffix or os.sep in config.pretrained:
+            raise ValueError(f"pretrained: {config.pretrained!r} is a file path, not an open_clip tag to download")
+        return config.pretrained
+    tags = open_clip.list_pretrained_tags_by_model(config.model_name)
+    if not tags:
+        raise ValueError(f"model_name: open_clip knows no pretrained tag of {config.model_name!r}")
+    return str(tags[0])
+
+
+def searched_places(config: ClipConfig) -> list[str]:
+    """The files and folders :func:`find_local_clip_weights` looks in, for error messages."""
+    places = [config.pretrained] if config.pretrained and Path(config.pretrained).suffix else []
+    return places + [str(folder) for folder in _cache_dirs(config.cache_dir)]
+
+
+def require_clip_weights(config: ClipConfig) -> None:
+    """Fail at once when the CLIP backend would find no weights (before any slow work).
+
+    Raises:
+        FileNotFoundError: No local weights, no random weights allowed and ``download`` off; the message names the
+            download switch and the places searched.
+    """
+    if config.allow_random_weights and config.pretrained is None:
+        return
+    if config.download or find_local_clip_weights(config) is not None:
+        return
+    wanted = config.pretrained or f"any pretrained tag of {config.model_name}"
+    raise FileNotFoundError(
+        f"no local CLIP weights for {config.model_name} ({wanted}); looked in: {', '.join(searched_places(config))}. "
+        f"Nothing is downloaded unless you opt in: {DOWNLOAD_SWITCH} (fetches open_clip's "
+        f"{_tag_for_message(config)!r} weights, needs the network), or --set "
+        "perception.embedders.clip.pretrained=PATH to a checkpoint file"
+    )
+
+
+def _tag_for_message(config: ClipConfig) -> str:
+    try:
+        return download_tag(config)
+    except ValueError:
+        return str(config.pretrained)
+
+
 def _resolve_weights(config: ClipConfig) -> tuple[str | None, bool, str]:
-    """(checkpoint file or None for random, force_quick_gelu, description)."""
+    """(checkpoint file, open_clip tag to download, or None for random; force_quick_gelu; description)."""
     import open_clip
 
     if config.pretrained is None and config.allow_random_weights:
         return None, False, "random weights (plumbing only, features are meaningless)"
     found = find_local_clip_weights(config)
     if found is None:
-        wanted = config.pretrained or f"any pretrained tag of {config.model_name}"
-        raise FileNotFoundError(
-            f"no local CLIP weights for {config.model_name} ({wanted}); pass pretrained=PATH to a "
-            "checkpoint or a tag present in the local cache (nothing is downloaded)"
-        )
+        require_clip_weights(config)  # raises unless download is on
+        tag = download_tag(config)
+        quick_gelu = bool(open_clip.get_pretrained_cfg(config.model_name, tag).get("quick_gelu", False))
+        return tag, quick_gelu, f"open_clip tag {tag!r}, downloaded (download=true)"
     quick_gelu = False
     tag = config.pretrained if config.pretrained and not Path(config.pretrained).is_file() else None
     if tag is None:  # a file: take quick-gelu from the tag it was found for, if any
@@ -113,6 +169,32 @@ def _resolve_weights(config: ClipConfig) -> tuple[str | None, bool, str]:
     if tag:
         quick_gelu = bool(open_clip.get_pretrained_cfg(config.model_name, tag).get("quick_gelu", False))
     return str(found), quick_gelu, f"checkpoint {found}"
+
+
+def _create_model(config: ClipConfig, checkpoint: str | None, quick_gelu: bool) -> torch.nn.Module:
+    """The open_clip model from a checkpoint file, a tag to download (``download=True``) or random weights.
+
+    Raises:
+        RuntimeError: The download failed (the message says where the weights were to go and why).
+    """
+    import open_clip
+
+    downloading = checkpoint is not None and not Path(checkpoint).is_file()
+    try:
+        return open_clip.create_model(
+            config.model_name,
+            pretrained=checkpoint,
+            force_quick_gelu=quick_gelu,
+            device="cpu",
+            cache_dir=config.cache_dir if downloading else None,
+        )
+    except (OSError, RuntimeError, ValueError) as error:
+        if not downloading:
+            raise
+        raise RuntimeError(
+            f"could not download the open_clip weights {config.model_name} / {checkpoint!r} "
+            f"(into {config.cache_dir or 'the default cache'}): {error}"
+        ) from error
 
 
 class ClipEmbedder(Embedder):
@@ -132,7 +214,9 @@ class ClipEmbedder(Embedder):
             config: Model name, weights, crop and device parameters.
 
         Raises:
-            FileNotFoundError: If no local weights are found and random weights are not allowed.
+            FileNotFoundError: If no local weights are found, random weights are not allowed and ``download`` is
+                off (the message names the switch and the places searched).
+            RuntimeError: ``download`` is on and the download failed.
         """
         import open_clip
 
@@ -143,9 +227,7 @@ class ClipEmbedder(Embedder):
         key = (self.config.model_name, str(checkpoint), str(self.device), str(self.dtype))
         with _LOCK:
             if key not in _MODELS:
-                model = open_clip.create_model(
-                    self.config.model_name, pretrained=checkpoint, force_quick_gelu=quick_gelu, device="cpu"
-                )
+                model = _create_model(self.config, checkpoint, quick_gelu)
                 model = model.eval().to(device=self.device, dtype=self.dtype)
                 _MODELS[key] = (model, open_clip.get_tokenizer(self.config.model_name))
         self.model, self.tokenizer = _MODELS[key]

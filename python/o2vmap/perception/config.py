@@ -154,6 +154,11 @@ class ClipConfig(DeviceConfig, CropConfig):
     """open_clip cache folder holding pretrained weights."""
     allow_random_weights: bool = False
     """Build the model with random weights when ``pretrained`` is None (for tests of plumbing only)."""
+    download: bool = False
+    """Let open_clip fetch the pretrained tag (``pretrained``, or the model's first tag: ``openai`` for ViT-B-16)
+    into ``cache_dir`` (default: its own cache) when no local copy is found; needs the network. Off (the
+    default): offline, a missing tag fails at once, naming this switch
+    (``--set perception.embedders.clip.download=true``) and the folders searched."""
 
 
 @dataclass

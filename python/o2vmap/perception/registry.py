@@ -178,10 +178,14 @@ def _make_auto(clip_config: ClipConfig, conse_config: ConseConfig) -> Embedder:
     if found is not None:
         reason = f"open_clip weights found locally ({found})"
         embedder = _embedder("clip", clip_config)
+    elif clip_config.download:
+        reason = f"no local open_clip weights for {clip_config.model_name}; downloading them (download=true)"
+        embedder = _embedder("clip", clip_config)
     else:
         reason = (
             f"no local open_clip weights for {clip_config.model_name} "
-            f"(pretrained={clip_config.pretrained!r}); using ConSE (EfficientNet-Lite0 + MiniLM), not CLIP"
+            f"(pretrained={clip_config.pretrained!r}); using ConSE (EfficientNet-Lite0 + MiniLM), not CLIP "
+            "(--set perception.embedders.clip.download=true fetches CLIP)"
         )
         embedder = _embedder("conse", conse_config)
     embedder.auto_choice = f"{embedder.name}: {reason}"  # type: ignore[attr-defined]
