@@ -1,4 +1,8 @@
-"""``o2vmap demo --out DIR``: the arguments of :func:`o2vmap.demo.run_demo` and its short table."""
+"""``o2vmap demo --out DIR``: the arguments of :func:`o2vmap.demo.run_demo` and its short table.
+
+Progress (one line per stage and per mapped frame) goes to stderr unless ``--quiet``; the table, the note on the
+embedder that ran and the paths of ``report.json``, ``report.md`` and the summary images go to stdout.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from o2vmap.commands.arguments import parse_size
+from o2vmap.commands.arguments import add_set_option, parse_size
 from o2vmap.commands.planner_options import add_planner_options, planner_config_from_args
 
 
@@ -29,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-every", type=int, default=5, help="evaluate the IoU on every N-th frame")
     parser.add_argument("--render-size", default="160x120", help="size WxH of the relevance PNGs, both >= 8")
     parser.add_argument("--no-field", action="store_true", help="semantic-only map (no field, no mesh)")
+    add_set_option(parser, "e.g. --set perception.embedders.clip.download=true lets --embedder clip fetch its weights")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     add_planner_options(parser, prefix="agent-")  # the agent's endpoint: a transcript in DIR/agent/ when given
     parser.add_argument("--agent-task", default=None, help="the agent's task (default: a query object to the tray)")
 
@@ -61,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
         field=not args.no_field,
         agent=agent,
         agent_task=args.agent_task,
+        overrides=args.overrides,
+        progress=None if args.quiet else lambda line: print(f"o2vmap demo: {line}", file=sys.stderr, flush=True),
     )
     print(
         f"o2vmap demo: {report['mapping']['frames']} frames at {report['fps']:.2f} fps "
@@ -70,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {text:<20} IoU {'n/a' if iou is None else f'{iou:.3f}'}")
     if report["note"]:
         print(f"  note: {report['note']}")
-    print(f"  report: {Path(args.out) / 'report.json'} ({report['seconds']['total']:.1f} s)")
+    out = Path(args.out)
+    print(f"  report: {out / 'report.json'}, {out / 'report.md'} ({report['seconds']['total']:.1f} s)")
+    print(f"  summary images (RGB | relevance | ground truth): {out / 'summary'}")
     if "agent" in report:
         agent_report = report["agent"]
         print(
