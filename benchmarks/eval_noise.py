@@ -22,12 +22,36 @@ import time
 from pathlib import Path
 from typing import Any
 
-from eval_sim import MemoSegmenter
+import numpy as np
 
 from o2vmap.datasets.sim import make_scene
 from o2vmap.datasets.sim_scenes import SCENES
+from o2vmap.eval.cache import image_key
 from o2vmap.eval.runner import METHODS, EvalConfig, backend_options, mapper_config, run_eval
-from o2vmap.perception import make_segmenter
+from o2vmap.perception import MaskSet, Segmenter, make_segmenter
+
+
+class DiskMemoSegmenter(Segmenter):
+    """Segments each distinct image once, keeping the masks in a folder (keyed by the pixels) across runs."""
+
+    def __init__(self, inner: Segmenter, folder: Path) -> None:
+        """Wrap a segmenter; masks go to ``folder/<image hash>.npz``."""
+        self.inner = inner
+        self.name = inner.name
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def segment(self, rgb: np.ndarray, *args: object, **kwargs: object) -> MaskSet:
+        """The wrapped segmenter's masks, computed once per image."""
+        path = self.folder / f"{image_key(rgb).hex()}.npz"
+        if path.is_file():
+            data = np.load(path)
+            masks = np.unpackbits(data["bits"], axis=-1, count=rgb.shape[1]).astype(bool)
+            return MaskSet.from_masks(masks.reshape(-1, *rgb.shape[:2]), data["scores"])
+        out = self.inner.segment(rgb, *args, **kwargs)
+        np.savez(path.with_suffix(".tmp.npz"), bits=np.packbits(out.masks, axis=-1), scores=out.scores)
+        path.with_suffix(".tmp.npz").replace(path)
+        return out
 
 
 def _floats(text: str) -> list[float]:
@@ -115,7 +139,10 @@ def main() -> int:
             )
             if segmenter is None:  # one segmenter per scene, its masks shared by every P
                 options = backend_options(mapper_config(config).perception, "segmenter", args.segmenter)
-                segmenter = MemoSegmenter(make_segmenter(args.segmenter, **options))
+                key = f"{args.segmenter}_{'_'.join(f'{k}-{v}' for k, v in sorted(options.items()))}"
+                segmenter = DiskMemoSegmenter(
+                    make_segmenter(args.segmenter, **options), Path(args.cache) / "masks" / key
+                )
             report = run_eval(
                 folder,
                 config,

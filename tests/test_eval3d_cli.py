@@ -115,6 +115,7 @@ def test_eval3d_custom_report_agrees_with_an_independent_metric(
             assert report["per_class"][name]["iou"] == pytest.approx(ref["iou"][c], abs=1e-6)
             assert report["per_class"][name]["acc"] == pytest.approx(ref["acc"][c], abs=1e-6)
     assert report["template"] == "This is a photo of a {}" and report["point_source"] == "leaves" and report["k"] == 5
+    assert report["rule"].startswith("argmax") and "all of the protocol's classes" in report["rule"]
     assert report["simulated_features"] is True and report["embedder"] == "oracle"
     assert report["labelled_points"] > 0 and report["predicted_classes"] >= 2
     # oracle features on 10 tiny frames: well above chance (1/6), the same order as the bar (>= 0.5 at 160x120)

@@ -79,6 +79,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="write the JSON report here")
 
 
+def _semantic_every(args: argparse.Namespace) -> int | None:
+    """``--semantic-every``, else None where ``--set semantic_every=N`` gives it, else ``--eval-every``."""
+    if args.semantic_every is not None:
+        return args.semantic_every
+    if any(item.split("=", 1)[0].strip() == "semantic_every" for item in args.overrides):
+        return None  # the --set value stands
+    return args.eval_every
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the evaluation, print the table and write the report.
 
@@ -104,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames,
         eval_every=args.eval_every,
         preset=args.preset,
-        semantic_every=args.eval_every if args.semantic_every is None else args.semantic_every,
+        semantic_every=_semantic_every(args),
         field_enabled=args.field,
         rule=args.rule,
         threshold=args.threshold,

@@ -154,6 +154,9 @@ def evaluate_map(
             "template": template,
             "prompts": [template.format(n) for n in protocol.class_names],
             "point_source": source,
+            "rule": "argmax of each observed leaf's relevancy over all of the protocol's classes (every class "
+            "competes, so no 'none' is needed); unobserved leaves get no class; each vertex takes the majority "
+            "class of its k nearest labelled points",
             "k": int(k),
             "tie_break": "smallest class index among the most frequent",
             "map_points": int(points.labels.size),

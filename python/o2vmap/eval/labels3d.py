@@ -3,8 +3,9 @@
 Labelled points (``source``):
 
 - ``leaves`` (default): every leaf voxel that holds a language observation, sampled on a grid of the finest leaf
-  side in the map (8 cm with 16 cm base voxels split once): an unsplit leaf gives its 8 cell centres, a split
-  child its own centre. The leaf is where o2vmap stores a feature, so each point carries exactly what the map
+  side in the map (8 cm with 16 cm base voxels split once, 2 cm at the default split depth 3; the grid coarsens
+  by factors of 2 beyond 5 million points): an unsplit leaf gives its cell centres, the finest child its own
+  centre. The leaf is where o2vmap stores a feature, so each point carries exactly what the map
   answers there; it needs no field; and every part of the map weighs by its volume, not by how often it was split.
 - ``centres``: one point per observed leaf, at its centre. Objects smaller than three leaves then lose every
   k = 5 vote to the bigger leaves around them (measured on the built-in scenes: 0.10 to 0.20 lower mIoU).
