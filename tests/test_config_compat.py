@@ -31,6 +31,8 @@ RUN_SETTINGS = [
     "field.enabled=false",
     "perception.schedule=every",  # the older run's schedule (today's cpu preset: the novelty rule, never waiting)
     "perception.when_busy=wait",
+    "core.max_depth=1",  # the split defaults when the older manifest was written
+    "core.split_min_pixels=4",
 ]
 """The ``--set`` list of the run whose older manifest config is in the data file (``run_manifest``)."""
 

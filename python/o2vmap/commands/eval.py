@@ -1,6 +1,8 @@
 """``o2vmap eval SCENE_DIR``: the arguments of :func:`o2vmap.eval.runner.run_eval`.
 
-``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``.
+``o2vmap eval SCENE_DIR --embedder E --segmenter S --methods full,2d,no-voting,no-split --frames A:B:S --out R.json``;
+``--label-noise P --feature-noise S`` give the oracle per-frame mistakes; ``--config FILE`` and ``--set KEY=VALUE``
+(dotted from the MapperConfig root, as for ``o2vmap map``) set everything else.
 
 Several scenes (``o2vmap eval SCENE_A SCENE_B --out DIR``, or a quoted glob) write ``DIR/<scene folder name>.json``
 each, one after another or, with ``--ray [ADDRESS]``, as Ray tasks (:mod:`o2vmap.commands.scenes`); a scene whose
@@ -16,8 +18,9 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from o2vmap.commands.arguments import add_noise_options, add_set_option, check_noise_options
 from o2vmap.commands.scenes import GLOB_CHARACTERS, add_scene_options
-from o2vmap.eval.baseline2d import DEFAULT_THRESHOLD, RULES
+from o2vmap.eval.baseline2d import DEFAULT_RULE, DEFAULT_THRESHOLD, RULES
 from o2vmap.eval.runner import METHODS, EvalConfig
 
 if TYPE_CHECKING:
@@ -66,6 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=_frames, default=slice(None), help="frames to map, A:B:S (default all)")
     parser.add_argument("--eval-every", type=int, default=1, help="evaluate every n-th mapped frame (default 1)")
     parser.add_argument("--preset", default="cpu", choices=("cpu", "paper"), help="MapperConfig preset")
+    parser.add_argument("--config", type=Path, default=None, help="partial config file (.json, .toml, .yaml)")
+    add_set_option(parser, "applied to the 3D methods' maps and to the chosen perception backends")
+    add_noise_options(parser)
     parser.add_argument(
         "--semantic-every",
         type=int,
@@ -76,10 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--field", action="store_true", help="train the neural field too (slower)")
     parser.add_argument(
         "--rule",
-        default="argmax",
+        default=DEFAULT_RULE,
         choices=(*RULES, "segment"),
-        help="pixel decision rule for every method (default argmax over the scene's queries); segment: the "
-        "mapper's own Mapper.segment for the 3D methods and threshold for 2d",
+        help="pixel decision rule for every method (default classes: argmax over the queries and the scene's other "
+        "ground-truth classes, none where another class wins or nothing beats the canonical negatives; argmax: over "
+        "the queries alone); segment: the mapper's own Mapper.segment for the 3D methods and threshold for 2d",
     )
     parser.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help="relevance threshold (0.5)")
     parser.add_argument("--no-3d", action="store_true", help="skip the voxel metrics")
@@ -88,6 +95,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", default=None, help="write the JSON report here (with several scenes: the folder of their reports)"
     )
     add_scene_options(parser)
+
+
+def _semantic_every(args: argparse.Namespace) -> int | None:
+    """``--semantic-every``, else None where ``--set semantic_every=N`` gives it, else ``--eval-every``."""
+    if args.semantic_every is not None:
+        return args.semantic_every
+    if any(item.split("=", 1)[0].strip() == "semantic_every" for item in args.overrides):
+        return None  # the --set value stands
+    return args.eval_every
 
 
 def run(args: argparse.Namespace) -> int:
@@ -178,6 +194,7 @@ def _report_row(task: SceneTask) -> dict[str, str]:
 
 def _eval_config(args: argparse.Namespace) -> EvalConfig:
     """The :class:`~o2vmap.eval.runner.EvalConfig` of the arguments (checked)."""
+    check_noise_options(args, args.embedder)
     segmenter_config = {}
     if args.points_per_side is not None:
         if args.segmenter not in ("mobilesam", "sam"):
@@ -190,11 +207,15 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
         frames=args.frames,
         eval_every=args.eval_every,
         preset=args.preset,
-        semantic_every=args.eval_every if args.semantic_every is None else args.semantic_every,
+        semantic_every=_semantic_every(args),
         field_enabled=args.field,
         rule=args.rule,
         threshold=args.threshold,
         with_3d=not args.no_3d,
         segmenter_config=segmenter_config,
+        config_file=None if args.config is None else str(args.config),
+        overrides=tuple(args.overrides),
+        label_noise=args.label_noise,
+        feature_noise=args.feature_noise,
     )
     return config
