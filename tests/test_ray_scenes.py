@@ -72,7 +72,7 @@ def test_eval_of_two_scenes_on_ray_gives_the_reports_of_two_serial_runs(
     # ... unless it was made with other settings: that scene is reported, not skipped or overwritten
     assert cli.main(["eval", "tabletop", "living", *EVAL, "--rule", "threshold", "--out", "many", "--ray"]) == 1
     err = capsys.readouterr().err
-    assert err.count("made with other settings (rule: 'argmax' there, 'threshold' asked)") == 2
+    assert err.count("made with other settings (rule: 'classes' there, 'threshold' asked)") == 2
     assert {p.name: p.stat().st_mtime_ns for p in (scenes / "many").iterdir()} == before
 
 
