@@ -15,6 +15,7 @@ Run: ``PYTHONPATH=python python3 benchmarks/eval_noise.py --segmenter mobilesam 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shlex
 import sys
@@ -107,6 +108,7 @@ def main() -> int:
     parser.add_argument("--semantic-every", type=int, default=2, help="perception every n-th frame (default 2)")
     parser.add_argument("--eval-every", type=int, default=2, help="evaluate every n-th frame (default 2)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="KEY=VALUE, as o2vmap eval")
+    parser.add_argument("--rule", default="classes", help="pixel decision rule (default classes, as o2vmap eval)")
     parser.add_argument("--no-3d", action="store_true", help="skip the voxel metrics")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--cache", default="/tmp/o2vmap_eval_sim", help="folder of rendered scenes")
@@ -136,10 +138,12 @@ def main() -> int:
                 label_noise=p,
                 feature_noise=args.feature_noise,
                 with_3d=not args.no_3d,
+                rule=args.rule,
             )
             if segmenter is None:  # one segmenter per scene, its masks shared by every P
                 options = backend_options(mapper_config(config).perception, "segmenter", args.segmenter)
-                key = f"{args.segmenter}_{'_'.join(f'{k}-{v}' for k, v in sorted(options.items()))}"
+                digest = hashlib.blake2b(repr(sorted(options.items())).encode(), digest_size=8).hexdigest()
+                key = f"{args.segmenter}_{digest}"
                 segmenter = DiskMemoSegmenter(
                     make_segmenter(args.segmenter, **options), Path(args.cache) / "masks" / key
                 )

@@ -68,3 +68,20 @@ def test_evaluate_voxels_unscored_count_as_misses() -> None:
     votes.add(np.array([1, 2]), np.array([0, 0]))
     out = evaluate_voxels(votes, lambda text: (np.array([1]), np.array([0.9])), ["mug"])
     assert out["unscored_voxels"] == 1 and out["miou"] == pytest.approx(0.5)
+
+
+def test_volume_weighting_counts_a_split_leaf_as_its_parent() -> None:
+    # one 16 cm "table" leaf, and a split leaf: eight 8 cm children, one of them wrong ("mug" on the table)
+    votes = VoxelVotes(2)
+    leaves = np.arange(9)
+    votes.add(leaves, np.zeros(9, dtype=np.int64))  # all table in the ground truth
+    rel = {"table": (leaves, np.array([0.9] * 8 + [0.1])), "mug": (leaves, np.array([0.1] * 8 + [0.9]))}
+    volume = np.array([0.16**3] + [0.08**3] * 8)
+    weighted = evaluate_voxels(votes, lambda text: rel[text], ["table", "mug"], leaf_volume=lambda ids: volume[ids])
+    plain = evaluate_voxels(votes, lambda text: rel[text], ["table", "mug"])
+    assert plain["weighting"] == "leaf" and plain["per_class"]["table"]["iou"] == pytest.approx(8 / 9)
+    assert weighted["weighting"] == "volume" and weighted["voxels"] == 9
+    assert weighted["per_class"]["table"]["iou"] == pytest.approx(15 / 16)  # 1 + 7/8 of 2 parent volumes
+    assert weighted["per_leaf"]["miou"] == pytest.approx(plain["miou"])
+    with pytest.raises(ValueError, match="weights"):
+        semantic_scores(np.array([0]), np.array([0]), ["a"], weights=np.array([-1.0]))

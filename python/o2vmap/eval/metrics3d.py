@@ -11,6 +11,12 @@ Prediction: for each class name ``c`` of the scene's class list, the method's vo
 Scores over the ignored-free voxels: IoU_c = TP / (TP + FP + FN), Acc_c = TP / (TP + FN); ``miou`` and ``macc``
 average over the classes with at least one ground-truth voxel; ``fwiou`` = sum_c freq_c IoU_c with freq_c the
 share of ground-truth voxels of class c.
+
+Weighting: with ``leaf_volume`` (:func:`evaluate_voxels`; the runner passes it) each voxel counts by its volume, so
+a leaf split into 8 children still weighs what it did whole and the scores do not depend on how finely the map
+splits at boundaries (the same reason the public protocol samples leaves on a grid, :mod:`o2vmap.eval.labels3d`);
+the per-leaf counts (every leaf one vote, which over-weights the many small boundary leaves of a finely split map)
+are kept under ``per_leaf``. Without it every voxel counts once.
 """
 
 from __future__ import annotations
@@ -76,56 +82,70 @@ class VoxelVotes:
         return leaves, best - 1
 
 
-def confusion_matrix(target: np.ndarray, pred: np.ndarray, num_classes: int) -> np.ndarray:
+def confusion_matrix(
+    target: np.ndarray, pred: np.ndarray, num_classes: int, weights: np.ndarray | None = None
+) -> np.ndarray:
     """Confusion counts ``M[gt, pred]`` over entries with ``target >= 0``.
 
     Args:
         target: int ``(N,)`` ground-truth classes, -1 = ignored.
         pred: int ``(N,)`` predicted classes in ``[0, num_classes)``, or -1 = no prediction (last column).
         num_classes: Number of classes C.
+        weights: float ``(N,)`` non-negative weight of each entry; None: each counts 1.
 
     Returns:
-        int64 ``(C, C + 1)``; column C counts voxels without a prediction.
+        ``(C, C + 1)`` (int64 counts, float64 sums of weights with ``weights``); column C counts voxels without a
+        prediction.
     """
     target = np.asarray(target, dtype=np.int64).reshape(-1)
     pred = np.asarray(pred, dtype=np.int64).reshape(-1)
     if target.shape != pred.shape:
         raise ValueError(f"target {target.shape} and pred {pred.shape} must match")
+    if weights is not None:
+        weights = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if weights.shape != target.shape or np.any(~np.isfinite(weights)) or np.any(weights < 0):
+            raise ValueError(f"weights must be finite and >= 0 with shape {target.shape}, got {weights.shape}")
     keep = target >= 0
     if np.any((target[keep] >= num_classes) | (pred[keep] < -1) | (pred[keep] >= num_classes)):
         raise ValueError(f"target must be < {num_classes} and pred in [-1, {num_classes})")
     cols = num_classes + 1
     flat = target[keep] * cols + np.where(pred[keep] < 0, num_classes, pred[keep])
-    return np.bincount(flat, minlength=num_classes * cols).reshape(num_classes, cols)
+    if weights is None:
+        return np.bincount(flat, minlength=num_classes * cols).reshape(num_classes, cols)
+    return np.bincount(flat, weights=weights[keep], minlength=num_classes * cols).reshape(num_classes, cols)
 
 
-def semantic_scores(target: np.ndarray, pred: np.ndarray, class_names: Sequence[str]) -> dict[str, object]:
+def semantic_scores(
+    target: np.ndarray, pred: np.ndarray, class_names: Sequence[str], weights: np.ndarray | None = None
+) -> dict[str, object]:
     """mIoU, mAcc and frequency-weighted mIoU of voxel labels.
 
     Args:
         target: int ``(N,)`` ground-truth class per voxel, -1 = ignored.
         pred: int ``(N,)`` predicted class per voxel, -1 = none (counts as a miss).
         class_names: The class list (defines C).
+        weights: float ``(N,)`` weight of each voxel (e.g. its volume); None: each voxel counts once.
 
     Returns:
         ``{"miou", "macc", "fwiou", "voxels", "per_class": {name: {"iou", "acc", "voxels"}}}``; the means are
-        None when no voxel is labelled.
+        None when no voxel is labelled; ``voxels`` counts voxels whatever the weights.
     """
     num = len(class_names)
-    conf = confusion_matrix(target, pred, num)
+    conf = confusion_matrix(target, pred, num, weights)
+    counted = confusion_matrix(target, pred, num).sum(axis=1)
     tp = np.diag(conf[:, :num]).astype(np.float64)
     gt_count = conf.sum(axis=1).astype(np.float64)
     pred_count = conf[:, :num].sum(axis=0).astype(np.float64)
     union = gt_count + pred_count - tp
     present = gt_count > 0
-    iou = np.where(union > 0, tp / np.maximum(union, 1), 0.0)
-    acc = np.where(present, tp / np.maximum(gt_count, 1), 0.0)
+    iou = np.where(union > 0, tp / np.where(union > 0, union, 1.0), 0.0)
+    acc = np.where(present, tp / np.where(present, gt_count, 1.0), 0.0)
     total = gt_count.sum()
     per_class = {
         str(name): {
             "iou": float(iou[c]) if present[c] else None,
             "acc": float(acc[c]) if present[c] else None,
-            "voxels": int(gt_count[c]),
+            "voxels": int(counted[c]),
         }
         for c, name in enumerate(class_names)
     }
@@ -135,7 +155,7 @@ def semantic_scores(target: np.ndarray, pred: np.ndarray, class_names: Sequence[
         "miou": float(iou[present].mean()),
         "macc": float(acc[present].mean()),
         "fwiou": float((gt_count / total * iou).sum()),
-        "voxels": int(total),
+        "voxels": int(counted.sum()),
         "per_class": per_class,
     }
 
@@ -153,6 +173,7 @@ def evaluate_voxels(
     relevance_of: Callable[[str], tuple[np.ndarray, np.ndarray]],
     class_names: Sequence[str],
     template: str = PROMPT_TEMPLATE,
+    leaf_volume: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict[str, object]:
     """3D scores of one method.
 
@@ -161,10 +182,13 @@ def evaluate_voxels(
         relevance_of: Text -> ``(leaf_ids (L,), relevancy (L,))`` of the method's map.
         class_names: The scene's class list (order of ``votes``' class indices).
         template: Prompt template applied to each class name.
+        leaf_volume: Leaf ids -> their volumes: each voxel then counts by its volume (see the module docstring);
+            None: each counts once.
 
     Returns:
-        :func:`semantic_scores`' dict plus ``"template"`` and ``"unscored_voxels"`` (labelled voxels the map
-        gave no relevance for; they count as misses).
+        :func:`semantic_scores`' dict plus ``"template"``, ``"weighting"`` (``"volume"`` or ``"leaf"``),
+        ``"unscored_voxels"`` (labelled voxels the map gave no relevance for; they count as misses) and, with
+        ``leaf_volume``, ``"per_leaf"``: ``miou``, ``macc``, ``fwiou`` with every leaf counted once.
     """
     leaves, target = votes.labels()
     keep = target >= 0
@@ -183,7 +207,12 @@ def evaluate_voxels(
         scored[pos[hit]] = True
     pred = predict_labels(rel) if leaves.size else np.zeros(0, dtype=np.int64)
     pred = np.where(scored, pred, -1)
-    out = semantic_scores(target, pred, class_names)
+    weights = None if leaf_volume is None else np.asarray(leaf_volume(leaves), dtype=np.float64).reshape(-1)
+    out = semantic_scores(target, pred, class_names, weights)
     out["template"] = template
+    out["weighting"] = "leaf" if weights is None else "volume"
     out["unscored_voxels"] = int((~scored).sum())
+    if weights is not None:
+        per_leaf = semantic_scores(target, pred, class_names)
+        out["per_leaf"] = {key: per_leaf[key] for key in ("miou", "macc", "fwiou")}
     return out

@@ -494,7 +494,27 @@ def voxel_scores(mapper: Any, scene: _Scene, frames: Sequence[Frame], stride: in
         leaf_ids, relevancy, _ = mapper.voxel_relevance(text)
         return np.asarray(leaf_ids), np.asarray(relevancy).reshape(-1)
 
-    return evaluate_voxels(votes, relevance_of, scene.class_names)
+    return evaluate_voxels(votes, relevance_of, scene.class_names, leaf_volume=leaf_volumes(mapper))
+
+
+def leaf_volumes(mapper: Any) -> Callable[[np.ndarray], np.ndarray] | None:
+    """Leaf ids -> volumes (m^3) from the mapper's leaf snapshot; None when it has none (each leaf counts once)."""
+    snapshot = getattr(mapper, "leaf_snapshot", None)
+    if not callable(snapshot):
+        return None
+    snap = snapshot()
+    ids = np.asarray(snap.leaf_ids, dtype=np.int64)
+    order = np.argsort(ids)
+    ids, volumes = ids[order], np.asarray(snap.sizes, dtype=np.float64)[order] ** 3
+
+    def volume_of(leaves: np.ndarray) -> np.ndarray:
+        leaves = np.asarray(leaves, dtype=np.int64)
+        if ids.size == 0:
+            return np.zeros(leaves.size)
+        pos = np.clip(np.searchsorted(ids, leaves), 0, ids.size - 1)
+        return np.where(ids[pos] == leaves, volumes[pos], 0.0)
+
+    return volume_of
 
 
 def _fmt(value: float | None) -> str:
