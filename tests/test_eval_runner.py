@@ -219,3 +219,20 @@ def test_cli_eval_noise_and_settings_are_recorded(
     assert "--label-noise" in capsys.readouterr().err
     assert main([*base, "--methods", "2d", "--label-noise", "2"]) == 1
     assert "[0, 1]" in capsys.readouterr().err
+
+
+def test_leaf_volumes_are_exact_relative_volumes() -> None:
+    """A leaf split k times fewer than the finest weighs 8 ** k; sums of them do not depend on the order."""
+    from types import SimpleNamespace
+
+    from o2vmap.eval.runner import leaf_volumes
+
+    sizes = np.array([0.16, 0.08, 0.04, 0.16, 0.02], np.float32)  # the core's float32 leaf sizes
+    snap = SimpleNamespace(leaf_ids=np.array([7, 3, 11, 5, 2]), sizes=sizes)
+    volume_of = leaf_volumes(SimpleNamespace(leaf_snapshot=lambda: snap))
+    assert volume_of is not None
+    assert volume_of(np.array([7, 3, 11, 5, 2, 99])).tolist() == [512.0, 64.0, 8.0, 512.0, 1.0, 0.0]  # 99: no leaf
+    rng = np.random.default_rng(0)
+    leaves = rng.choice([7, 3, 11, 5, 2], size=10_000)
+    weights = volume_of(leaves)
+    assert weights.sum() == weights[rng.permutation(weights.size)].sum() == np.sort(weights).sum()

@@ -505,14 +505,24 @@ def voxel_scores(mapper: Any, scene: _Scene, frames: Sequence[Frame], stride: in
 
 
 def leaf_volumes(mapper: Any) -> Callable[[np.ndarray], np.ndarray] | None:
-    """Leaf ids -> volumes (m^3) from the mapper's leaf snapshot; None when it has none (each leaf counts once)."""
+    """Leaf ids -> relative volumes from the mapper's leaf snapshot; None when it has none (each leaf counts once).
+
+    A leaf ``k`` splits finer than the largest weighs ``8 ** (K - k)`` (the finest leaf, ``K`` splits down, weighs
+    1): exact integers, so the scores' sums do not depend on the order the leaves come in (m^3 in floating point
+    would, in the last bits: a report would then depend on the core's thread count). The scores are ratios, so
+    the unit does not matter.
+    """
     snapshot = getattr(mapper, "leaf_snapshot", None)
     if not callable(snapshot):
         return None
     snap = snapshot()
     ids = np.asarray(snap.leaf_ids, dtype=np.int64)
     order = np.argsort(ids)
-    ids, volumes = ids[order], np.asarray(snap.sizes, dtype=np.float64)[order] ** 3
+    ids, sizes = ids[order], np.asarray(snap.sizes, dtype=np.float64)[order]
+    if sizes.size and not (np.all(np.isfinite(sizes)) and np.all(sizes > 0)):
+        raise ValueError("leaf sizes must be finite and > 0")
+    splits = np.round(np.log2(sizes.max() / sizes)) if sizes.size else sizes
+    volumes = 8.0 ** (splits.max() - splits) if sizes.size else sizes
 
     def volume_of(leaves: np.ndarray) -> np.ndarray:
         leaves = np.asarray(leaves, dtype=np.int64)
