@@ -79,7 +79,7 @@ class CoreConfig(Checked):
     """Octree levels below a base voxel (1: one split into 8 children of half the edge, the paper's 8 cm; 0: never
     split). Default 3: down to 2 cm leaves, only where masks disagree (object boundaries): with ground-truth masks
     and oracle features at 160x120 the built-in scenes render 0.92-0.96 mean IoU against 0.79-0.93 at depth 1, for
-    1.3-1.5x the leaves and map bytes (benchmarks/results/README.md)."""
+    1.3-1.5x the leaves and map bytes (2.1-2.2x with MobileSAM's ragged masks; benchmarks/results/README.md)."""
     num_scales: Annotated[int, Range(ge=1, le=16)] = 3
     """Label maps per frame: each pixel keeps its top ``num_scales`` masks by score (the paper: 3)."""
     queue_capacity: Annotated[int, Range(ge=1, le=64)] = 4
