@@ -29,6 +29,8 @@ RUN_SETTINGS = [
     "core.instance_min_points=5",
     "semantic_every=2",
     "field.enabled=false",
+    "perception.schedule=every",  # the older run's schedule (today's cpu preset: the novelty rule, never waiting)
+    "perception.when_busy=wait",
     "core.max_depth=1",  # the split defaults when the older manifest was written
     "core.split_min_pixels=4",
 ]

@@ -362,6 +362,13 @@ def mapper_config(config: EvalConfig, method: str = "full") -> Any:
     if config.semantic_every is not None:
         tree["semantic_every"] = config.semantic_every
     tree["field"]["enabled"] = config.field_enabled
+    # the protocol perceives every semantic_every-th frame (the frames the 2d baseline is scored on), whatever the
+    # timing: not the preset's novelty schedule, unless --set / --config asks for another
+    named = {o.split("=", 1)[0].strip() for o in config.overrides}
+    if "perception.schedule" not in named:
+        perception["schedule"] = "every"
+    if "perception.when_busy" not in named:
+        perception["when_busy"] = "wait"
     return build(type(base), tree)
 
 

@@ -1,18 +1,24 @@
-"""The embedder interface, mask-crop preparation and device helpers shared by the language backends."""
+"""The embedder interface, mask-crop preparation and device helpers shared by the language backends.
+
+Importing it loads no torch (a loaded run answers text queries without it); :func:`resolve_device` imports it.
+"""
 
 from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import torch
 
 from o2vmap.perception.config import CropConfig, DeviceConfig
 from o2vmap.perception.masks import MaskSet
 from o2vmap.perception.relevancy import DEFAULT_NEGATIVES, relevancy
 from o2vmap.perception.segmenter import check_rgb
+
+if TYPE_CHECKING:
+    import torch
 
 
 class Embedder(abc.ABC):
@@ -65,6 +71,15 @@ class Embedder(abc.ABC):
             float32 ``(N, T)``.
         """
         return relevancy(features, self.encode_text(queries), self.encode_text(negatives))
+
+    def threads(self) -> dict[str, Any]:
+        """Effective thread settings of the pools this backend runs on (for run summaries).
+
+        The default: the backend's models run in torch's process-wide pool (shared with the field).
+        """
+        from o2vmap.perception.threads import torch_threads
+
+        return {"torch": torch_threads()}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, dim={self.dim})"
@@ -152,6 +167,8 @@ def resolve_device(config: DeviceConfig) -> tuple[torch.device, torch.dtype]:
     Raises:
         RuntimeError: If CUDA is asked for and not available.
     """
+    import torch
+
     device = torch.device(config.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(f"device {config.device!r} asked for but CUDA is not available")
