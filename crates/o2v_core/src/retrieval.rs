@@ -1213,6 +1213,32 @@ fn unflat(d: &Decoder, v: Vec<f32>, what: &str) -> Result<Vec<Vec3>> {
 }
 
 /// The value checks of [`RetrievalMap::decode`] on a table whose lengths already agree.
+/// A decoded instance's centroid and extents must lie in the map's grid range, as
+/// [`VoxelMap::observe_instance_boxes`] requires of every box it is given: a map file cannot hold an instance the
+/// API would refuse (found by the map decoder fuzz: an extent at 1e30 m loaded, then observing it again failed).
+fn check_instance_boxes_in_grid(d: &Decoder, t: &InstanceTable, voxel_size: f32) -> Result<()> {
+    for (name, column) in [
+        ("centroids", &t.centroids),
+        ("extent_min", &t.extent_min),
+        ("extent_max", &t.extent_max),
+    ] {
+        if let Some(i) = column
+            .iter()
+            .position(|&p| crate::key::voxel_key(p, voxel_size).is_none())
+        {
+            return Err(d.error(
+                name,
+                format!(
+                    "instance {i} is at {}, outside the map's grid range (|x|, |y|, |z| < {:.3e} m)",
+                    column[i],
+                    crate::key::MAX_GRID_COORD as f64 * voxel_size as f64
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn check_instance_values(d: &Decoder, t: &InstanceTable, dim: usize) -> Result<()> {
     for (i, row) in t.features.chunks_exact(dim.max(1)).enumerate() {
         let norm = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
@@ -1343,6 +1369,7 @@ impl RetrievalMap {
         let map = RetrievalMap::from_table(config.retrieval.clone(), config.feature_dim, table)
             .map_err(|e| d.error("columns", format!("inconsistent lengths ({e})")))?;
         check_instance_values(d, &map.table, map.dim)?;
+        check_instance_boxes_in_grid(d, &map.table, config.voxel_size)?;
         Ok(map)
     }
 }

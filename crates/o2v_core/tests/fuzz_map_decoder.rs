@@ -126,6 +126,21 @@ fn fuzz_map_decoder_for_a_while() {
     stats.assert_reached_every_section();
 }
 
+/// Inputs the fuzz once failed on, each refused now by the decoder (tests/data/regressions).
+#[test]
+fn past_fuzz_failures_are_refused() {
+    // seed 1797553324584439761, case 3315: an instance extent at 1e30 m loaded, then observing it again failed
+    let bytes = include_bytes!("data/regressions/instance_extent_outside_grid.o2vmap");
+    match o2v_core::VoxelMap::from_bytes(bytes) {
+        Err(o2v_core::O2vError::Format(m)) => assert!(m.contains("extent_max") && m.contains("grid range"), "{m}"),
+        other => panic!(
+            "expected a format error naming extent_max, got {:?}",
+            other.map(|_| "a map")
+        ),
+    }
+    assert!(matches!(map_mutator::check_map_bytes(bytes), Ok(Outcome::Refused(_))));
+}
+
 #[test]
 fn the_seed_maps_load_and_pass_the_checks() {
     for (name, bytes) in map_mutator::SEED_FILES {
