@@ -105,6 +105,8 @@ class OnlineBenchOptions:
     """Score the IoU on every n-th mapped frame."""
     after: MapperConfig | None = None
     """The config of the ``after`` run; None: today's ``cpu`` preset."""
+    after_overrides: list[str] = field(default_factory=list)
+    """How ``after`` differs from today's preset (``--set`` items; reported in the JSON)."""
 
 
 def run_online_bench(options: OnlineBenchOptions, progress: Any = None) -> dict[str, Any]:
@@ -174,6 +176,7 @@ def run_online_bench(options: OnlineBenchOptions, progress: Any = None) -> dict[
         "embedder": _model_names(models["after"])["embedder"],
         "simulated_features": bool(getattr(models["after"][1], "simulated", False)),
         "before_pipeline": before_pipeline(before_config),
+        "after_overrides": list(options.after_overrides),
         "fps_before": before["fps"],
         "fps_after": after["fps"],
         "speedup": after["fps"] / before["fps"] if before["fps"] > 0 else None,
@@ -269,9 +272,10 @@ def _map_run(
         load_start = _load()
         cpu = time.process_time()
         start = time.perf_counter()
+        integrated: list[int] = []
         for frame in frames:
-            mapper.add_frame(frame)
-        mapper.flush()
+            integrated += mapper.add_frame(frame)["integrated"]
+        integrated += mapper.flush()["integrated"]
         wall = time.perf_counter() - start
         cpu = time.process_time() - cpu
         summary = mapper.summary()
@@ -280,6 +284,7 @@ def _map_run(
             "seconds": wall,
             "fps": len(frames) / wall if wall > 0 else float("nan"),
             "perceived": int(mapper.semantic_frames),
+            "perceived_frames": [int(i) for i in integrated],
             "decisions": summary["perception"]["decisions"],
             "replaced": summary["perception"]["replaced"],
             "stage_seconds": {k: round(v, 3) for k, v in sorted(summary["seconds"].items())},

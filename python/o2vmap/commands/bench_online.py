@@ -22,6 +22,7 @@ def _frames(text: str) -> slice:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the benchmark's options."""
+    from o2vmap.commands.arguments import add_set_option
     from o2vmap.perception.registry import EMBEDDERS, SEGMENTERS
 
     parser.add_argument("scene", metavar="SCENE", type=Path, help="dataset folder (with gt/ for the IoU)")
@@ -35,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--eval-every", type=int, default=5, help="score the IoU on every n-th mapped frame (default 5)"
     )
+    add_set_option(parser, "applied to the 'after' run only (today's cpu preset), to try settings against 'before'")
     parser.add_argument("--json", action="store_true", help="print one JSON object (progress goes to stderr)")
 
 
@@ -46,7 +48,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--eval-every: expected >= 1, got {args.eval_every}")
     if not args.scene.exists():
         raise ValueError(f"SCENE: no such folder: {args.scene}")
+    after = None
+    if args.overrides:
+        from o2vmap.io.config_file import build_config
+
+        after = build_config("cpu", None, args.overrides)
     options = OnlineBenchOptions(
+        after=after,
+        after_overrides=list(args.overrides),
         scene=args.scene,
         frames=args.frames,
         segmenter=args.segmenter,
