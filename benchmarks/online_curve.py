@@ -13,7 +13,8 @@ on timing), without the field; then each scene query's relevance is rendered at 
 with its measured depth and scored like ``o2vmap bench online`` (mean over queries of the pooled 2D IoU, argmax
 rule). Sweeps: ``every`` with n in ``--every``; ``novelty`` with each threshold in ``--thresholds`` and the
 ``cpu`` preset's gaps (and with ``min_gap`` 1). Prints and writes one JSON object: per scene and setting the
-perceived frames and the mean IoU.
+perceived frames and the mean IoU; ``--markdown PATH`` also writes the curve as tables (``--render JSON``
+writes the tables of an earlier result without mapping).
 """
 
 from __future__ import annotations
@@ -107,6 +108,27 @@ def run_scene(name: str, args: argparse.Namespace, root: Path) -> dict[str, Any]
     return {"frames": len(frames), "size": [width, height], "queries": [q.text for q in queries], "rows": rows}
 
 
+def markdown(result: dict[str, Any]) -> str:
+    """The curve as one markdown table per scene: setting, perceived frames, mean IoU (sorted by perceived)."""
+    lines = [
+        "# Mean IoU against perceived frames",
+        "",
+        f"Command: `{result['command']}`",
+        "",
+        f"Segmenter `{result['segmenter']}`, embedder `{result['embedder']}`"
+        + (" (SIMULATED features from ground truth)" if result.get("simulated_features") else "")
+        + f"; {result['protocol']}.",
+    ]
+    for name, scene in result["scenes"].items():
+        width, height = scene["size"]
+        lines += ["", f"## {name} ({scene['frames']} frames, {width}x{height})", ""]
+        lines += ["| setting | perceived | mean IoU |", "|---|---:|---:|"]
+        for row in sorted(scene["rows"], key=lambda r: (r["schedule"], r["perceived"])):
+            iou = "-" if row["mean_iou"] is None else f"{row['mean_iou']:.4f}"
+            lines.append(f"| {row['setting']} | {row['perceived']} | {iou} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the sweep on the chosen scenes and write the JSON."""
     from o2vmap.datasets.sim_scenes import SCENES
@@ -122,7 +144,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every", default="1,2,3,4,6,8,10,15,20,30", help="n of the every-n-th settings")
     parser.add_argument("--thresholds", default="0.05,0.1,0.15,0.2,0.3,0.4,0.5,0.6", help="novelty thresholds")
     parser.add_argument("--out", type=Path, default=None, help="write the JSON here")
+    parser.add_argument("--markdown", type=Path, default=None, help="also write the curve as markdown tables here")
+    parser.add_argument("--render", type=Path, default=None, help="only write --markdown of this earlier JSON result")
     args = parser.parse_args(argv)
+    if args.render is not None:
+        if args.markdown is None:
+            parser.error("--render needs --markdown")
+        args.markdown.write_text(markdown(json.loads(args.render.read_text())))
+        return 0
     args.every = [int(v) for v in args.every.split(",")]
     args.thresholds = [float(v) for v in args.thresholds.split(",")]
     start = time.perf_counter()
@@ -142,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(result, indent=1)
     if args.out is not None:
         args.out.write_text(text + "\n")
+    if args.markdown is not None:
+        args.markdown.write_text(markdown(result))
     print(text)
     return 0
 
