@@ -68,8 +68,13 @@ def test_previous_pipeline_equals_the_float_model(kitchen_frame: np.ndarray, flo
 
 @pytest.mark.parametrize(
     "options",
-    [{"pad_to_square": False}, {"encoder_int8": True}, {"decoder_int8": True}],
-    ids=["nopad", "encoder-int8", "decoder-int8"],
+    [
+        {"pad_to_square": False},
+        {"encoder_int8": True},
+        {"decoder_int8": True},
+        {"pad_to_square": False, "encoder_int8": True},  # the cpu preset's
+    ],
+    ids=["nopad", "encoder-int8", "decoder-int8", "nopad-encoder-int8"],
 )
 def test_faster_settings_stay_within_the_bound(kitchen_frame: np.ndarray, float_masks: MaskSet, options: dict) -> None:
     fwd, rev, ratio = _agreement(float_masks, make_segmenter("mobilesam", **options).segment(kitchen_frame))

@@ -3,7 +3,8 @@
 Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset` gives the two named presets:
 
 - ``cpu``: runs a 2-core machine without a GPU at >= 1 mapped frame per second including perception (MobileSAM
-  with an 8x8 point grid on a downscaled image, ConSE features, a light field schedule, perception in a worker
+  with an 8x8 point grid on a downscaled image, unpadded, its encoder in int8, ConSE features in onnxruntime, a
+  light field schedule, perception in a worker
   thread on the frames that add surface not seen well yet, never waited for: a newer frame that adds more
   replaces the one waiting; one thread per loop);
 - ``paper``: the O2V-Mapping seed's settings (16 cm voxels split once to 8 cm, 3 scales, SAM + CLIP, semantics
@@ -441,7 +442,12 @@ def _cpu_preset() -> MapperConfig:
         field=fc,
         perception=PerceptionConfig(
             segmenter="mobilesam",
-            segmenters=SegmenterSettings(mobilesam=MobileSamConfig(points_per_side=8, device="cpu")),
+            # the image's own tokens only (4:3: a quarter less encoder and decoder work) and the encoder in int8:
+            # 0.52 of the previous pipeline's CPU per perceived frame with ConSE (0.68 with the padded float
+            # encoder), masks within the stated bound of the float model on 7-Scenes (bench perception --variants)
+            segmenters=SegmenterSettings(
+                mobilesam=MobileSamConfig(points_per_side=8, device="cpu", pad_to_square=False, encoder_int8=True)
+            ),
             embedder="conse",
             embedders=EmbedderSettings(conse=ConseConfig(device="cpu")),
             max_side=320,
