@@ -28,6 +28,7 @@ def test_previous_preset_has_the_previous_schedule_and_pipeline() -> None:
     )
     assert pb.segmenters.mobilesam.encoder_backend == "torch"
     assert pb.segmenters.mobilesam.points_per_batch == 64
+    assert pb.segmenters.mobilesam.pad_to_square and not pb.segmenters.mobilesam.encoder_int8
     assert pb.embedders.conse.backend == "torch"
     # today's preset is not changed by building the previous one
     assert pa.schedule == "novelty" and pa.segmenters.mobilesam.encoder_backend != "torch"
@@ -89,3 +90,14 @@ def test_each_run_builds_its_models_from_its_own_config(scene: Path, monkeypatch
 def _no_field(config: MapperConfig) -> MapperConfig:
     config.field.enabled = False
     return config.validate()
+
+
+@pytest.mark.slow
+def test_bench_runs_the_real_models_of_both_presets(scene: Path) -> None:
+    """Both presets' MobileSAM + ConSE build and map (the previous pipeline's settings are a valid combination)."""
+    result = online.run_online_bench(OnlineBenchOptions(scene=scene, frames=slice(0, 3), eval_every=2))
+    before, after = result["before"]["models"], result["after"]["models"]
+    assert (before["segmenter_encoder_backend"], before["segmenter_points_per_batch"]) == ("torch", 64)
+    assert before["embedder_backend"] == "torch"
+    assert after["segmenter_encoder_backend"] == "onnxruntime" and after["embedder_backend"] == "onnxruntime"
+    assert result["perceived_before"] == 1 and result["perceived_after"] >= 1

@@ -40,12 +40,12 @@ from o2vmap.config import MapperConfig
 from o2vmap.datasets import Frame, load
 
 PREVIOUS_PIPELINE: dict[str, dict[str, Any]] = {
-    "mobilesam": {"encoder_backend": "torch", "points_per_batch": 64},
+    "mobilesam": {"encoder_backend": "torch", "points_per_batch": 64, "pad_to_square": True, "encoder_int8": False},
     "conse": {"backend": "torch"},
 }
 """The perception settings of the ``cpu`` preset before issue 21 that still exist as options, by backend: the
-MobileSAM image encoder in torch (no onnxruntime encoder existed), 64 prompts per decoder batch (the default then),
-the ConSE classifier in torch (no onnxruntime classifier existed)."""
+MobileSAM image encoder in torch (no onnxruntime encoder existed) on the padded square input in float, 64 prompts
+per decoder batch (the default then), the ConSE classifier in torch (no onnxruntime classifier existed)."""
 
 
 def previous_cpu_config() -> MapperConfig:
