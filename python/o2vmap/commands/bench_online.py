@@ -40,6 +40,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object (progress goes to stderr)")
 
 
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run (for the JSON)."""
+    parts = ["o2vmap bench online", str(args.scene)]
+    frames = args.frames
+    if frames != slice(None):
+        parts.append(
+            "--frames " + ":".join("" if v is None else str(v) for v in (frames.start, frames.stop, frames.step))
+        )
+    for flag, value in (("--segmenter", args.segmenter), ("--embedder", args.embedder)):
+        if value is not None:
+            parts.append(f"{flag} {value}")
+    if args.eval_every != 5:
+        parts.append(f"--eval-every {args.eval_every}")
+    parts += [f"--set {item}" for item in args.overrides]
+    return " ".join(parts + ["--json"] if args.json else parts)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print the figures; returns the exit code."""
     from o2vmap.bench.online import OnlineBenchOptions, run_online_bench
@@ -63,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
     )
     result = run_online_bench(options, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    result["command"] = _command(args)
     if args.json:
         print(json.dumps(result))
         return 0
