@@ -444,7 +444,8 @@ def _cpu_preset() -> MapperConfig:
             segmenter="mobilesam",
             # the image's own tokens only (4:3: a quarter less encoder and decoder work) and the encoder in int8:
             # 0.52 of the previous pipeline's CPU per perceived frame with ConSE (0.68 with the padded float
-            # encoder), masks within the stated bound of the float model on 7-Scenes (bench perception --variants)
+            # encoder), masks within the stated bound of the float model on 7-Scenes (bench perception --variants
+            # nopad-encint8: 0.922 / 0.951 matched IoU, 0.951 of the mask count)
             segmenters=SegmenterSettings(
                 mobilesam=MobileSamConfig(points_per_side=8, device="cpu", pad_to_square=False, encoder_int8=True)
             ),

@@ -36,6 +36,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "dec-int8": {"decoder_int8": True},
     "int8": {"encoder_int8": True, "decoder_int8": True},
     "nopad-int8": {"pad_to_square": False, "encoder_int8": True, "decoder_int8": True},
+    "nopad-encint8": {"pad_to_square": False, "encoder_int8": True},
+    "nopad-encint8-896": {"pad_to_square": False, "encoder_int8": True, "encoder_size": 896},
+    "nopad-encint8-832": {"pad_to_square": False, "encoder_int8": True, "encoder_size": 832},
 }
 """Variant name -> MobileSAM config fields changed from the defaults (``default``: this version's CPU path)."""
 

@@ -113,8 +113,9 @@ class MobileSamConfig(MaskGeneratorConfig):
     CPU when installed, torch otherwise."""
     encoder_int8: bool = False
     """Run the onnxruntime encoder dynamically quantised to int8 (the ``cpu`` preset does, with
-    ``pad_to_square=False``: on 20 7-Scenes frames at 320 side the pair's masks match the float model's at 0.90 /
-    0.95 mean matched IoU, 0.94 of the mask count; 2.3x less CPU than the previous pipeline, see
+    ``pad_to_square=False``: on 20 7-Scenes frames at 320 side the pair's masks match the float model's at 0.92 /
+    0.95 mean matched IoU, 0.95 of the mask count, with 2.3x less CPU than the previous pipeline; at encoder
+    sizes 896 and 832 the pair fails the bound, 0.81 / 0.86; see
     ``benchmarks/results/perception_variants_7scenes_20f.json``)."""
     encoder_size: PositiveInt = 1024
     """Encoder input side (a multiple of 16): images are resized so their longer side is this. Below 1024 the
