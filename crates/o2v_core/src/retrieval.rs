@@ -1222,19 +1222,7 @@ fn check_instance_boxes_in_grid(d: &Decoder, t: &InstanceTable, voxel_size: f32)
         ("extent_min", &t.extent_min),
         ("extent_max", &t.extent_max),
     ] {
-        if let Some(i) = column
-            .iter()
-            .position(|&p| crate::key::voxel_key(p, voxel_size).is_none())
-        {
-            return Err(d.error(
-                name,
-                format!(
-                    "instance {i} is at {}, outside the map's grid range (|x|, |y|, |z| < {:.3e} m)",
-                    column[i],
-                    crate::key::MAX_GRID_COORD as f64 * voxel_size as f64
-                ),
-            ));
-        }
+        require_in_grid(name, column.iter().copied(), voxel_size).map_err(|e| d.error(name, e.to_string()))?;
     }
     Ok(())
 }
