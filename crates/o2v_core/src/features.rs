@@ -27,13 +27,15 @@
 //!   `[b * Q, (b + 1) * Q)` of `weights: Vec<f32>` and `last_seen: Vec<u32>`, and `lens[b]` (entries in use, the
 //!   first `lens[b]` rows). So one queue is one cache-friendly `Q x D` tile, and memory is `Q * D * (2 or 4) + 8 Q + 1`
 //!   bytes per observed (node, scale) pair, nothing for unobserved ones.
+//! - Saved maps store each distinct row once and only the entries in use (`queue_codec`, the `QUEU` section).
 
-use crate::codec::{Decoder, Encoder};
 use crate::config::{FeaturePrecision, MapConfig};
 use crate::error::{O2vError, Result};
 use half::f16;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
+
+mod queue_codec;
 
 /// Marker for "no block" in the slot table.
 ///
@@ -708,116 +710,6 @@ impl FeatureQueues {
                 self.lens[dst] = self.lens[src];
             }
         }
-    }
-}
-
-impl FeatureQueues {
-    /// Write the `QUEU` section: precision (0 = f16, 1 = f32) and the row arena of the blocks in use (f16 as bit
-    /// patterns), then the slot table, the block lengths, the weights and the last-seen frames, so a save -> load
-    /// round trip is bit for bit.
-    ///
-    /// ```
-    /// use o2v_core::{MapConfig, codec::{Decoder, Encoder}, features::FeatureQueues};
-    /// let config = MapConfig { feature_dim: 2, ..Default::default() };
-    /// let mut q = FeatureQueues::new(&config);
-    /// q.observe(0, 1, &[3.0, 4.0], 2.0, 7).unwrap();
-    /// let mut e = Encoder::default();
-    /// q.encode(&mut e);
-    /// let back = FeatureQueues::decode(&mut Decoder::new(&e.buf), &config, 1).unwrap();
-    /// assert_eq!(back.to_parts(), q.to_parts());
-    /// ```
-    pub fn encode(&self, e: &mut Encoder) {
-        e.tag(b"QUEU");
-        let n = self.rows_in_use();
-        match &self.rows {
-            FeatureRows::F16(v) => {
-                e.u8(0);
-                e.f16s(&v[..n]);
-            }
-            FeatureRows::F32(v) => {
-                e.u8(1);
-                e.f32s(&v[..n]);
-            }
-        }
-        e.u32s(&self.slots);
-        e.u32s(&self.lens.iter().map(|&l| l as u32).collect::<Vec<u32>>());
-        e.f32s(&self.weights);
-        e.u32s(&self.last_seen);
-    }
-
-    /// Read the `QUEU` section written by [`FeatureQueues::encode`] for a map of settings `config` with `num_nodes`
-    /// nodes. Checks the sizes against `config` and each other, that every slot names a node of the octree, and
-    /// every value: rows finite, a row in use of norm at most [`MAX_ROW_NORM`], weights finite and `>= 0`.
-    ///
-    /// ```
-    /// use o2v_core::{MapConfig, codec::{Decoder, Encoder}, features::FeatureQueues};
-    /// let config = MapConfig { feature_dim: 2, feature_precision: o2v_core::FeaturePrecision::F32, ..Default::default() };
-    /// let mut e = Encoder::default();
-    /// e.tag(b"QUEU");
-    /// e.u8(1); // f32 rows
-    /// e.f32s(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]); // one block of 4 rows
-    /// e.u32s(&[0, u32::MAX, u32::MAX]); // node 0, scale 0 -> block 0
-    /// e.u32s(&[1]);
-    /// e.f32s(&[f32::NAN, 0.0, 0.0, 0.0]);
-    /// e.u32s(&[0; 4]);
-    /// let err = FeatureQueues::decode(&mut Decoder::new(&e.buf), &config, 1).unwrap_err().to_string();
-    /// assert!(err.contains("section QUEU, weights: weights[0] = NaN"), "{err}");
-    /// ```
-    pub fn decode(d: &mut Decoder, config: &MapConfig, num_nodes: usize) -> Result<Self> {
-        d.tag(b"QUEU")?;
-        let rows = match d.u8("precision")? {
-            0 => FeatureRows::F16(d.finite_f16s("rows")?),
-            1 => FeatureRows::F32(d.finite_f32s("rows")?),
-            p => return Err(d.error("precision", format!("unknown code {p} (expected 0 or 1)"))),
-        };
-        let slots = d.u32s("slots")?;
-        let lens32 = d.u32s("lengths")?;
-        if let Some(i) = lens32.iter().position(|&l| l > u8::MAX as u32) {
-            return Err(d.error("lengths", format!("block {i} holds {} entries", lens32[i])));
-        }
-        let lens = lens32.into_iter().map(|l| l as u8).collect();
-        let weights = d.f32s_where("weights", "finite and >= 0", |w| w.is_finite() && w >= 0.0)?;
-        let last_seen = d.u32s("last-seen frames")?;
-        let limit = num_nodes.saturating_mul(config.num_scales);
-        if let Some(i) = slots.iter().enumerate().position(|(i, &b)| b != NO_BLOCK && i >= limit) {
-            return Err(d.error(
-                "slots",
-                format!(
-                    "slot {i} (node {}) has a queue but the octree holds {num_nodes} nodes",
-                    i / config.num_scales.max(1)
-                ),
-            ));
-        }
-        let q = FeatureQueues::from_parts(
-            config,
-            QueueParts {
-                slots,
-                rows,
-                weights,
-                last_seen,
-                lens,
-            },
-        )
-        .map_err(|e| match e {
-            O2vError::Format(m) => d.error("queues", m),
-            other => other,
-        })?;
-        let (cap, dim) = (q.capacity, q.dim);
-        let mut row = vec![0f32; dim];
-        for (b, &len) in q.lens.iter().enumerate() {
-            for e in 0..len as usize {
-                q.rows.load((b * cap + e) * dim, &mut row);
-                // f32 is enough: the values are finite, and a square that overflows is refused as it should be
-                let norm = dot(&row, &row).sqrt() as f64;
-                if norm > MAX_ROW_NORM {
-                    return Err(d.error(
-                        "rows",
-                        format!("entry {e} of block {b} has norm {norm} (expected <= {MAX_ROW_NORM})"),
-                    ));
-                }
-            }
-        }
-        Ok(q)
     }
 }
 

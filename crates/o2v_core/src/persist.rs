@@ -5,14 +5,16 @@
 //! | bytes | content |
 //! |---|---|
 //! | 8 | magic `b"O2VMAP\x00\x01"` |
-//! | 4 | format version ([`FORMAT_VERSION`]) |
+//! | 4 | format version ([`FORMAT_VERSION`] = 2 written; [`OLDEST_FORMAT_VERSION`] = 1 and later read) |
 //! | 8 | payload length `n` |
 //! | n | payload: the sections `CONF`, `OCTR`, `QUEU`, `INST` in this order (each starts with its 4-byte tag) |
 //! | 4 | CRC-32 (IEEE) of the payload |
 //!
 //! This module frames the file ([`frame`], [`payload`]) and orders the sections; each section is written and read
 //! by the type that holds its data (see [`crate::codec`] for the convention). The `CONF` ([`MapConfig`]) and `OCTR`
-//! ([`Octree`]) codecs sit here.
+//! ([`Octree`]) codecs sit here. The versions differ only in `QUEU`: version 2 stores each distinct queue row once
+//! and only the entries in use (about 20x smaller on real maps), version 1 the whole arena (see
+//! `features::queue_codec`, [`crate::features::FeatureQueues::encode`]).
 //!
 //! # What a decoder accepts
 //!
@@ -23,7 +25,7 @@
 //! | section | field | rule |
 //! |---|---|---|
 //! | `CONF` | every float | finite; then the ranges of [`MapConfig::validate`] (e.g. `0.001 < voxel_size <= 100`, cosines in `[-1, 1]`, `0 <= depth_min < depth_max`, `alpha >= 0`, `distance_eps > 0`) |
-//! | `QUEU` | rows (f16 or f32) | finite; a row in use (the first `len` of its block) has norm `<=` [`crate::features::MAX_ROW_NORM`] (a weighted mean of unit vectors) |
+//! | `QUEU` | rows (f16 or f32) | finite; a row in use (the first `len` of its block) has norm `<=` [`crate::features::MAX_ROW_NORM`] (a weighted mean of unit vectors); version 2: rows distinct, each used, in first-use order (the one encoding) |
 //! | `QUEU` | weights | finite, `>= 0` |
 //! | `INST` | features | finite, each row of unit norm within [`crate::retrieval::UNIT_NORM_TOLERANCE`] |
 //! | `INST` | weights | finite, `>= 0` |
@@ -57,13 +59,21 @@ pub use crate::codec::{Decoder, Encoder, crc32};
 /// assert_eq!(file[..8], o2v_core::persist::MAGIC);
 /// ```
 pub const MAGIC: [u8; 8] = *b"O2VMAP\x00\x01";
-/// Current format version; files of other versions are rejected.
+/// Current format version (the one written). Version 2 stores each distinct queue row once and only the entries in
+/// use ([`crate::features::FeatureQueues::encode`]); files of version 1 are still read; other versions are rejected.
 ///
 /// ```
 /// let file = o2v_core::VoxelMap::new(Default::default()).unwrap().to_bytes();
 /// assert_eq!(file[8..12], o2v_core::persist::FORMAT_VERSION.to_le_bytes());
 /// ```
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
+
+/// Oldest format version this build reads.
+///
+/// ```
+/// assert!(o2v_core::persist::OLDEST_FORMAT_VERSION <= o2v_core::persist::FORMAT_VERSION);
+/// ```
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
 
 /// Bytes of the frame around the payload: magic, version, length (20) and the checksum (4).
 const HEADER_BYTES: usize = 20;
@@ -93,6 +103,21 @@ pub fn frame(payload: &[u8]) -> Vec<u8> {
 /// assert!(o2v_core::persist::payload(&file).unwrap_err().to_string().contains("checksum"));
 /// ```
 pub fn payload(bytes: &[u8]) -> Result<&[u8]> {
+    versioned_payload(bytes).map(|(_, p)| p)
+}
+
+/// The format version and the payload of a map file, after checking its magic, version (one this build reads:
+/// [`OLDEST_FORMAT_VERSION`] to [`FORMAT_VERSION`]), length and checksum.
+///
+/// ```
+/// let file = o2v_core::persist::frame(b"abc");
+/// assert_eq!(o2v_core::persist::versioned_payload(&file).unwrap(), (o2v_core::persist::FORMAT_VERSION, &b"abc"[..]));
+/// let mut future = file.clone();
+/// future[8] = 99;
+/// let err = o2v_core::persist::versioned_payload(&future).unwrap_err().to_string();
+/// assert!(err.contains("version 99 is not supported (this build reads versions 1 to 2)"), "{err}");
+/// ```
+pub fn versioned_payload(bytes: &[u8]) -> Result<(u32, &[u8])> {
     if bytes.len() < HEADER_BYTES + 4 {
         return Err(O2vError::Format(format!(
             "file is {} bytes, too short for a map header",
@@ -103,9 +128,10 @@ pub fn payload(bytes: &[u8]) -> Result<&[u8]> {
         return Err(O2vError::Format("not an o2vmap map file (bad magic)".into()));
     }
     let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-    if version != FORMAT_VERSION {
+    if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
         return Err(O2vError::Format(format!(
-            "map format version {version} is not supported (this build reads version {FORMAT_VERSION})"
+            "map format version {version} is not supported (this build reads versions {OLDEST_FORMAT_VERSION} to \
+             {FORMAT_VERSION})"
         )));
     }
     let n = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes"));
@@ -126,7 +152,7 @@ pub fn payload(bytes: &[u8]) -> Result<&[u8]> {
             "checksum mismatch (stored {stored:08x}, computed {actual:08x}): the file is corrupt"
         )));
     }
-    Ok(payload)
+    Ok((version, payload))
 }
 
 impl MapConfig {
@@ -455,10 +481,24 @@ impl VoxelMap {
     /// assert!(o2v_core::VoxelMap::decode_payload(&e.buf).is_err());
     /// ```
     pub fn decode_payload(payload: &[u8]) -> Result<Self> {
+        VoxelMap::decode_payload_of_version(payload, FORMAT_VERSION)
+    }
+
+    /// Read a payload of format `version` (see [`versioned_payload`]); only the `QUEU` section differs between
+    /// versions.
+    ///
+    /// ```
+    /// let m = o2v_core::VoxelMap::new(o2v_core::MapConfig::default()).unwrap();
+    /// let mut e = o2v_core::codec::Encoder::default();
+    /// m.encode_payload(&mut e);
+    /// let back = o2v_core::VoxelMap::decode_payload_of_version(&e.buf, o2v_core::persist::FORMAT_VERSION).unwrap();
+    /// assert_eq!(back.to_bytes(), m.to_bytes());
+    /// ```
+    pub fn decode_payload_of_version(payload: &[u8], version: u32) -> Result<Self> {
         let mut d = Decoder::new(payload);
         let config = MapConfig::decode(&mut d)?;
         let octree = Octree::decode(&mut d, &config)?;
-        let queues = crate::features::FeatureQueues::decode(&mut d, &config, octree.num_nodes())?;
+        let queues = crate::features::FeatureQueues::decode(&mut d, &config, octree.num_nodes(), version)?;
         let instances = crate::retrieval::RetrievalMap::decode(&mut d, &config)?;
         if !d.is_done() {
             return Err(O2vError::Format(format!(
@@ -498,7 +538,8 @@ impl VoxelMap {
     /// assert!(matches!(err, o2v_core::O2vError::Format(_)));
     /// ```
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        VoxelMap::decode_payload(payload(bytes)?)
+        let (version, payload) = versioned_payload(bytes)?;
+        VoxelMap::decode_payload_of_version(payload, version)
     }
 
     /// Save atomically to `path`: write a temporary file next to it, sync, then rename over `path`.

@@ -1,5 +1,6 @@
-//! The saved-map format stays byte-identical: maps written by earlier code (the fixtures under `tests/data/maps/`)
-//! decode and re-encode to the same bytes.
+//! The saved-map format stays byte-identical: maps written by earlier code (the fixtures under `tests/data/maps/`,
+//! format version 2) decode and re-encode to the same bytes, and maps of format version 1 (`tests/data/maps_v1/`,
+//! written by the code of commit 5785c29 from the same builders) still load, into the same maps.
 
 mod support;
 
@@ -51,6 +52,35 @@ fn saved_maps_decode_and_reencode_to_the_same_bytes() {
         n += 1;
     }
     assert!(n >= 5, "expected the five seed maps, found {n}");
+}
+
+#[test]
+fn version_1_maps_load_into_the_maps_their_builders_make() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/maps_v1");
+    let built: std::collections::BTreeMap<_, _> = support::seed_maps::seed_maps().into_iter().collect();
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(
+            bytes[8..12],
+            1u32.to_le_bytes(),
+            "{} is not a version 1 file",
+            path.display()
+        );
+        let name = path.file_stem().unwrap().to_str().unwrap();
+        let map = VoxelMap::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let expected = &built[name];
+        assert_eq!(map.queues.to_parts(), expected.queues.to_parts(), "{name}: queues");
+        assert_eq!(
+            map.to_bytes(),
+            expected.to_bytes(),
+            "{name}: the version 2 encoding differs"
+        );
+        assert_eq!(map.to_bytes()[8..12], o2v_core::persist::FORMAT_VERSION.to_le_bytes());
+        n += 1;
+    }
+    assert!(n >= 5, "expected the five version 1 seed maps, found {n}");
 }
 
 #[test]

@@ -204,8 +204,8 @@ fn out_of_range_floats_are_refused_naming_the_field() {
     .unwrap();
     q.octree.allocate_points(&[Vec3::splat(0.1)]);
     q.queues.observe(0, 0, &[1.0, 0.0], 2.0, 0).unwrap();
-    // QUEU fields after the tag: 0 precision, 1 rows, 2 slots, 3 lengths, 4 weights, 5 last-seen
-    let msg = format_message(&with_float(&q, b"QUEU", 4, 0, -2.0));
+    // QUEU fields after the tag: 0 precision, 1 rows, 2 slots, 3 lengths, 4 entry rows, 5 weights, 6 last-seen
+    let msg = format_message(&with_float(&q, b"QUEU", 5, 0, -2.0));
     assert!(msg.contains("section QUEU, weights: weights[0] = -2"), "{msg}");
     let msg = format_message(&with_float(&q, b"QUEU", 1, 0, 3.0));
     assert!(
@@ -214,9 +214,16 @@ fn out_of_range_floats_are_refused_naming_the_field() {
     );
     let msg = format_message(&with_float(&q, b"QUEU", 1, 1, f32::NAN));
     assert!(msg.contains("section QUEU, rows: rows[1] = NaN"), "{msg}");
-    // an unused row of a block may hold any finite value, not a NaN
-    assert!(VoxelMap::from_bytes(&with_float(&q, b"QUEU", 1, 2, 7.0)).is_ok());
-    assert!(VoxelMap::from_bytes(&with_float(&q, b"QUEU", 1, 2, f32::NAN)).is_err());
+    // format version 2 stores only the rows in use: one row of D = 2 values for this block of 4 rows
+    let mut e = o2v_core::codec::Encoder::recording();
+    q.encode_payload(&mut e);
+    let spans = e.layout().unwrap().to_vec();
+    let tag = spans
+        .iter()
+        .position(|s| s.kind == o2v_core::codec::FieldKind::Tag && &e.buf[s.start..s.end] == b"QUEU")
+        .unwrap();
+    let rows = spans[tag + 2];
+    assert_eq!(rows.end - rows.start, 8 + 2 * 4);
 }
 
 #[test]
