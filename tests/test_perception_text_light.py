@@ -68,12 +68,16 @@ def test_batches_pad_without_changing_an_embedding(model_dir: Path):
 
 
 def test_erf_and_gelu_match_the_exact_functions():
-    x = np.concatenate([np.linspace(-7, 7, 20001), [0.0, -0.0, 1e-9, 5.9999, 6.0, 6.5, -40.0]])
+    x = np.concatenate([np.linspace(-8, 8, 160001), [0.0, -0.0, 1e-9, 3.9999, 4.0, 4.5, -40.0, 40.0]])
     exact = np.array([math.erf(float(v)) for v in x])
-    assert np.abs(bert_text.erf(x) - exact).max() < 1e-12
+    assert np.abs(bert_text.erf(x) - exact).max() < 1e-7
+    assert bert_text.erf(np.array([0.0]))[0] == 0.0 and np.all(np.abs(bert_text.erf(x)) <= 1.0)
     g = np.linspace(-8, 8, 4001).astype(np.float32)
-    exact_gelu = np.array([0.5 * v * (1 + math.erf(v / math.sqrt(2))) for v in g.astype(np.float64)], np.float32)
-    np.testing.assert_allclose(bert_text.gelu(g), exact_gelu, rtol=1e-6, atol=1e-12)
+    g64 = g.astype(np.float64)
+    exact_gelu = np.array([0.5 * v * (1 + math.erf(v / math.sqrt(2))) for v in g64])
+    # erf's error (halved, times |x|) plus the float32 rounding of the result: |x| x 1.2e-7, as float32 arithmetic
+    # of the formula (torch's gelu) makes
+    assert np.all(np.abs(bert_text.gelu(g) - exact_gelu) <= 1.2e-7 * np.maximum(np.abs(g64), 1.0))
 
 
 def test_auto_picks_numpy_on_the_cpu_and_refuses_numpy_elsewhere(model_dir: Path, tmp_path: Path):

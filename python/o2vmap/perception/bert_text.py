@@ -9,8 +9,9 @@ sentence-transformers pooling (mean over the attention mask) and L2 normalisatio
 transformers' ``AutoModel`` path (:class:`o2vmap.perception.sentence.SentenceEncoder` with
 ``backend="transformers"``) to float32 rounding (``tests/test_perception_text_light.py`` checks 1e-6).
 
-GELU is the exact one (``0.5 x (1 + erf(x / sqrt 2))``, BERT's ``"gelu"``): numpy has no erf, so :func:`erf` is a
-cubic Hermite interpolation of a table of :func:`math.erf` (error below 1e-13, far under float32 rounding).
+GELU is the exact one (``0.5 x (1 + erf(x / sqrt 2))``, BERT's ``"gelu"``): numpy has no erf, so :func:`erf` is
+the rational approximation of Eigen's and XLA's float32 ``erf``, evaluated in float64 (error below 1e-7, under
+float32 rounding at 1).
 The forward runs numpy's BLAS on one thread (``threadpoolctl``, when installed): the matrices of a few queries are
 small, and BLAS threads spinning on a shared 2-core machine made one query up to 30x slower.
 Only the architecture of BERT checkpoints is supported (``model_type`` ``"bert"``, absolute position embeddings,
@@ -22,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -33,27 +33,34 @@ import numpy.typing as npt
 MAX_LENGTH = 128
 """Tokens per text at most (longer texts are truncated), as the transformers path asks its tokenizer."""
 
-_ERF_LIMIT = 6.0  # erf(6) = 1 - 2e-17: +-1 in float64 beyond
-_ERF_STEP = 1.0 / 1024.0
-_ERF_TABLE: npt.NDArray[np.float64] | None = None
-_ERF_LOCK = threading.Lock()
-
-
-def _erf_table() -> npt.NDArray[np.float64]:
-    global _ERF_TABLE
-    with _ERF_LOCK:
-        if _ERF_TABLE is None:
-            n = int(round(2 * _ERF_LIMIT / _ERF_STEP)) + 1
-            grid = -_ERF_LIMIT + _ERF_STEP * np.arange(n, dtype=np.float64)
-            _ERF_TABLE = np.array([math.erf(float(x)) for x in grid], np.float64)
-        return _ERF_TABLE
+_ERF_LIMIT = 4.0  # the rational form below is fitted on [-4, 4]; erf(4) = 1 - 1.5e-8
+_ERF_NUMERATOR = (
+    -2.72614225801306e-10,
+    2.77068142495902e-08,
+    -2.10102402082508e-06,
+    -5.69250639462346e-05,
+    -7.34990630326855e-04,
+    -2.95459980854025e-03,
+    -1.60960333262415e-02,
+)
+"""Coefficients of ``x^12 ... x^0`` in ``x^2`` of the odd numerator (Eigen's and XLA's float32 ``erf``)."""
+_ERF_DENOMINATOR = (
+    -1.45660718464996e-05,
+    -2.13374055278905e-04,
+    -1.68282697438203e-03,
+    -7.37332916720468e-03,
+    -1.42647390514189e-02,
+)
+"""Coefficients of ``x^8 ... x^0`` in ``x^2`` of the even denominator."""
 
 
 def erf(x: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """The error function, elementwise, in float64 (absolute error below 1e-13).
+    """The error function, elementwise, in float64 (absolute error below 1e-7, under a float32 ulp at 1).
 
-    Cubic Hermite interpolation between table values of :func:`math.erf` at a 1/1024 step, with the exact
-    derivative ``2 / sqrt(pi) exp(-x^2)`` at the nodes; +-1 beyond +-6.
+    The rational form ``x P(x^2) / Q(x^2)`` on ``x`` clipped to ``[-4, 4]`` of Eigen's and XLA's float32 ``erf``,
+    evaluated in float64: its largest error against :func:`math.erf` on a 1e-5 grid over ``[-8, 8]`` is 6.5e-8
+    (``tests/test_perception_text_light.py`` checks 1e-7). A dozen array operations, no table lookup: a sixth of
+    the time of the cubic table interpolation it replaced, which made GELU a third of a text query.
 
     Args:
         x: Values (any shape).
@@ -61,23 +68,25 @@ def erf(x: npt.ArrayLike) -> npt.NDArray[np.float64]:
     Returns:
         ``erf(x)``, float64, same shape.
     """
-    table = _erf_table()
-    v = np.asarray(x, np.float64)
-    clipped = np.clip(v, -_ERF_LIMIT, _ERF_LIMIT)
-    pos = (clipped + _ERF_LIMIT) / _ERF_STEP
-    i = np.minimum(np.floor(pos).astype(np.int64), table.size - 2)
-    t = pos - i
-    x0 = -_ERF_LIMIT + _ERF_STEP * i
-    x1 = x0 + _ERF_STEP
-    scale = 2.0 / math.sqrt(math.pi) * _ERF_STEP
-    d0, d1 = scale * np.exp(-x0 * x0), scale * np.exp(-x1 * x1)
-    t2, t3 = t * t, t * t * t
-    out = (2 * t3 - 3 * t2 + 1) * table[i] + (t3 - 2 * t2 + t) * d0 + (-2 * t3 + 3 * t2) * table[i + 1] + (t3 - t2) * d1
-    return np.where(np.abs(v) >= _ERF_LIMIT, np.sign(v), out)
+    v = np.clip(np.asarray(x, np.float64), -_ERF_LIMIT, _ERF_LIMIT)
+    v2 = v * v
+    p = np.full_like(v2, _ERF_NUMERATOR[0])
+    for c in _ERF_NUMERATOR[1:]:
+        p *= v2
+        p += c
+    q = np.full_like(v2, _ERF_DENOMINATOR[0])
+    for c in _ERF_DENOMINATOR[1:]:
+        q *= v2
+        q += c
+    return np.clip(v * p / q, -1.0, 1.0)  # the fit overshoots 1 by 1e-8 near the ends
 
 
 def gelu(x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-    """Exact GELU ``0.5 x (1 + erf(x / sqrt 2))`` (BERT's ``hidden_act = "gelu"``), float32 in and out."""
+    """Exact GELU ``0.5 x (1 + erf(x / sqrt 2))`` (BERT's ``hidden_act = "gelu"``), float32 in and out.
+
+    Absolute error below ``max(|x|, 1) x 1.2e-7`` (that of :func:`erf`, halved and times ``|x|``, plus the float32
+    rounding of the result): what float32 arithmetic of the same formula (torch's ``gelu`` on the CPU) makes too.
+    """
     x64 = x.astype(np.float64)
     return (0.5 * x64 * (1.0 + erf(x64 / math.sqrt(2.0)))).astype(np.float32)
 
