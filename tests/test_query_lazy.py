@@ -69,6 +69,8 @@ def test_a_broken_or_unwritable_cache_is_not_an_error(tmp_path: Path) -> None:
     folder = tmp_path / "queries"
     cache = QueryCache("x", folder)
     cache.put({"a": np.ones(3, np.float32), "b": np.zeros(3, np.float32)})
+    assert len(cache.get(["a", "b"])) == 2  # served from memory while the files are written
+    cache.flush()
     again = QueryCache("x", folder)
     assert len(again) == 2 and np.array_equal(again.get(["a", "c"])["a"], np.ones(3)) and "c" not in again.get(["c"])
     assert len(QueryCache("y", folder)) == 0  # another encoder identity
@@ -78,6 +80,7 @@ def test_a_broken_or_unwritable_cache_is_not_an_error(tmp_path: Path) -> None:
     blocked.write_text("")
     stuck = QueryCache("y", blocked)  # its folder is under a file: writes fail, the phrase stays in memory
     stuck.put({"b": np.zeros(3, np.float32)})
+    stuck.flush()
     assert len(stuck) == 1 and not stuck.path.exists() and "b" in stuck.get(["b"])
 
 

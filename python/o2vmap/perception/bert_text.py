@@ -228,15 +228,22 @@ class BertTextEncoder:
         with self._threads.limit(limits=1, user_api="blas"):
             yield
 
-    def _forward(self, ids: npt.NDArray[np.int64], mask: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+    def _embed(
+        self, ids: npt.NDArray[np.int64], mask: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """The normalised input embeddings ``(T L, D)`` and the attention bias ``(T, 1, 1, L)``."""
         t, length = ids.shape
         x = self._word[ids] + self._position[:length][None] + self._token_type[0]
         x = _layer_norm(x.astype(np.float32), *self._embed_norm, self.eps)
-        heads, width = self.heads, self.dim // self.heads
         # masked keys get the most negative float: their softmax weight is exactly 0, as in transformers
         bias = np.where(mask[:, None, None, :] > 0, np.float32(0), np.finfo(np.float32).min).astype(np.float32)
+        return x.reshape(t * length, self.dim), bias
+
+    def _forward(self, ids: npt.NDArray[np.int64], mask: npt.NDArray[np.int64]) -> npt.NDArray[np.float32]:
+        t, length = ids.shape
+        heads, width = self.heads, self.dim // self.heads
         scale = np.float32(1.0 / math.sqrt(width))
-        x = x.reshape(t * length, self.dim)  # dense layers on (T L, D) rows: one BLAS call each
+        x, bias = self._embed(ids, mask)  # dense layers on (T L, D) rows: one BLAS call each
         for block in self._blocks:
             qkv = x @ block["qkv_w"] + block["qkv_b"]  # (T L, 3D)
             qkv = qkv.reshape(t, length, 3, heads, width).transpose(2, 0, 3, 1, 4)  # (3, T, H, L, w)

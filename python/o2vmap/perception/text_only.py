@@ -9,15 +9,18 @@ the settings.
 The cache is a folder per encoder identity (the backend name, the weights file's path, size and modification
 time, the sentence template, the numeric backend) in ``$O2VMAP_CACHE/queries`` (see
 :func:`o2vmap.perception.cache.cache_dir`), with a small file per phrase: its text and its float32 feature as
-computed by that encoder, so a hit gives exactly the feature a fresh encoding would. Files are written atomically;
+computed by that encoder, so a hit gives exactly the feature a fresh encoding would. Files are written atomically,
+in a background thread (the process waits for them at exit);
 a cache that cannot be read or written is not an error (logged). Nothing is evicted: a phrase takes 1.7 KB.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import logging
 import os
+import queue
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -54,15 +57,19 @@ class QueryCache:
         self.path = root / f"text_{digest}"
         self._lock = threading.Lock()
         self._memory: dict[str, np.ndarray] = {}
+        self._unwritable: set[str] = set()
+        self._pending: queue.Queue[tuple[str, np.ndarray] | None] = queue.Queue()
+        self._writer: threading.Thread | None = None
 
     def _file(self, text: str) -> Path:
         return self.path / (hashlib.blake2b(text.encode("utf-8"), digest_size=16).hexdigest() + ".npz")
 
     def __len__(self) -> int:
         """Phrases kept (on disk, and in memory when the disk could not be written)."""
+        self.flush()
         with self._lock:
             on_disk = {p.stem for p in self.path.glob("*.npz")} if self.path.is_dir() else set()
-            return len(on_disk | {self._file(t).stem for t in self._memory})
+            return len(on_disk | {self._file(t).stem for t in self._unwritable})
 
     def get(self, texts: Sequence[str]) -> dict[str, np.ndarray]:
         """The cached features of those ``texts`` that are cached (a broken file counts as not cached)."""
@@ -84,19 +91,46 @@ class QueryCache:
         return found
 
     def put(self, features: dict[str, np.ndarray]) -> None:
-        """Keep phrases: a file each, written atomically (a failed write is logged; the phrase stays in memory)."""
+        """Keep phrases: at once in memory, and on disk by a background thread.
+
+        A file a phrase, written atomically, so a query does not wait for the disk (:meth:`flush` waits, and so
+        does the process at exit). A failed write is logged; the phrase stays in memory.
+        """
         with self._lock:
             for text, feature in features.items():
-                vector = np.asarray(feature, np.float32)
-                path = self._file(text)
-                try:
-                    self.path.mkdir(parents=True, exist_ok=True)
-                    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
-                    np.savez(tmp, text=np.array(text), feature=vector)
-                    os.replace(tmp, path)
-                except OSError as exc:
-                    logger.info("query cache %s not written: %s", path, exc)
-                    self._memory[text] = vector
+                vector = np.array(feature, np.float32)
+                self._memory[text] = vector
+                self._pending.put((text, vector))
+            if self._writer is None:
+                self._writer = threading.Thread(target=self._write_pending, name="o2vmap-query-cache", daemon=True)
+                self._writer.start()
+                atexit.register(self.flush)
+
+    def flush(self) -> None:
+        """Wait until every phrase kept so far is on disk (or known unwritable)."""
+        if self._writer is not None:
+            self._pending.join()
+
+    def _write_pending(self) -> None:
+        while True:
+            item = self._pending.get()
+            try:
+                if item is not None:
+                    self._write(*item)
+            finally:
+                self._pending.task_done()
+
+    def _write(self, text: str, vector: np.ndarray) -> None:
+        path = self._file(text)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
+            np.savez(tmp, text=np.array(text), feature=vector)
+            os.replace(tmp, path)
+        except OSError as exc:
+            logger.info("query cache %s not written: %s", path, exc)
+            with self._lock:
+                self._unwritable.add(text)
 
 
 class TextOnlyEmbedder(Embedder):

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
-
 SPIN_KEYS = ("session.intra_op.allow_spinning", "session.inter_op.allow_spinning")
 """onnxruntime session config entries that control busy-waiting of pool threads."""
 
@@ -39,6 +37,8 @@ def resolve_threads(threads: int | None, name: str = "threads") -> int:
         ValueError: If it is < 1.
     """
     if threads is None:
+        import torch  # here, not at import: the onnxruntime helpers below must not cost a torch import
+
         return max(1, torch.get_num_threads())
     if isinstance(threads, bool) or not isinstance(threads, int):
         raise TypeError(f"{name} must be an int >= 1 or None, got {type(threads).__name__}")
@@ -73,6 +73,8 @@ def session_threads(session: Any) -> dict[str, Any]:
 
 def torch_threads() -> dict[str, int]:
     """The process-wide torch pools: intra-op threads (shared with the field) and inter-op threads."""
+    import torch
+
     return {"intra_op": int(torch.get_num_threads()), "inter_op": int(torch.get_num_interop_threads())}
 
 
