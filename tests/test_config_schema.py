@@ -239,7 +239,7 @@ def test_backend_names_are_the_registry_lists() -> None:
 def test_presets_keep_their_values_per_backend() -> None:
     cpu = MapperConfig.preset("cpu")
     assert cpu.perception.segmenters.mobilesam == MobileSamConfig(
-        points_per_side=8, device="cpu", pad_to_square=False, encoder_int8=True
+        points_per_side=8, device="cpu", pad_to_square=True, encoder_int8=True
     )
     assert cpu.perception.segmenter_config() is cpu.perception.segmenters.mobilesam
     switched = build_config("cpu", None, ["perception.segmenter=felzenszwalb"])
@@ -280,10 +280,10 @@ def test_old_format_config_dicts_load(name: str) -> None:
     p, r = config.perception, reference.perception
     assert (p.segmenter, p.embedder, p.max_side, p.background) == (r.segmenter, r.embedder, r.max_side, r.background)
     segmenter = p.segmenter_config()
-    if name == "cpu":  # a saved config keeps segmenting as it did: padded input, float encoder (today's: neither)
+    if name == "cpu":  # a saved config keeps segmenting as it did: float encoder (today's: int8)
         assert (segmenter.pad_to_square, segmenter.encoder_int8) == (True, False)
-        assert (r.segmenter_config().pad_to_square, r.segmenter_config().encoder_int8) == (False, True)
-        segmenter.pad_to_square, segmenter.encoder_int8 = False, True
+        assert (r.segmenter_config().pad_to_square, r.segmenter_config().encoder_int8) == (True, True)
+        segmenter.encoder_int8 = True
     assert segmenter == r.segmenter_config()
     assert p.embedder_kwargs() == r.embedder_kwargs()
     # a config saved before the perception schedule keeps perceiving as it did: every semantic_every-th frame

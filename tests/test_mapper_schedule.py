@@ -171,6 +171,29 @@ def test_a_busy_worker_never_blocks_and_a_newer_frame_replaces_the_waiting_one()
         mapper.close()
 
 
+def test_max_lag_waits_for_perception_only_when_it_trails_too_far() -> None:
+    segmenter = GatedSegmenter()
+    config = _config()
+    config.perception.max_lag = 3
+    mapper = _mapper(config.validate(), segmenter)
+    try:
+        mapper.add_frame(_frame(0, 0.0))
+        segmenter.wait_started(0)  # frame 0 is running (held at its gate)
+        within = [mapper.add_frame(_frame(i, 0.0)) for i in (1, 2, 3)]  # 1 to 3 frames behind: no wait
+        assert all(not s.get("lag_wait") and s["integrated"] == [] for s in within)
+        release = threading.Timer(0.3, segmenter.open, args=(0,))
+        t0 = time.monotonic()
+        release.start()
+        behind = mapper.add_frame(_frame(4, 0.0))  # frame 0 would be 4 frames behind: waits for it
+        assert time.monotonic() - t0 >= 0.25
+        assert behind["lag_wait"] and behind["integrated"] == [0] and mapper.semantic_frames == 1
+        summary = mapper.summary()["perception"]
+        assert (summary["max_lag"], summary["lag_waits"]) == (3, 1)
+    finally:
+        segmenter.open(*range(10))
+        mapper.close()
+
+
 def test_wait_mode_waits_and_gives_the_same_map_as_inline_perception() -> None:
     path = [0.0, 0.2, 0.5, 0.9, 1.4, 1.4, 2.0, 0.0]
     results = []

@@ -70,9 +70,9 @@ def test_previous_pipeline_equals_the_float_model(kitchen_frame: np.ndarray, flo
     "options",
     [
         {"pad_to_square": False},
-        {"encoder_int8": True},
+        {"encoder_int8": True},  # the cpu preset's
         {"decoder_int8": True},
-        {"pad_to_square": False, "encoder_int8": True},  # the cpu preset's
+        {"pad_to_square": False, "encoder_int8": True},
     ],
     ids=["nopad", "encoder-int8", "decoder-int8", "nopad-encoder-int8"],
 )

@@ -3,7 +3,8 @@
 Every setting is a dataclass field with a docstring. :meth:`MapperConfig.preset` gives the two named presets:
 
 - ``cpu``: runs a 2-core machine without a GPU at >= 1 mapped frame per second including perception (MobileSAM
-  with an 8x8 point grid on a downscaled image, unpadded, its encoder in int8, ConSE features in onnxruntime, a
+  with an 8x8 point grid on a downscaled image padded to a square as SAM was trained, its encoder in int8, ConSE
+  features in onnxruntime, a
   light field schedule, perception in a worker
   thread on the frames that add surface not seen well yet, never waited for: a newer frame that adds more
   replaces the one waiting; one thread per loop);
@@ -237,6 +238,11 @@ class PerceptionConfig(Checked):
     ``add_frame`` waits for the oldest (the map does not depend on timing); ``replace``: ``add_frame`` never
     waits: the new frame replaces the waiting frame (not started yet) it adds more than, else it is not
     perceived (``busy``)."""
+    max_lag: NonNegativeInt = 0
+    """With ``background`` and ``when_busy = "replace"``: ``add_frame`` waits for the oldest frame in perception
+    while it is more than this many frames behind the new one (0: never waits). Bounds how far semantics trail
+    geometry, so a stream faster than perception still has a frame perceived every ``max_lag`` frames or so (the
+    one the novelty rule picked among them) instead of the few perception finishes while the field runs ahead."""
     executor: Literal["thread", "ray"] = "thread"
     """Where perception runs: ``thread`` (in the calling thread, or in one worker thread with ``background``) or
     ``ray`` (a pool of Ray actors, :attr:`ray`; with ``background`` the field's steps overlap it, and several actors
@@ -449,12 +455,13 @@ def _cpu_preset() -> MapperConfig:
         field=fc,
         perception=PerceptionConfig(
             segmenter="mobilesam",
-            # the image's own tokens only (4:3: a quarter less encoder and decoder work) and the encoder in int8:
-            # 0.52 of the previous pipeline's CPU per perceived frame with ConSE (0.68 with the padded float
-            # encoder), masks within the stated bound of the float model on 7-Scenes (bench perception --variants
-            # nopad-encint8: 0.922 / 0.951 matched IoU, 0.951 of the mask count)
+            # padded to a square as SAM was trained, the encoder in int8 (bench perception --variants enc-int8:
+            # 0.961 / 0.960 matched IoU to the float model on 7-Scenes, 1.005 of the mask count). Not unpadded,
+            # although a quarter cheaper on 4:3 frames: on the simulated workshop (seed 23, 60 frames) the same
+            # perceived frames gave 0.41 of the previous pipeline's mean IoU unpadded in float, 0.77 unpadded in
+            # int8, 0.99 padded in int8 (benchmarks/results/online_bench.md)
             segmenters=SegmenterSettings(
-                mobilesam=MobileSamConfig(points_per_side=8, device="cpu", pad_to_square=False, encoder_int8=True)
+                mobilesam=MobileSamConfig(points_per_side=8, device="cpu", pad_to_square=True, encoder_int8=True)
             ),
             embedder="conse",
             embedders=EmbedderSettings(conse=ConseConfig(device="cpu")),

@@ -181,6 +181,8 @@ class Mapper:
         """How many frames the schedule perceived or skipped, by reason (:mod:`o2vmap.semantic.schedule`)."""
         self.replaced = 0
         """Frames whose waiting perception a newer frame replaced (``when_busy = "replace"``)."""
+        self.lag_waits = 0
+        """Frames whose ``add_frame`` waited for perception to catch up (``perception.max_lag``)."""
         if restored is not None:
             self._set_counters(restored)
 
@@ -332,7 +334,14 @@ class Mapper:
         # frames are queued
         t2 = time.perf_counter()
         keep = self.config.perception.max_pending if self._waits() else None
-        integrated = self._integrate_ready(keep=keep, stats=stats, seconds=seconds)
+        lag = self.config.perception.max_lag if not self._waits() else 0
+        waited = bool(
+            lag and self._pending and index - self._pending[0].position > lag and not self._pending[0].future.done()
+        )
+        integrated = self._integrate_ready(keep=keep, stats=stats, seconds=seconds, lag=(index, lag) if lag else None)
+        if waited:
+            self.lag_waits += 1
+            stats["lag_wait"] = True
         seconds["wait"] = time.perf_counter() - t2 - seconds.get("integrate", 0.0)
         stats["integrated"] = integrated
         stats["base_voxels"] = int(self.map.num_base_voxels)
@@ -511,14 +520,27 @@ class Mapper:
             min_mask_area=self.config.perception.min_mask_area,
         )
 
-    def _integrate_ready(self, keep: int | None, stats: dict[str, Any], seconds: dict[str, float]) -> list[int]:
+    def _integrate_ready(
+        self,
+        keep: int | None,
+        stats: dict[str, Any],
+        seconds: dict[str, float],
+        lag: tuple[int, int] | None = None,
+    ) -> list[int]:
         """Integrate pending observations in frame order: finished ones, and older ones while more than ``keep``.
 
-        ``keep=None``: only the finished ones (never waits).
+        ``keep=None``: only the finished ones (never waits), and with ``lag = (position, max_lag)`` also the oldest
+        while it is more than ``max_lag`` frames behind ``position`` (``perception.max_lag``).
         """
+
+        def behind() -> bool:
+            return lag is not None and lag[0] - self._pending[0].position > lag[1]
+
         done: list[int] = []
         coverage = self._seen_coverage()
-        while self._pending and (self._pending[0].future.done() or (keep is not None and len(self._pending) > keep)):
+        while self._pending and (
+            self._pending[0].future.done() or (keep is not None and len(self._pending) > keep) or behind()
+        ):
             entry = self._pending.pop(0)
             frame = entry.frame
             observation = entry.future.result()
@@ -766,7 +788,8 @@ class Mapper:
 
         ``simulated_features`` says whether the language features are simulated from ground truth.
         ``perception``: ``schedule``, ``when_busy``, ``decisions`` (frames by reason, this session), ``replaced``
-        (waiting frames a newer one replaced), ``pending`` (frames submitted and not integrated yet), ``executor``
+        (waiting frames a newer one replaced), ``max_lag`` and ``lag_waits`` (frames whose ``add_frame`` waited for
+        perception to catch up), ``pending`` (frames submitted and not integrated yet), ``executor``
         (``thread`` or ``ray``) and the executors' counters (:meth:`perception_counters`).
         """
         pc = self.config.perception
@@ -778,6 +801,8 @@ class Mapper:
                 "when_busy": pc.when_busy,
                 "decisions": dict(sorted(self.decisions.items())),
                 "replaced": self.replaced,
+                "max_lag": pc.max_lag,
+                "lag_waits": self.lag_waits,
                 "pending": len(self._pending),
                 "executor": pc.executor,
                 **self.perception_counters(),

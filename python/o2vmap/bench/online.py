@@ -6,7 +6,7 @@ perceived in the worker thread, ``add_frame`` waiting when more than one frame w
 pipeline as far as its settings still exist as options (:data:`PREVIOUS_PIPELINE`: the MobileSAM image encoder in
 torch on the padded square input in float, 64 point prompts per decoder batch, the ConSE classifier in torch).
 ``after`` is today's :meth:`MapperConfig.preset("cpu") <o2vmap.config.MapperConfig.preset>` (the novelty schedule,
-never waiting, the unpadded int8 onnxruntime encoder, the onnxruntime classifier, 16 prompts per batch). Each run's segmenter and embedder are built from its own
+never waiting, the padded int8 onnxruntime encoder, the onnxruntime classifier, 16 prompts per batch). Each run's segmenter and embedder are built from its own
 config (with its own thread settings) and run once, untimed, on a mirrored copy of the first frame (so that
 loading, one-time exports and first-call costs count in neither run, and no embedding memo carries over into a
 timed frame); so the gains of both issue sections count. What the ``before`` pipeline cannot restore: the decoder

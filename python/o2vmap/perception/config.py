@@ -112,18 +112,19 @@ class MobileSamConfig(MaskGeneratorConfig):
     """``"torch"``, ``"onnxruntime"`` (CPU fp32 only; exported once per machine) or ``"auto"``: onnxruntime on
     CPU when installed, torch otherwise."""
     encoder_int8: bool = False
-    """Run the onnxruntime encoder dynamically quantised to int8 (the ``cpu`` preset does, with
-    ``pad_to_square=False``: on 20 7-Scenes frames at 320 side the pair's masks match the float model's at 0.92 /
-    0.95 mean matched IoU, 0.95 of the mask count, with 2.3x less CPU than the previous pipeline; at encoder
-    sizes 896 and 832 the pair fails the bound, 0.81 / 0.86; see
-    ``benchmarks/results/perception_variants_7scenes_20f.json``)."""
+    """Run the onnxruntime encoder dynamically quantised to int8 (the ``cpu`` preset does, padded: on 20 7-Scenes
+    frames at 320 side the masks match the float model's at 0.96 / 0.96 mean matched IoU, 1.005 of the mask
+    count; unpadded 0.92 / 0.95 with 2.3x less CPU than the previous pipeline, but worse on simulated scenes; at
+    encoder sizes 896 and 832 the unpadded pair fails the bound, 0.81 / 0.86; see
+    ``benchmarks/results/perception_variants_7scenes_20f.json`` and ``benchmarks/results/online_bench.md``)."""
     encoder_size: PositiveInt = 1024
     """Encoder input side (a multiple of 16): images are resized so their longer side is this. Below 1024 the
     masks differ from the trained size's (measured on 7-Scenes: 640 and 512 fail the IoU bound)."""
     pad_to_square: bool = True
     """Pad the resized image to a square, as SAM does. False: encode and decode only the image's own tokens
-    (for 4:3 images a quarter less encoder and decoder work; the masks stay close to the padded ones, see
-    ``o2vmap bench perception``)."""
+    (for 4:3 images a quarter less encoder and decoder work; on 7-Scenes the masks stay close to the padded ones,
+    ``o2vmap bench perception``; on the simulated workshop scene they lost most of a query's IoU,
+    ``benchmarks/results/online_bench.md``)."""
 
 
 @dataclass
