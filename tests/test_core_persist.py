@@ -68,9 +68,12 @@ def test_failed_save_keeps_the_previous_file(tmp_path: Path) -> None:
 FIXTURES = Path(__file__).resolve().parents[1] / "crates" / "o2v_core" / "tests" / "data" / "maps"
 
 
+FORMAT_VERSION = 2  # crates/o2v_core/src/persist.rs, the version the fixtures under FIXTURES are written in
+
+
 def _frame(payload: bytes) -> bytes:
     """A map file around ``payload`` with a correct length and CRC-32 (the format's frame)."""
-    header = b"O2VMAP\x00\x01" + (1).to_bytes(4, "little") + len(payload).to_bytes(8, "little")
+    header = b"O2VMAP\x00\x01" + FORMAT_VERSION.to_bytes(4, "little") + len(payload).to_bytes(8, "little")
     return header + payload + zlib.crc32(payload).to_bytes(4, "little")
 
 
@@ -85,6 +88,7 @@ def test_saved_maps_of_the_current_format_load_and_reencode_identically() -> Non
     paths = sorted(FIXTURES.glob("*.o2vmap"))
     assert len(paths) >= 5
     for path in paths:
+        assert int.from_bytes(path.read_bytes()[8:12], "little") == FORMAT_VERSION, path.name
         m = _core.VoxelMap.load(path)
         assert m.to_bytes() == path.read_bytes(), path.name
 

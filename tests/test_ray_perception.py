@@ -264,5 +264,6 @@ def test_bench_scale_measures_every_executor_on_the_same_frames(tmp_path: Path) 
         assert perception[name]["fps"] > 0 and perception[name]["masks_per_frame"] > 0
     assert perception["identical"] is True and perception["frames"] == 2
     assert perception["thread_over_ray_1"] == pytest.approx(perception["thread"]["fps"] / perception["ray_1"]["fps"])
-    assert result["scenes"]["reports_identical"] is True and result["scenes"]["serial_s"] > 0
+    assert result["scenes"]["reports_identical"] is True, result["scenes"]["reports_differences"]
+    assert result["scenes"]["reports_differences"] == [] and result["scenes"]["serial_s"] > 0
     assert result["ray"]["started_local"] is False and ray.is_initialized()  # joined this module's cluster, left it

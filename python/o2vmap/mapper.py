@@ -248,7 +248,8 @@ class Mapper:
             Per-frame stats: ``frame``, ``semantic`` (whether the frame went to perception), ``perception`` (why
             or why not: a reason of :data:`o2vmap.semantic.schedule.PERCEIVE_REASONS` or ``SKIP_REASONS``),
             ``novelty`` (the share of the image not seen well by perceived frames, None without measured depth),
-            ``replaced`` (the index of the waiting frame it replaced, when it did), ``integrated`` (indices of the
+            ``replaced`` (the index of the waiting frame it replaced, when it did), ``lag_wait`` (True when it waited for
+            perception to catch up, ``perception.max_lag``), ``integrated`` (indices of the
             frames whose perception was integrated in this call), ``seconds`` per stage (``field``, ``segment``,
             ``embed``, ``integrate``, ``wait``, ``total``), ``field_loss``, ``new_voxels``, the core's
             integration counters (``pixels_used``, ``voxels_allocated``, ``splits``, ``votes``, ...), ``masks``,

@@ -313,7 +313,23 @@ def _scenes_part(options: ScaleOptions, scenes: list[str], work: Path, say: Call
         "ray_s": walls["ray"],
         "ray_speedup": walls["serial"] / walls["ray"],
         "reports_identical": reports["serial"] == reports["ray"],
+        "reports_differences": _differences(reports["serial"], reports["ray"])[:20],
     }
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """Where two JSON values differ: ``path: a != b`` for each differing leaf (``[i]`` and ``.key`` steps)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for key in sorted(set(a) | set(b), key=str):
+            if key not in a or key not in b:
+                out.append(f"{path}.{key}: only in {'serial' if key in a else 'ray'}")
+            else:
+                out += _differences(a[key], b[key], f"{path}.{key}")
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b, strict=True)) for d in _differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path or '.'}: {a!r:.80} != {b!r:.80}"]
 
 
 def _load() -> list[float]:

@@ -363,12 +363,16 @@ def mapper_config(config: EvalConfig, method: str = "full") -> Any:
         tree["semantic_every"] = config.semantic_every
     tree["field"]["enabled"] = config.field_enabled
     # the protocol perceives every semantic_every-th frame (the frames the 2d baseline is scored on), whatever the
-    # timing: not the preset's novelty schedule, unless --set / --config asks for another
+    # timing: not the preset's novelty schedule, unless --set / --config asks for another; and in line, so that
+    # the map does not depend on when background perception finished (the order in which the field and the
+    # integration allocate voxels numbers the nodes: a run's map file and heap bytes would vary with the load)
     named = {o.split("=", 1)[0].strip() for o in config.overrides}
     if "perception.schedule" not in named:
         perception["schedule"] = "every"
     if "perception.when_busy" not in named:
         perception["when_busy"] = "wait"
+    if "perception.background" not in named:
+        perception["background"] = False
     return build(type(base), tree)
 
 
