@@ -17,7 +17,9 @@
 //! their parent's rows, and every leaf a mask covers in one frame opens the same unit feature (on 300 frames of the
 //! 7-Scenes kitchen: 5,358 distinct rows for 57,758 entries in use, in 27,476 blocks of 4 rows). The decoder rebuilds
 //! the arena bit for bit (unused rows, weights and frames are zero, as in a live map) and accepts only the canonical
-//! encoding (rows distinct, each used, in first-use order), so decoding and re-encoding give the same bytes.
+//! encoding (rows distinct, each used, in first-use order), so decoding and re-encoding give the same bytes; and
+//! only blocks a live map can hold (each belongs to a slot and holds at least one entry), so the arena it rebuilds
+//! (`Q x D` rows a block) is never larger than that of the map it was written from.
 //!
 //! Version 1 (before) wrote the whole arena: `blocks x Q x D` rows, then the slots, the lengths, `blocks x Q`
 //! weights and last-seen frames. [`FeatureQueues::decode`] still reads it.
@@ -318,6 +320,21 @@ fn read_v2(d: &mut Decoder, config: &MapConfig) -> Result<QueueParts> {
             format!("block {b} holds {} entries (queue_capacity is {capacity})", lens[b]),
         ));
     }
+    if let Some(b) = lens.iter().position(|&l| l == 0) {
+        return Err(d.error(
+            "lengths",
+            format!("block {b} holds no entry (a block is opened by its first observation)"),
+        ));
+    }
+    let mut referenced = vec![false; lens.len()];
+    for &b in slots.iter().filter(|&&b| b != NO_BLOCK) {
+        if let Some(r) = referenced.get_mut(b as usize) {
+            *r = true;
+        }
+    }
+    if let Some(b) = referenced.iter().position(|&r| !r) {
+        return Err(d.error("slots", format!("block {b} belongs to no (node, scale) slot")));
+    }
     let entries = entries_in_use(&lens, capacity);
     let index = d.u32s("entry rows")?;
     let entry_weights = read_weights(d)?;
@@ -382,6 +399,40 @@ mod tests {
         t.add(&values[0..2]);
         t.add(&values[4..6]);
         assert_eq!(t.rows.len(), 1);
+    }
+
+    fn v2_section(slots: &[u32], lens: &[u32], entries: usize) -> Vec<u8> {
+        let mut e = Encoder::default();
+        e.tag(b"QUEU");
+        e.u8(1);
+        e.f32s(&[1.0, 0.0]);
+        e.u32s(slots);
+        e.u32s(lens);
+        e.u32s(&vec![0; entries]);
+        e.f32s(&vec![1.0; entries]);
+        e.u32s(&vec![0; entries]);
+        e.buf
+    }
+
+    #[test]
+    fn only_blocks_a_live_map_holds_are_accepted() {
+        let config = MapConfig {
+            feature_dim: 2,
+            num_scales: 1,
+            feature_precision: crate::config::FeaturePrecision::F32,
+            ..Default::default()
+        };
+        let decode = |bytes: Vec<u8>| FeatureQueues::decode(&mut Decoder::new(&bytes), &config, 2, 2).map(|_| ());
+        assert!(decode(v2_section(&[0, 1], &[1, 1], 2)).is_ok());
+        let empty = decode(v2_section(&[0, 1], &[1, 0], 1)).unwrap_err().to_string();
+        assert!(empty.contains("lengths: block 1 holds no entry"), "{empty}");
+        let orphan = decode(v2_section(&[0, NO_BLOCK], &[1, 1], 2)).unwrap_err().to_string();
+        assert!(
+            orphan.contains("slots: block 1 belongs to no (node, scale) slot"),
+            "{orphan}"
+        );
+        let short = decode(v2_section(&[0, 1], &[1, 2], 2)).unwrap_err().to_string();
+        assert!(short.contains("2 values for the 3 entries in use"), "{short}");
     }
 
     #[test]
