@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,23 @@ def test_a_broken_or_unwritable_cache_is_not_an_error(tmp_path: Path) -> None:
     stuck.put({"b": np.zeros(3, np.float32)})
     stuck.flush()
     assert len(stuck) == 1 and not stuck.path.exists() and "b" in stuck.get(["b"])
+
+
+def test_a_failing_background_write_neither_hangs_nor_loses_the_phrase(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def broken(*args: object, **kwargs: object) -> None:
+        raise ValueError("not writable here")
+
+    monkeypatch.setattr(np, "savez", broken)
+    cache = QueryCache("z", tmp_path / "queries")
+    cache.put({"a": np.ones(3, np.float32)})
+    cache.put({"b": np.zeros(3, np.float32)})  # the writer lived on after the first failure
+    done = threading.Thread(target=cache.flush, daemon=True)
+    done.start()
+    done.join(timeout=10)
+    assert not done.is_alive(), "flush hung on a failed write"
+    assert len(cache) == 2 and set(cache.get(["a", "b"])) == {"a", "b"}
 
 
 def test_o2vmap_query_imports_neither_torch_nor_transformers(tmp_path: Path) -> None:

@@ -117,6 +117,10 @@ class QueryCache:
             try:
                 if item is not None:
                     self._write(*item)
+            except Exception as exc:  # the writer must live on: flush() waits for every item
+                logger.info("query cache %s: phrase not written: %s", self.path, exc)
+                with self._lock:
+                    self._unwritable.add(item[0])
             finally:
                 self._pending.task_done()
 
