@@ -1,15 +1,16 @@
 """The BERT encoder of :mod:`o2vmap.perception.bert_text` as an ONNX graph run by onnxruntime (no torch).
 
 A warm text query is one BERT forward over a handful of tokens: the matrix products read all the weights (about
-90 MB in float32 for all-MiniLM-L6-v2) once per query, and numpy's BLAS packs each weight matrix again at every
-call, so the numpy forward takes about 10 ms on one core. onnxruntime packs the weights once when the session is
-built; the same forward takes about 5.5 ms here. The graph is built in memory from the weights
+90 MB in float32 for all-MiniLM-L6-v2), and numpy's BLAS packs each weight matrix again at every call; onnxruntime
+packs them once when the session is built. Measured here on one core for phrases of 7-8 tokens: 6.5 ms a phrase
+against the numpy forward's 11.3 ms. The graph is built in memory from the weights
 :class:`~o2vmap.perception.bert_text.BertTextEncoder` already loaded (:mod:`o2vmap.perception.onnx_proto`: no
-export, no torch, no ``onnx`` import, no file):
-the six blocks of attention and feed-forward with onnxruntime's ``LayerNormalization``, ``Softmax`` and ``Erf``;
-the embeddings, their LayerNorm, the attention mask bias and the pooling stay in numpy. Its hidden states agree
-with the numpy forward to float32 rounding (``tests/test_perception_text_light.py`` checks 1e-5 on the hidden states
-and 1e-6 on the embeddings).
+export, no torch, no ``onnx`` import, no file): the six blocks of attention and feed-forward with onnxruntime's
+``LayerNormalization``, ``Softmax`` and ``Erf``; the embeddings, their LayerNorm, the attention mask bias and the
+pooling stay in numpy. Its embeddings agree with the numpy forward's and transformers' to float32 rounding
+(``tests/test_perception_text_light.py`` checks 1e-6 on the embeddings and 1e-4 on the hidden states, whose
+values reach about 10), and a text's embedding does not depend on the batch it is encoded in (bit for bit,
+measured; the numpy forward's differs by about 1e-7 with the batch).
 """
 
 from __future__ import annotations
