@@ -283,13 +283,18 @@ fn read_weights(d: &mut Decoder) -> Result<Vec<f32>> {
     d.f32s_where("weights", "finite and >= 0", |w| w.is_finite() && w >= 0.0)
 }
 
+/// The precision code and the rows that follow it (both versions: the arena in 1, the distinct rows in 2).
+fn read_rows(d: &mut Decoder) -> Result<FeatureRows> {
+    match d.u8("precision")? {
+        0 => Ok(FeatureRows::F16(d.finite_f16s("rows")?)),
+        1 => Ok(FeatureRows::F32(d.finite_f32s("rows")?)),
+        p => Err(d.error("precision", format!("unknown code {p} (expected 0 or 1)"))),
+    }
+}
+
 /// Version 1: the whole arena as it was in memory.
 fn read_v1(d: &mut Decoder) -> Result<QueueParts> {
-    let rows = match d.u8("precision")? {
-        0 => FeatureRows::F16(d.finite_f16s("rows")?),
-        1 => FeatureRows::F32(d.finite_f32s("rows")?),
-        p => return Err(d.error("precision", format!("unknown code {p} (expected 0 or 1)"))),
-    };
+    let rows = read_rows(d)?;
     let slots = d.u32s("slots")?;
     let lens = read_lengths(d)?;
     let weights = read_weights(d)?;
@@ -305,12 +310,7 @@ fn read_v1(d: &mut Decoder) -> Result<QueueParts> {
 
 /// Version 2: distinct rows and the entries in use; the arena is rebuilt with zeros past each block's entries.
 fn read_v2(d: &mut Decoder, config: &MapConfig) -> Result<QueueParts> {
-    let precision = d.u8("precision")?;
-    let table = match precision {
-        0 => FeatureRows::F16(d.finite_f16s("rows")?),
-        1 => FeatureRows::F32(d.finite_f32s("rows")?),
-        p => return Err(d.error("precision", format!("unknown code {p} (expected 0 or 1)"))),
-    };
+    let table = read_rows(d)?;
     let slots = d.u32s("slots")?;
     let lens = read_lengths(d)?;
     let (capacity, dim) = (config.queue_capacity, config.feature_dim);
