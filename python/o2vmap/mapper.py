@@ -336,13 +336,9 @@ class Mapper:
         t2 = time.perf_counter()
         keep = self.config.perception.max_pending if self._waits() else None
         lag = self.config.perception.max_lag if not self._waits() else 0
-        waited = bool(
-            lag and self._pending and index - self._pending[0].position > lag and not self._pending[0].future.done()
-        )
         integrated = self._integrate_ready(keep=keep, stats=stats, seconds=seconds, lag=(index, lag) if lag else None)
-        if waited:
+        if stats.get("lag_wait"):
             self.lag_waits += 1
-            stats["lag_wait"] = True
         seconds["wait"] = time.perf_counter() - t2 - seconds.get("integrate", 0.0)
         stats["integrated"] = integrated
         stats["base_voxels"] = int(self.map.num_base_voxels)
@@ -531,17 +527,17 @@ class Mapper:
         """Integrate pending observations in frame order: finished ones, and older ones while more than ``keep``.
 
         ``keep=None``: only the finished ones (never waits), and with ``lag = (position, max_lag)`` also the oldest
-        while it is more than ``max_lag`` frames behind ``position`` (``perception.max_lag``).
+        while it is more than ``max_lag`` frames behind ``position`` (``perception.max_lag``; a wait for an
+        unfinished one sets ``stats["lag_wait"]``).
         """
-
-        def behind() -> bool:
-            return lag is not None and lag[0] - self._pending[0].position > lag[1]
-
         done: list[int] = []
         coverage = self._seen_coverage()
-        while self._pending and (
-            self._pending[0].future.done() or (keep is not None and len(self._pending) > keep) or behind()
-        ):
+        while self._pending:
+            head = self._pending[0]
+            if not head.future.done() and not (keep is not None and len(self._pending) > keep):
+                if lag is None or lag[0] - head.position <= lag[1]:
+                    break
+                stats["lag_wait"] = True
             entry = self._pending.pop(0)
             frame = entry.frame
             observation = entry.future.result()
